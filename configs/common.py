@@ -1,0 +1,125 @@
+"""Shared config skeleton for sbevnet-jax.
+
+Every config file defines `get_config(arg=None)`; `arg` is the text after the colon in
+`--config=configs/NAME.py:ARG` (e.g. `smoke`). Sections: data, geometry, model, optim, loss,
+train, eval. Field meanings are documented inline; every file overrides a few of them.
+"""
+import ml_collections
+
+# The authors' CARLA label ids (sbevnet/evaluate.py) and KITTI ones; the paper's five classes.
+CARLA_CLASSES = {"road": 7, "sidewalk": 8, "car": 10, "building": 1, "vegetation": 9}
+KITTI_CLASSES = {"road": 2, "sidewalk": 7, "car": 5, "building": 8, "vegetation": 4}
+
+
+def base_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.name = "base"
+  c.seed = 0
+  c.workdir_root = "runs"          # default workdir: <workdir_root>/<name>/ckpt_<seed>
+  c.init_from = ""                 # checkpoint dir to start from (e.g. converted authors' weights)
+  c.train_fraction = 1.0           # seeded subset of the train split (paper's data-amount study)
+
+  # Data
+  c.data = ml_collections.ConfigDict()
+  c.data.dataset_json = ""         # authors' layout: <root>/dataset.json
+  c.data.generate_if_missing = False  # synthetic only: render the dataset when absent
+  c.data.synthetic = ml_collections.ConfigDict()  # generator options (synthetic config only)
+  c.data.num_workers = 0           # grain worker processes (0: in-process)
+  c.data.prefetch = 2
+
+  # Geometry (a camera is (f, cx, cy, tx) plus the BEV-grid offset of the left camera)
+  c.geometry = ml_collections.ConfigDict()
+  c.geometry.image_w = 512
+  c.geometry.image_h = 288
+  c.geometry.max_disp = 64         # full-resolution pixels; the volume has max_disp/4 levels
+  c.geometry.n_hmap = 100          # BEV cells per side
+  c.geometry.xmin = 1.0            # depth range (m), forward from the vehicle origin
+  c.geometry.xmax = 39.0
+  c.geometry.ymin = -19.0          # lateral range (m), positive to the right
+  c.geometry.ymax = 19.0
+  c.geometry.f = 179.2531
+  c.geometry.cx = 256.0
+  c.geometry.cy = 144.0
+  c.geometry.tx = 0.2              # stereo baseline (m); right camera is tx to the right
+  c.geometry.camera_ext_x = 0.9    # left camera position in the BEV frame (m)
+  c.geometry.camera_ext_y = -0.1
+  c.geometry.camera_height = 1.5   # metres above a flat ground (used when no ipm_m is given)
+  c.geometry.fixed_cam = True      # False: per-sample cameras from `confs`
+
+  # Model
+  c.model = ml_collections.ConfigDict()
+  c.model.variant = "full"         # stereo | stereo+rgb_ipm | stereo+feat_ipm | full | cmd | ipm_unet
+  c.model.n_classes = 25           # raw dataset label ids, as the reference
+  c.model.dtype = "float32"        # compute dtype (params stay float32): float32 | bfloat16
+  c.model.backbone_widths = (32, 32, 64, 128, 128)  # firstconv, layer1..layer4
+  c.model.backbone_blocks = (3, 16, 3, 3)           # BasicBlocks per residual stage
+  c.model.spp_pools = (64, 32, 16, 8)  # pyramid pools (feature px), clamped to the feature size
+  c.model.spp_channels = 32
+  c.model.lastconv_channels = 128
+  c.model.feat_channels = 32       # feature extractor output = IPM feature channels
+  c.model.refine_channels = 32
+  c.model.refine_blocks = 4
+  c.model.bev_channels = 256       # stereo BEV feature width
+  c.model.unet_widths = (64, 128, 256, 512, 512)
+  c.model.head_res_blocks = 3
+  c.model.cmd_k = 32               # cmd: L1 on the first K channels; -1 = all feature channels
+
+  # Optim
+  c.optim = ml_collections.ConfigDict()
+  c.optim.lr = 1e-3
+  c.optim.b1 = 0.9
+  c.optim.b2 = 0.999
+  c.optim.batch_size = 3
+  c.optim.num_epochs = 20
+  c.optim.grad_clip = 0.0          # 0: off (the authors do not clip)
+
+  # Loss
+  c.loss = ml_collections.ConfigDict()
+  c.loss.cmd_ce_ipm_weight = 1.0
+  c.loss.cmd_ce_stereo_weight = 1.0
+  c.loss.cmd_l1_weight = 1.0
+
+  # Train
+  c.train = ml_collections.ConfigDict()
+  c.train.log_every = 10
+  c.train.checkpoint_every = 200
+  c.train.keep_checkpoints = 3
+  c.train.eval_every_epochs = 1
+  c.train.check_degenerate = True  # the authors' collapse check after each epoch
+  c.train.restart_on_collapse = False
+
+  # Eval
+  c.eval = ml_collections.ConfigDict()
+  c.eval.batch_size = 1
+  c.eval.class_ids = dict(CARLA_CLASSES)
+  c.eval.distance_bins_m = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0)
+  return c
+
+
+def tiny_model(c: ml_collections.ConfigDict) -> None:
+  """Same architecture, a fraction of the widths: for tests and smoke runs."""
+  c.model.backbone_widths = (8, 8, 8, 16, 16)
+  c.model.backbone_blocks = (1, 2, 1, 1)
+  c.model.spp_channels = 4
+  c.model.lastconv_channels = 16
+  c.model.feat_channels = 8
+  c.model.refine_channels = 8
+  c.model.refine_blocks = 1
+  c.model.bev_channels = 16
+  c.model.unet_widths = (8, 16, 16, 32, 32)
+  c.model.head_res_blocks = 1
+  c.model.cmd_k = 4
+
+
+def make_smoke(c: ml_collections.ConfigDict) -> None:
+  """Shrinks a config so a whole train/eval run finishes in well under a minute on a CPU."""
+  tiny_model(c)
+  s = 0.25
+  g = c.geometry
+  g.image_w, g.image_h = int(g.image_w * s) // 4 * 4, int(g.image_h * s) // 4 * 4
+  g.f, g.cx, g.cy = g.f * s, g.cx * s, g.cy * s
+  g.max_disp = 16
+  g.n_hmap = 32
+  c.optim.num_epochs = 1
+  c.train.checkpoint_every = 2
+  c.train.check_degenerate = False

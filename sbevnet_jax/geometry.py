@@ -1,0 +1,341 @@
+"""Camera, BEV-grid and warp geometry (pure numpy; table builders also accept `xnp=jnp`).
+
+Frames and conventions (fixed once here; every other module inherits them):
+
+* Vehicle/BEV frame: x forward (m), y lateral, positive to the right as seen in the image,
+  z up. The left camera sits at (ext_x, ext_y), `height` metres above a flat ground, looks
+  along +x with no pitch or roll; the right camera is `tx` metres to its right (+y).
+* Image coordinates are continuous: pixel (column i, row j) covers [i, i+1) x [j, j+1) and its
+  centre is (i + 0.5, j + 0.5) (the convention of `align_corners=False` sampling).
+  A point (x, y, z) projects to  u = cx + f (y - ext_y) / (x - ext_x),
+  v = cy + f (height - z) / (x - ext_x), disparity d = f tx / (x - ext_x).
+* A BEV array is indexed [..., Y, X] (network order): axis -2 (rows, Y) is lateral, row 0 at
+  y = ymin (far left); axis -1 (columns, X) is depth, column 0 at x = xmin (nearest). Cell
+  (Y, X) stands for its lower-edge point x = xmin + X dx, y = ymin + Y dy (dx = (xmax-xmin)/n).
+  The authors' stored PNGs are the transpose (file rows = depth, row 0 nearest).
+* The authors' IPM homography M maps a full-resolution image point (u, v) to the pixel
+  (q, r) = (n-1-Y, X) of the n x n picture `warp_perspective` writes; it is stored with 2 more
+  values as the 11-vector `top_ipm_m` = [M row-major (M[2,2] = 1), image height, image width].
+
+A *sampling table* is `(idx, w)`: `idx` int32 [P, 4] flat indices into a source image of
+shape [rows, cols] (row-major), `w` float32 [P, 4] bilinear weights, taps outside the source
+carrying weight 0 (and a clamped, harmless index). `sampling.apply_table` applies it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+  """Rectified stereo pinhole camera: focal length and principal point in pixels, baseline in m."""
+  f: float
+  cx: float
+  cy: float
+  tx: float
+
+  @classmethod
+  def from_config(cls, g: Any) -> "Camera":
+    return cls(float(g.f), float(g.cx), float(g.cy), float(g.tx))
+
+  @classmethod
+  def from_array(cls, a) -> "Camera":
+    a = np.asarray(a, np.float64).reshape(-1)
+    if a.shape != (4,):
+      raise ValueError(f"a camera is 4 values [f, cx, cy, tx], got shape {a.shape}")
+    return cls(*map(float, a))
+
+  def as_array(self) -> np.ndarray:
+    return np.array([self.f, self.cx, self.cy, self.tx], np.float32)
+
+  def scaled(self, sx: float, sy: float) -> "Camera":
+    """The camera of the image resized by (sx, sy) (continuous pixel convention)."""
+    if abs(sx - sy) > 1e-3 * max(sx, sy):
+      raise ValueError(f"resize changes the aspect ratio (sx={sx:.5f}, sy={sy:.5f}); fx=fy=f "
+                       "would no longer hold")
+    return Camera(self.f * sx, self.cx * sx, self.cy * sy, self.tx)
+
+
+@dataclasses.dataclass(frozen=True)
+class BEVGrid:
+  """n x n BEV grid over depth [xmin, xmax) and lateral [ymin, ymax); camera at (ext_x, ext_y)."""
+  xmin: float
+  xmax: float
+  ymin: float
+  ymax: float
+  n: int
+  ext_x: float = 0.0
+  ext_y: float = 0.0
+
+  def __post_init__(self):
+    if self.n < 1:
+      raise ValueError(f"BEV grid: n_hmap must be positive, got {self.n}")
+    if not (self.xmax > self.xmin and self.ymax > self.ymin):
+      raise ValueError(f"BEV grid: empty range x [{self.xmin}, {self.xmax}), "
+                       f"y [{self.ymin}, {self.ymax})")
+    if self.xmin <= self.ext_x:
+      raise ValueError(f"BEV grid: xmin={self.xmin} m is not in front of the camera at "
+                       f"camera_ext_x={self.ext_x} m; the stereo and IPM warps need depth > 0")
+
+  @classmethod
+  def from_config(cls, g: Any) -> "BEVGrid":
+    return cls(float(g.xmin), float(g.xmax), float(g.ymin), float(g.ymax), int(g.n_hmap),
+               float(g.camera_ext_x), float(g.camera_ext_y))
+
+  @property
+  def dx(self) -> float:
+    return (self.xmax - self.xmin) / self.n
+
+  @property
+  def dy(self) -> float:
+    return (self.ymax - self.ymin) / self.n
+
+  def cell_of(self, x, y):
+    """(Y, X) integer cell containing the metric point(s) (x, y); may fall outside [0, n)."""
+    return (np.floor((np.asarray(y) - self.ymin) / self.dy).astype(np.int64),
+            np.floor((np.asarray(x) - self.xmin) / self.dx).astype(np.int64))
+
+
+def bev_cell_points(grid: BEVGrid):
+  """Lower-edge metric points of every cell.
+
+  Returns:
+    (x, y): float64 [n, n] arrays indexed [Y, X]; x depth, y lateral (m, vehicle frame).
+  """
+  idx = np.arange(grid.n, dtype=np.float64)
+  x = grid.xmin + (grid.xmax - grid.xmin) * idx / grid.n
+  y = grid.ymin + (grid.ymax - grid.ymin) * idx / grid.n
+  return np.broadcast_to(x[None, :], (grid.n, grid.n)), np.broadcast_to(y[:, None], (grid.n, grid.n))
+
+
+def depth_to_disparity(depth, f, tx):
+  """Disparity (px) of a point at `depth` metres in front of the camera: d = f tx / z."""
+  return f * tx / depth
+
+
+def disparity_to_depth(disp, f, tx):
+  """Depth (m) of disparity `disp` (px): z = f tx / d."""
+  return f * tx / disp
+
+
+def project_points(cam: Camera, grid: BEVGrid, x, y, z=0.0, height: float = 1.5):
+  """Projects vehicle-frame points into the left image.
+
+  Args:
+    x, y, z: float arrays (broadcastable), metres, vehicle frame (z up, ground at z = 0).
+    height: camera height above the ground (m).
+  Returns:
+    (u, v, d): continuous image column, row (px) and disparity (px).
+  """
+  depth = np.asarray(x, np.float64) - grid.ext_x
+  u = cam.cx + cam.f * (np.asarray(y, np.float64) - grid.ext_y) / depth
+  v = cam.cy + cam.f * (height - np.asarray(z, np.float64)) / depth
+  return u, v, cam.f * cam.tx / depth
+
+
+# --------------------------------------------------------------------------- bilinear tables
+
+
+def bilinear_table(rows, cols, n_rows: int, n_cols: int, xnp=np):
+  """Bilinear taps for reading a [n_rows, n_cols] source at index positions (rows, cols).
+
+  Index position p means: integer p is the centre of source element p (so a continuous pixel
+  coordinate c reads at p = c - 0.5). Taps outside the source get weight 0 (zero padding, the
+  semantics of `grid_sample(padding_mode='zeros')`).
+
+  Args:
+    rows, cols: float32 [P] index positions along the source's row / column axis.
+  Returns:
+    idx: int32 [P, 4] flat indices r * n_cols + c of taps (r0c0, r0c1, r1c0, r1c1).
+    w: float32 [P, 4] weights.
+  """
+  rows = xnp.asarray(rows, xnp.float32)
+  cols = xnp.asarray(cols, xnp.float32)
+  r0f, c0f = xnp.floor(rows), xnp.floor(cols)
+  fr, fc = rows - r0f, cols - c0f
+  r0, c0 = r0f.astype(xnp.int32), c0f.astype(xnp.int32)
+  taps_idx, taps_w = [], []
+  for dr, wr in ((0, 1 - fr), (1, fr)):
+    for dc, wc in ((0, 1 - fc), (1, fc)):
+      r, c = r0 + dr, c0 + dc
+      inside = (r >= 0) & (r < n_rows) & (c >= 0) & (c < n_cols)
+      taps_idx.append(xnp.where(inside, r * n_cols + c, 0))
+      taps_w.append(xnp.where(inside, wr * wc, 0.0).astype(xnp.float32))
+  return (xnp.stack(taps_idx, -1).astype(xnp.int32), xnp.stack(taps_w, -1).astype(xnp.float32))
+
+
+def _grid_sample_pos(g, size: int, xnp=np):
+  """torch grid_sample (align_corners=False) index position of normalised coordinate g, float32."""
+  g = xnp.asarray(g, xnp.float32)
+  return ((g + xnp.float32(1)) * xnp.float32(size) - xnp.float32(1)) / xnp.float32(2)
+
+
+# --------------------------------------------------------------------------- stereo table
+
+
+def stereo_grid(cam: Camera, grid: BEVGrid, image_w: int, max_disp: int) -> np.ndarray:
+  """The reference's normalised stereo-BEV grid (float64 maths rounded to float32).
+
+  For cell (Y, X) with depth z = x - ext_x: d = f tx / z (the paper's y' = f Tx / d read
+  backwards), u = cx + d (y - ext_y) / tx (the paper's x' = (u - cx) Tx / d), and
+  grid[Y, X] = (d / (max_disp/2) - 1, u / (W/2) - 1).
+
+  Returns: float32 [n, n, 2]; [..., 0] disparity coordinate, [..., 1] image-column coordinate.
+  """
+  x, y = bev_cell_points(grid)
+  d = cam.f / ((x - grid.ext_x) / cam.tx)
+  u = d * ((y - grid.ext_y) / cam.tx) + cam.cx
+  return np.stack([d / (max_disp / 2) - 1, u / (image_w / 2) - 1], -1).astype(np.float32)
+
+
+def stereo_table_from_grid(g, image_w: int, max_disp: int, xnp=np):
+  """Sampling table into the stereo-BEV volume [W (image column), max_disp (disparity)].
+
+  Args:
+    g: float32 [..., n, n, 2] grid from `stereo_grid` (or its in-graph twin).
+  Returns:
+    (idx, w): [..., n*n, 4]; flat index = column * max_disp + disparity.
+  """
+  lead = g.shape[:-1]
+  disp_pos = _grid_sample_pos(g[..., 0], max_disp, xnp).reshape(-1)
+  col_pos = _grid_sample_pos(g[..., 1], image_w, xnp).reshape(-1)
+  idx, w = bilinear_table(col_pos, disp_pos, image_w, max_disp, xnp)
+  n_cells = lead[-2] * lead[-1]
+  return idx.reshape(lead[:-2] + (n_cells, 4)), w.reshape(lead[:-2] + (n_cells, 4))
+
+
+@functools.lru_cache(maxsize=64)
+def stereo_table(cam: Camera, grid: BEVGrid, image_w: int, max_disp: int):
+  """Cached numpy stereo table for one camera. Keyed on everything it depends on (unlike the
+  reference's cache, which is keyed on the camera alone). Returns (idx [n*n,4], w [n*n,4])."""
+  return stereo_table_from_grid(stereo_grid(cam, grid, image_w, max_disp), image_w, max_disp)
+
+
+def stereo_grid_xnp(cams, grid: BEVGrid, image_w: int, max_disp: int, xnp):
+  """`stereo_grid` for a batch of cameras inside jit (float32 maths).
+
+  Args:
+    cams: float32 [B, 4] (f, cx, cy, tx).
+  Returns: float32 [B, n, n, 2].
+  """
+  x, y = bev_cell_points(grid)
+  depth = xnp.asarray((x - grid.ext_x).astype(np.float32))[None]
+  lat = xnp.asarray((y - grid.ext_y).astype(np.float32))[None]
+  f, cx, tx = (cams[:, i, None, None] for i in (0, 1, 3))
+  d = f / (depth / tx)
+  u = d * (lat / tx) + cx
+  return xnp.stack([d / (max_disp / 2) - 1, u / (image_w / 2) - 1], -1)
+
+
+# --------------------------------------------------------------------------- IPM
+
+
+def ground_homography(cam: Camera, grid: BEVGrid, height: float = 1.5, plane=None) -> np.ndarray:
+  """The authors' IPM homography M: image point (u, v) -> warp pixel (q, r) = (n-1-Y, X).
+
+  Args:
+    height: camera height above a flat ground (m); used when `plane` is None.
+    plane: optional (a, b, c): ground z = a x + b y + c in camera-centred vehicle axes (x
+      forward from the camera, y right, z up); flat ground is (0, 0, -height).
+  Returns: float64 (3, 3), normalised so that M[2, 2] = 1.
+  """
+  a, b, c = (0.0, 0.0, -float(height)) if plane is None else map(float, plane)
+  # ground point (x, y) relative to the camera -> homogeneous image point (u x, v x, x)
+  g2i = np.array([[cam.cx, cam.f, 0.0],
+                  [cam.cy - cam.f * a, -cam.f * b, -cam.f * c],
+                  [1.0, 0.0, 0.0]])
+  # warp pixel (q, r) -> ground point: x = b0 + r dx, y = a0 - q dy
+  b0 = grid.xmin - grid.ext_x
+  a0 = grid.ymin - grid.ext_y + grid.dy * (grid.n - 1)
+  w2g = np.array([[0.0, grid.dx, b0], [-grid.dy, 0.0, a0], [0.0, 0.0, 1.0]])
+  m = np.linalg.inv(g2i @ w2g)
+  return m / m[2, 2]
+
+
+def plane_from_pitch(height: float, pitch_rad: float):
+  """Ground plane (a, b, c) in the axes of a camera pitched down by `pitch_rad` at `height`."""
+  return (float(np.tan(pitch_rad)), 0.0, -float(height) / float(np.cos(pitch_rad)))
+
+
+def ipm_m_vector(m: np.ndarray, image_h: int, image_w: int) -> np.ndarray:
+  """The authors' 11-value `top_ipm_m`: [M row-major, image height, image width] float32."""
+  m = np.asarray(m, np.float64)
+  return np.concatenate([(m / m[2, 2]).reshape(9), [image_h, image_w]]).astype(np.float32)
+
+
+def homography_from_ipm_m(vec):
+  """Inverse of `ipm_m_vector`: returns (M float64 (3,3), image_h, image_w)."""
+  vec = np.asarray(vec, np.float64).reshape(-1)
+  if vec.shape != (11,):
+    raise ValueError(f"top_ipm_m must hold 11 values (3x3 homography, height, width), got {vec.size}")
+  return vec[:9].reshape(3, 3), int(round(vec[9])), int(round(vec[10]))
+
+
+def ipm_table(ipm_m, n: int, src_h: int, src_w: int, xnp=np):
+  """Sampling table of the reference IPM warp (torchgeometry 0.1.2 `warp_perspective`).
+
+  The reference rescales M to the source size (first two columns times s = ipm_m[10] / src_w),
+  warps into an n x n picture and flips/transposes it to [Y, X]. Warp pixel (q, r) reads the
+  source at p = M_s^-1 (q, r, 1) (dehomogenised); torchgeometry normalises with 2/(size-1) but
+  samples with align_corners=False, so the index position read is p * size / (size - 1) - 0.5
+  per axis. The network cell (Y, X) is warp pixel (n-1-Y, X).
+
+  Args:
+    ipm_m: float [..., 11] authors' vectors (a leading batch axis is allowed).
+    src_h, src_w: size of the sampled image (full-resolution image or quarter-res features).
+  Returns:
+    (idx, w): [..., n*n, 4] tables into the flattened [src_h, src_w] source, cells in [Y, X]
+    order.
+  """
+  ipm_m = xnp.asarray(ipm_m)
+  lead = ipm_m.shape[:-1]
+  m = ipm_m[..., :9].reshape(lead + (3, 3))
+  s = ipm_m[..., 10] / src_w
+  col_scale = xnp.stack([s, s, xnp.ones_like(s)], -1)[..., None, :]
+  m_inv = xnp.linalg.inv(m * col_scale)                    # [..., 3, 3]
+  yy, xx = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")   # cell (Y, X)
+  pts = np.stack([n - 1 - yy, xx, np.ones_like(xx)], -1).reshape(-1, 3).astype(np.float64)
+  if xnp is not np:
+    pts = xnp.asarray(pts, m_inv.dtype)
+  p = xnp.einsum("...ij,pj->...pi", m_inv, pts)            # [..., n*n, 3]
+  px, py = p[..., 0] / p[..., 2], p[..., 1] / p[..., 2]
+  cols = px * (src_w / (src_w - 1)) - 0.5
+  rows = py * (src_h / (src_h - 1)) - 0.5
+  idx, w = bilinear_table(rows.reshape(-1), cols.reshape(-1), src_h, src_w, xnp)
+  return idx.reshape(lead + (n * n, 4)), w.reshape(lead + (n * n, 4))
+
+
+@functools.lru_cache(maxsize=64)
+def _ipm_table_cached(key: bytes, n: int, src_h: int, src_w: int):
+  return ipm_table(np.frombuffer(key, np.float64), n, src_h, src_w)
+
+
+def ipm_table_cached(ipm_m, n: int, src_h: int, src_w: int):
+  """`ipm_table` for one 11-vector, cached on its value (numpy, float64 maths)."""
+  return _ipm_table_cached(np.asarray(ipm_m, np.float64).reshape(11).tobytes(), n, src_h, src_w)
+
+
+def fov_mask(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
+             height: float = 1.5) -> np.ndarray:
+  """BEV cells whose ground point is inside the left image and within max_disp (bool [n, n])."""
+  x, y = bev_cell_points(grid)
+  u, v, d = project_points(cam, grid, x, y, 0.0, height)
+  return (u >= 0) & (u < image_w) & (v >= 0) & (v < image_h) & (d <= max_disp)
+
+
+def check_geometry(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int) -> None:
+  """Raises ValueError naming the value when the camera cannot see the BEV grid at all."""
+  if cam.f <= 0 or cam.tx <= 0:
+    raise ValueError(f"camera: f={cam.f} and tx={cam.tx} must be positive")
+  g = stereo_grid(cam, grid, image_w, max_disp)
+  _, w = stereo_table(cam, grid, image_w, max_disp)
+  if not np.any(w.sum(-1) > 0):
+    raise ValueError(
+        f"camera f={cam.f}, cx={cam.cx}, tx={cam.tx}: no BEV cell of x [{grid.xmin}, {grid.xmax}) "
+        f"y [{grid.ymin}, {grid.ymax}) falls inside the {image_w}-px-wide image with disparity "
+        f"<= max_disp={max_disp} (disparities span {((g[..., 0] + 1) * max_disp / 2).min():.1f}.."
+        f"{((g[..., 0] + 1) * max_disp / 2).max():.1f} px); the stereo table would be empty")
