@@ -1,0 +1,129 @@
+"""Small building blocks shared by the SBEVNet modules (channels-last).
+
+Module names mirror the PyTorch reference's state_dict prefixes (e.g. a block called
+`firstconv.0` holds `0` = conv and `1` = BatchNorm, exactly as `firstconv.0.0.weight` /
+`firstconv.0.1.running_mean` there), so `torch_port` maps names mechanically.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+BN_EPS = 1e-5          # torch BatchNorm default
+BN_MOMENTUM = 0.9      # flax convention: torch momentum 0.1
+
+
+def batch_norm(train: bool, dtype: Any, name: str) -> nn.BatchNorm:
+  return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPS,
+                      dtype=dtype, param_dtype=jnp.float32, name=name)
+
+
+def conv2d(features: int, kernel: int = 3, *, stride: int = 1, dilation: int = 1,
+           bias: bool = False, dtype: Any = jnp.float32, name: str) -> nn.Conv:
+  """torch Conv2d with symmetric padding `dilation * (kernel // 2)` (so 'same' at stride 1)."""
+  pad = dilation * (kernel // 2)
+  return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
+                 padding=((pad, pad), (pad, pad)), kernel_dilation=(dilation, dilation),
+                 use_bias=bias, dtype=dtype, param_dtype=jnp.float32, name=name)
+
+
+class ConvBN(nn.Module):
+  """conv (no bias) -> BatchNorm; names `0` and `1` as the reference's `convbn`."""
+  features: int
+  kernel: int = 3
+  stride: int = 1
+  dilation: int = 1
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, *, train: bool):
+    x = conv2d(self.features, self.kernel, stride=self.stride, dilation=self.dilation,
+               dtype=self.dtype, name="0")(x)
+    return batch_norm(train, self.dtype, "1")(x)
+
+
+class ResBlock2D(nn.Module):
+  """convbn-ReLU-convbn added to its input, no ReLU after the add (names `0`, `2`)."""
+  features: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, *, train: bool):
+    y = nn.relu(ConvBN(self.features, dtype=self.dtype, name="0")(x, train=train))
+    return ConvBN(self.features, dtype=self.dtype, name="2")(y, train=train) + x
+
+
+class Conv3x3x3(nn.Module):
+  """3x3x3 cross-correlation, padding 1, no bias, on [B, D, H, W, C] volumes.
+
+  Runs as ONE 2-D convolution over the disparity levels folded into the batch, with the three
+  disparity taps stacked as 3*C_out outputs, then a shifted sum over the taps. Mathematically
+  identical to conv3d; on XLA's CPU backend 2-D convolutions are ~7x faster than 3-D ones.
+  The parameter is the ordinary [kd, kh, kw, C_in, C_out] kernel.
+  """
+  features: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    b, d, h, w, c = x.shape
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, 3, c, self.features),
+                        jnp.float32)
+    k2 = jnp.transpose(kernel, (1, 2, 3, 0, 4)).reshape(3, 3, c, 3 * self.features)
+    y = jax.lax.conv_general_dilated(
+        x.reshape(b * d, h, w, c).astype(self.dtype), k2.astype(self.dtype), (1, 1),
+        ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = y.reshape(b, d, h, w, 3, self.features)
+    y = jnp.pad(y, ((0, 0), (1, 1), (0, 0), (0, 0), (0, 0), (0, 0)))
+    return y[:, 0:d, ..., 0, :] + y[:, 1:d + 1, ..., 1, :] + y[:, 2:d + 2, ..., 2, :]
+
+
+class ConvBN3D(nn.Module):
+  """conv3d (no bias) -> BatchNorm3d, names `0` and `1`."""
+  features: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, *, train: bool):
+    x = Conv3x3x3(self.features, dtype=self.dtype, name="0")(x)
+    return batch_norm(train, self.dtype, "1")(x)
+
+
+class ConvTranspose2x2(nn.Module):
+  """torch ConvTranspose2d(k=2, s=2) with bias: out[2i+a, 2j+b, o] = bias[o] + sum_c x[i,j,c] W[a,b,c,o]."""
+  features: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    b, h, w, c = x.shape
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (2, 2, c, self.features),
+                        jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    y = jnp.einsum("bhwc,xyco->bhxwyo", x.astype(self.dtype), kernel.astype(self.dtype))
+    return y.reshape(b, 2 * h, 2 * w, self.features) + bias.astype(self.dtype)
+
+
+def avg_pool_floor(x, k: int):
+  """AvgPool2d(kernel=stride=k, no padding, floor): trailing rows/cols that do not fill are dropped."""
+  b, h, w, c = x.shape
+  oh, ow = h // k, w // k
+  x = x[:, :oh * k, :ow * k].reshape(b, oh, k, ow, k, c)
+  return x.mean(axis=(2, 4))
+
+
+def max_pool_2x2(x):
+  """MaxPool2d(2, stride 2), floor."""
+  b, h, w, c = x.shape
+  x = x[:, :h // 2 * 2, :w // 2 * 2].reshape(b, h // 2, 2, w // 2, 2, c)
+  return x.max(axis=(2, 4))
+
+
+def pad_replicate_to(x, h: int, w: int):
+  """Replicate the last row/column until x is [B, h, w, C] (the reference's 12->24->25 pad)."""
+  _, xh, xw, _ = x.shape
+  return jnp.pad(x, ((0, 0), (0, h - xh), (0, w - xw), (0, 0)), mode="edge")
+

@@ -1,0 +1,239 @@
+"""SBEVNet and its variants as one Flax module, configured by a frozen `ModelSpec`.
+
+Data flow (channels-last; B batch, H x W image, N = n_hmap):
+
+  left, right [B, H, W, 3] --feature_extraction (shared)--> F_L, F_R [B, H/4, W/4, C]
+  cost volume (vmap over D = max_disp/4 levels)           --> [B, D, H/4, W/4, 2C]
+  cost_vol_refine (3-D convs, residual)                    --> [B, D, H/4, W/4, 32]
+  ster_bev_feats: fold rows into channels, 2-D convs, x4   --> [B, W, max_disp, 256]
+  stereo table gather                                      --> R_stereo   [B, N, N, 256]
+  IPM table gather of F_L (table from ipm_m)               --> R_ipm_feat [B, N, N, C]
+  head input (variant): [R_stereo ; ipm_rgb ; R_ipm_feat]  --> bev_seg_head --> [B, N, N, K]
+
+Variants: stereo | stereo+rgb_ipm | stereo+feat_ipm | full | cmd | ipm_unet.
+`cmd` has a stereo head (`bev_seg_head`, the output) and an IPM head (`ipm_seg_head` over
+R_ipm_feat), the latter run only in training (and at init), returned as aux `log_probs_ipm`.
+`ipm_unet` is the paper's IPM + BEV U-Net baseline: the head over the RGB IPM image alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import linen as nn
+
+from sbevnet_jax import geometry
+from sbevnet_jax.models.bev import StereoBEVReduce, warp_to_bev
+from sbevnet_jax.models.cost_volume import CostVolumeRefine, build_cost_volume
+from sbevnet_jax.models.features import FeatureExtractor
+from sbevnet_jax.models.unet import BEVSegHead
+
+VARIANTS = ("stereo", "stereo+rgb_ipm", "stereo+feat_ipm", "full", "cmd", "ipm_unet")
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+  """Everything the network depends on (hashable, so it can be a Flax module field)."""
+  variant: str = "full"
+  n_classes: int = 25
+  image_h: int = 288
+  image_w: int = 512
+  max_disp: int = 64
+  camera: geometry.Camera = geometry.Camera(179.2531, 256.0, 144.0, 0.2)
+  grid: geometry.BEVGrid = geometry.BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
+  fixed_cam: bool = True
+  backbone_widths: Sequence[int] = (32, 32, 64, 128, 128)
+  backbone_blocks: Sequence[int] = (3, 16, 3, 3)
+  spp_pools: Sequence[int] = (64, 32, 16, 8)
+  spp_channels: int = 32
+  lastconv_channels: int = 128
+  feat_channels: int = 32
+  refine_channels: int = 32
+  refine_blocks: int = 4
+  bev_channels: int = 256
+  reduce_mode: str = "concat"
+  unet_widths: Sequence[int] = (64, 128, 256, 512, 512)
+  head_res_blocks: int = 3
+  cmd_k: int = 32
+  dtype: str = "float32"
+
+  @property
+  def uses_stereo(self) -> bool:
+    return self.variant != "ipm_unet"
+
+  @property
+  def uses_rgb_ipm(self) -> bool:
+    return self.variant in ("stereo+rgb_ipm", "full", "ipm_unet")
+
+  @property
+  def uses_feat_ipm(self) -> bool:
+    return self.variant in ("stereo+feat_ipm", "full", "cmd")
+
+  @property
+  def n(self) -> int:
+    return self.grid.n
+
+  @property
+  def k(self) -> int:
+    """Channels compared by the CMD L1 loss."""
+    return self.feat_channels if self.cmd_k == -1 else self.cmd_k
+
+
+def spec_from_config(config) -> ModelSpec:
+  """Builds and validates a ModelSpec from a full config (sections `geometry` and `model`)."""
+  g, m = config.geometry, config.model
+  spec = ModelSpec(
+      variant=str(m.variant), n_classes=int(m.n_classes), image_h=int(g.image_h),
+      image_w=int(g.image_w), max_disp=int(g.max_disp), camera=geometry.Camera.from_config(g),
+      grid=geometry.BEVGrid.from_config(g), fixed_cam=bool(g.fixed_cam),
+      backbone_widths=tuple(int(v) for v in m.backbone_widths),
+      backbone_blocks=tuple(int(v) for v in m.backbone_blocks),
+      spp_pools=tuple(int(v) for v in m.spp_pools), spp_channels=int(m.spp_channels),
+      lastconv_channels=int(m.lastconv_channels), feat_channels=int(m.feat_channels),
+      refine_channels=int(m.refine_channels), refine_blocks=int(m.refine_blocks),
+      bev_channels=int(m.bev_channels), reduce_mode=str(m.get("reduce_mode", "concat")),
+      unet_widths=tuple(int(v) for v in m.unet_widths), head_res_blocks=int(m.head_res_blocks),
+      cmd_k=int(m.cmd_k), dtype=str(m.dtype))
+  validate_spec(spec)
+  return spec
+
+
+def validate_spec(s: ModelSpec) -> None:
+  """Raises ValueError naming the offending config field, before anything is compiled."""
+  if s.variant not in VARIANTS:
+    raise ValueError(f"model.variant={s.variant!r} is not one of {VARIANTS}")
+  if s.dtype not in _DTYPES:
+    raise ValueError(f"model.dtype={s.dtype!r} is not one of {tuple(_DTYPES)}")
+  for name, v in (("geometry.image_h", s.image_h), ("geometry.image_w", s.image_w),
+                  ("geometry.max_disp", s.max_disp)):
+    if v <= 0 or v % 4:
+      raise ValueError(f"{name}={v} must be a positive multiple of 4 (the network works at 1/4 "
+                       "resolution)")
+  if s.reduce_mode not in ("concat", "sum"):
+    raise ValueError(f"model.reduce_mode={s.reduce_mode!r} is not 'concat' or 'sum'")
+  if len(s.backbone_widths) != 5 or len(s.backbone_blocks) != 4 or len(s.unet_widths) != 5:
+    raise ValueError("model.backbone_widths needs 5 values, model.backbone_blocks 4, "
+                     "model.unet_widths 5")
+  if s.variant == "cmd":
+    if s.cmd_k == 0 or s.cmd_k < -1 or s.k > min(s.feat_channels, s.bev_channels):
+      raise ValueError(
+          f"model.cmd_k={s.cmd_k}: the CMD L1 compares the first K channels of R_ipm_feat "
+          f"({s.feat_channels} channels) and R_stereo ({s.bev_channels}); K must be in "
+          f"1..{min(s.feat_channels, s.bev_channels)}, or -1 for all IPM feature channels")
+  if s.uses_stereo:
+    geometry.check_geometry(s.camera, s.grid, s.image_w, s.image_h, s.max_disp)
+
+
+class SBEVNet(nn.Module):
+  """`__call__(batch, *, train) -> (log_probs [B, N, N, n_classes], aux)`; see module doc."""
+  spec: ModelSpec
+
+  def setup(self):
+    s, dt = self.spec, _DTYPES[self.spec.dtype]
+    if s.uses_stereo or s.uses_feat_ipm:
+      self.feature_extraction = FeatureExtractor(
+          s.backbone_widths, s.backbone_blocks, s.spp_pools, s.spp_channels,
+          s.lastconv_channels, s.feat_channels, dt)
+    if s.uses_stereo:
+      self.cost_vol_refine = CostVolumeRefine(s.refine_channels, s.refine_blocks, dt)
+      self.ster_bev_feats = StereoBEVReduce(s.bev_channels, s.reduce_mode, dt)
+    self.bev_seg_head = BEVSegHead(s.n_classes, s.unet_widths, s.head_res_blocks, dt)
+    if s.variant == "cmd":
+      self.ipm_seg_head = BEVSegHead(s.n_classes, s.unet_widths, s.head_res_blocks, dt)
+
+  def __call__(self, batch: Mapping[str, Any], *, train: bool):
+    s = self.spec
+    _check_batch_shapes(s, batch)
+    aux = {}
+    head_in = []
+    if s.uses_stereo or s.uses_feat_ipm:
+      feat_left = self.feature_extraction(batch["left"], train=train)
+      aux["feat_left"] = feat_left
+    if s.uses_stereo:
+      feat_right = self.feature_extraction(batch["right"], train=train)
+      aux["feat_right"] = feat_right
+      vol = build_cost_volume(feat_left, feat_right, s.max_disp // 4)
+      aux["cost_volume"] = vol
+      refined = self.cost_vol_refine(vol, train=train)
+      aux["cost_refined"] = refined
+      prewarp, extra = self.ster_bev_feats(refined, train=train)
+      aux.update(extra, bev_stereo_prewarp=prewarp)
+      aux["bev_stereo"] = warp_to_bev(prewarp, self._stereo_table(batch), s.n)
+      head_in.append(aux["bev_stereo"])
+    if s.uses_rgb_ipm:
+      head_in.append(batch["ipm_rgb"].astype(_DTYPES[s.dtype]))
+    if s.uses_feat_ipm:
+      _, h4, w4, _ = feat_left.shape
+      table = geometry.ipm_table(batch["ipm_m"].astype(jnp.float32), s.n, h4, w4, xnp=jnp)
+      aux["bev_ipm_feats"] = warp_to_bev(feat_left, table, s.n)
+      if s.variant != "cmd":
+        head_in.append(aux["bev_ipm_feats"])
+    x = jnp.concatenate(head_in, -1)
+    aux["bev_concat"] = x
+    log_probs, head_aux = self.bev_seg_head(x, train=train)
+    aux.update(head_aux)
+    if s.variant == "cmd" and (train or self.is_initializing()):
+      aux["log_probs_ipm"], _ = self.ipm_seg_head(aux["bev_ipm_feats"], train=train)
+    return log_probs, aux
+
+  def _stereo_table(self, batch):
+    s = self.spec
+    if s.fixed_cam:
+      idx, w = geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp)
+      return jnp.asarray(idx), jnp.asarray(w)
+    g = geometry.stereo_grid_xnp(batch["cam"].astype(jnp.float32), s.grid, s.image_w,
+                                 s.max_disp, jnp)
+    return geometry.stereo_table_from_grid(g, s.image_w, s.max_disp, xnp=jnp)
+
+
+def batch_shapes(spec: ModelSpec, batch_size: int) -> dict:
+  """Expected shapes of the inputs `SBEVNet` reads."""
+  n = spec.n
+  return {"left": (batch_size, spec.image_h, spec.image_w, 3),
+          "right": (batch_size, spec.image_h, spec.image_w, 3),
+          "ipm_rgb": (batch_size, n, n, 3), "ipm_m": (batch_size, 11), "cam": (batch_size, 4)}
+
+
+def _check_batch_shapes(spec: ModelSpec, batch) -> None:
+  """Trace-time check (so before compilation) that the batch matches the configured sizes."""
+  b = batch["left"].shape[0]
+  need = ["left", "right"] if spec.uses_stereo else []
+  need += ["ipm_rgb"] if spec.uses_rgb_ipm else []
+  need += ["ipm_m"] if spec.uses_feat_ipm else []
+  need += ["cam"] if spec.uses_stereo and not spec.fixed_cam else []
+  expected = batch_shapes(spec, b)
+  for key in need:
+    if key not in batch:
+      raise ValueError(f"batch has no {key!r} (variant {spec.variant} reads {need})")
+    if tuple(batch[key].shape) != expected[key]:
+      raise ValueError(
+          f"batch[{key!r}] has shape {tuple(batch[key].shape)}, the model expects {expected[key]} "
+          f"(geometry.image_h={spec.image_h}, geometry.image_w={spec.image_w}, "
+          f"geometry.n_hmap={spec.n})")
+
+
+def dummy_batch(config_or_spec, batch_size: int = 1) -> dict:
+  """A zero batch with every key the model and the losses read."""
+  spec = config_or_spec if isinstance(config_or_spec, ModelSpec) else spec_from_config(config_or_spec)
+  out = {k: np.zeros(v, np.float32) for k, v in batch_shapes(spec, batch_size).items()}
+  m = geometry.ground_homography(spec.camera, spec.grid, 1.5)
+  out["ipm_m"][:] = geometry.ipm_m_vector(m, spec.image_h, spec.image_w)
+  out["cam"][:] = spec.camera.as_array()
+  out["label"] = np.zeros((batch_size, spec.n, spec.n), np.int32)
+  out["mask"] = np.ones((batch_size, spec.n, spec.n), bool)
+  return out
+
+
+def build_model(config) -> SBEVNet:
+  return SBEVNet(spec_from_config(config))
+
+
+def init_variables(model: SBEVNet, rng, config=None, batch_size: int = 1) -> dict:
+  """Initial {'params', 'batch_stats'} (flax default initialisers)."""
+  batch = {k: jnp.asarray(v) for k, v in dummy_batch(model.spec, batch_size).items()}
+  variables = jax.jit(lambda r: model.init(r, batch, train=False))(rng)
+  return dict(variables)
