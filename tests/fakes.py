@@ -1,0 +1,83 @@
+"""A tiny model and dataset that honour the model and batch contracts, for fast loop tests.
+
+FakeSBEVNet reads `ipm_rgb` (and `left`, pooled) through a conv + BatchNorm, so it has params
+and batch_stats and trains in a few steps; FakeSource makes samples whose label is a function of
+`ipm_rgb` (learnable) with a random visibility mask.
+"""
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from configs import common
+
+CLASSES = (1, 7, 8)  # building, road, sidewalk (CARLA ids)
+
+
+class FakeSBEVNet(nn.Module):
+  n_classes: int = 25
+  width: int = 4
+  variant: str = "full"
+  collapse: bool = False        # True: predicts class 0 everywhere (collapse-check tests)
+
+  @nn.compact
+  def __call__(self, batch, *, train: bool):
+    x = batch["ipm_rgb"]                                                     # (B, N, N, 3)
+    b, n, _, _ = x.shape
+    img = jnp.mean(batch["left"], axis=(1, 2))[:, None, None, :]            # (B, 1, 1, 3)
+    h = nn.Conv(self.width, (3, 3), name="conv")(x + 0.1 * img)
+    h = nn.BatchNorm(use_running_average=not train, momentum=0.9, name="bn")(h)
+    feats = nn.relu(h)
+    logits = nn.Conv(self.n_classes, (1, 1), name="head")(feats)
+    if self.collapse:
+      logits = 0.0 * logits + jnp.zeros((self.n_classes,)).at[0].set(50.0)
+    aux = {"bev_stereo": feats, "bev_ipm_feats": h}
+    if self.variant == "cmd":
+      aux["log_probs_ipm"] = jax.nn.log_softmax(
+          nn.Conv(self.n_classes, (1, 1), name="ipm_head")(h), axis=-1)
+    return jax.nn.log_softmax(logits, axis=-1), aux
+
+
+class FakeSource:
+  """Random-access samples; label = CLASSES[argmax of ipm_rgb channels]."""
+
+  def __init__(self, n: int, *, image_hw=(16, 32), n_hmap=8, seed=0, nan_index=None):
+    self.n, self.image_hw, self.n_hmap, self.seed, self.nan_index = n, image_hw, n_hmap, seed, nan_index
+
+  def __len__(self):
+    return self.n
+
+  def __getitem__(self, i):
+    i = int(i)
+    if not 0 <= i < self.n:
+      raise IndexError(i)
+    rng = np.random.default_rng([self.seed, i])
+    h, w = self.image_hw
+    n = self.n_hmap
+    ipm = rng.normal(size=(n, n, 3)).astype(np.float32)
+    if i == self.nan_index:
+      ipm[0, 0, 0] = np.nan
+    label = np.asarray(CLASSES, np.int32)[np.argmax(np.nan_to_num(ipm), axis=-1)]
+    return {"left": rng.normal(size=(h, w, 3)).astype(np.float32),
+            "right": rng.normal(size=(h, w, 3)).astype(np.float32),
+            "ipm_rgb": ipm, "label": label, "mask": rng.random((n, n)) < 0.7,
+            "ipm_m": np.zeros((11,), np.float32), "cam": np.zeros((4,), np.float32),
+            "index": np.int32(i)}
+
+
+def fake_config(**train):
+  c = common.base_config()
+  c.name = "fake"
+  c.optim.batch_size = 4
+  c.optim.num_epochs = 2
+  c.optim.lr = 1e-2
+  c.train.log_every = 1
+  c.train.checkpoint_every = 2
+  c.train.check_degenerate = False
+  c.train.collapse_samples = 4
+  c.train.log_images = 1
+  c.eval.class_ids = {"building": 1, "road": 7, "sidewalk": 8}
+  c.data.num_workers = 1
+  for k, v in train.items():
+    c.train[k] = v
+  return c
