@@ -276,6 +276,32 @@ def _road_span(road: Road):
   return -50.0, 50.0
 
 
+def add_building(scene: Scene, x, y, yaw, length, depth, height, color=(0.7, 0.6, 0.5),
+                 windows=(3.0, 3.0, 0.5, 0.5)) -> int:
+  """Adds a box building centred at (x, y) (footprint length along yaw, depth across)."""
+  fp = ("box", float(x), float(y), float(yaw), length / 2, depth / 2)
+  oi = len(scene.objects)
+  scene.objects.append(SceneObject(BUILDING, float(height), fp, "building"))
+  scene.prims.append(Prim(BOX, oi, M_BUILDING, tuple(color),
+                          (fp[1], fp[2], fp[3], fp[4], fp[5], 0.0, float(height)), tuple(windows)))
+  return oi
+
+
+def add_car(scene: Scene, x, y, yaw, length=4.4, width=1.8, body_top=1.0, cabin_top=1.45,
+            color=(0.7, 0.1, 0.1), cabin_frac=0.55, cabin_shift=0.0) -> int:
+  """Adds a car (body box + cabin box) centred at (x, y), heading yaw; footprint = body."""
+  fp = ("box", float(x), float(y), float(yaw), length / 2, width / 2)
+  oi = len(scene.objects)
+  scene.objects.append(SceneObject(CAR, float(cabin_top), fp, "car"))
+  scene.prims.append(Prim(BOX, oi, M_CAR_BODY, tuple(color),
+                          (fp[1], fp[2], fp[3], fp[4], fp[5], 0.12, float(body_top))))
+  ccx, ccy = x + math.cos(yaw) * cabin_shift, y + math.sin(yaw) * cabin_shift
+  scene.prims.append(Prim(BOX, oi, M_CAR_CABIN, tuple(color),
+                          (float(ccx), float(ccy), fp[3], length * cabin_frac / 2, fp[5] * 0.9,
+                           float(body_top), float(cabin_top))))
+  return oi
+
+
 def _add_building(scene, occ, rng, road, s, side, length):
   st = scene.style
   depth = _u(rng, st.building_depth)
@@ -286,16 +312,12 @@ def _add_building(scene, occ, rng, road, s, side, length):
   if not occ.free(fp, [OTHER], margin=0.3):
     return False
   occ.mark(fp, margin=0.3)
-  oi = len(scene.objects)
-  scene.objects.append(SceneObject(BUILDING, h, fp, "building"))
-  color = _vary(rng, _pick(rng, st.facade_colors))
   win = (rng.uniform(2.5, 4.0), rng.uniform(2.8, 3.4), rng.uniform(0.35, 0.6), rng.uniform(0.4, 0.6))
-  scene.prims.append(Prim(BOX, oi, M_BUILDING, color, (fp[1], fp[2], fp[3], fp[4], fp[5], 0.0, h), win))
+  add_building(scene, cx, cy, hd, length, depth, h, _vary(rng, _pick(rng, st.facade_colors)), win)
   return True
 
 
 def _add_car(scene, occ, rng, road, s, sd, heading_flip, allowed):
-  st = scene.style
   length, width = rng.uniform(3.8, 4.8), rng.uniform(1.7, 2.0)
   cx, cy, hd = road.offset_point(s, sd)
   hd = float(hd + (np.pi if heading_flip else 0.0))
@@ -304,17 +326,17 @@ def _add_car(scene, occ, rng, road, s, sd, heading_flip, allowed):
     return False
   occ.mark(fp, margin=0.4)
   body_top = rng.uniform(0.95, 1.1)
-  cab_top = body_top + rng.uniform(0.4, 0.55)
-  oi = len(scene.objects)
-  scene.objects.append(SceneObject(CAR, cab_top, fp, "car"))
-  color = _vary(rng, _pick(rng, st.car_colors), 0.15)
-  scene.prims.append(Prim(BOX, oi, M_CAR_BODY, color, (fp[1], fp[2], hd, fp[4], fp[5], 0.12, body_top)))
-  cab_len = length * rng.uniform(0.45, 0.6) / 2
-  shift = rng.uniform(-0.1, 0.05) * length
-  ccx, ccy = cx + math.cos(hd) * shift, cy + math.sin(hd) * shift
-  scene.prims.append(Prim(BOX, oi, M_CAR_CABIN, color,
-                          (float(ccx), float(ccy), hd, cab_len, fp[5] * 0.9, body_top, cab_top)))
+  add_car(scene, cx, cy, hd, length, width, body_top, body_top + rng.uniform(0.4, 0.55),
+          _vary(rng, _pick(rng, scene.style.car_colors), 0.15), rng.uniform(0.45, 0.6),
+          rng.uniform(-0.1, 0.05) * length)
   return True
+
+
+def empty_scene(roads, style: TownStyle | None = None, light: dict | None = None,
+                tex_seed: int = 0) -> Scene:
+  """A scene with the given roads and no objects (add them with add_car / add_building)."""
+  return Scene(list(roads), [], [], style or TRAIN_TOWNS[0],
+               light or sample_light(np.random.default_rng(0)), tex_seed)
 
 
 def _add_tree(scene, occ, rng, x, y):

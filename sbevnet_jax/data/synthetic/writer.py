@@ -153,7 +153,9 @@ def rel_path(split: str, key: str, index: int) -> str:
 def write_sample(out_dir: str, split: str, index: int, s: Mapping) -> None:
   """Encodes one sample into the authors' files."""
   def p(key):
-    return os.path.join(out_dir, rel_path(split, key, index))
+    path = os.path.join(out_dir, rel_path(split, key, index))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    return path
   png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
   ok = cv2.imwrite(p("rgb_left"), s["left"][:, :, ::-1], png)
   ok &= cv2.imwrite(p("rgb_right"), s["right"][:, :, ::-1], png)

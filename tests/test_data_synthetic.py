@@ -1,0 +1,228 @@
+"""Geometry of the synthetic generator: disparity, BEV labels, visibility, IPM."""
+import cv2
+import numpy as np
+import pytest
+
+from sbevnet_jax import geometry
+from sbevnet_jax.data import authors_format as af
+from sbevnet_jax.data.synthetic import render, scene as sc, textures, writer
+
+# CARLA's field of view at 128 x 72, a 32 x 32 BEV over CARLA's range.
+GEOM = writer.resolve_geometry(None, 128, 72, 32)
+
+
+def _opts(**kw):
+  return writer.Options(GEOM, noise_std=kw.pop("noise_std", 0.0), **kw)
+
+
+def _view():
+  return writer.sample_view(_opts(), None)
+
+
+def _grid():
+  return writer.grid_of(GEOM)
+
+
+def _straight_road():
+  return [sc.Road("line", 0.0, -1.75, 0.0, half_w=3.5, lane_w=3.5, lanes=1, sidewalk_w=2.0)]
+
+
+def _light():
+  return dict(sun=np.array([0.3, 0.4, 0.866]), sun_gain=0.6, ambient=0.45, exposure=1.0,
+              tint=(1.0, 1.0, 1.0), sky_top=(0.25, 0.45, 0.8), haze=(0.75, 0.8, 0.85))
+
+
+def _sample(scene):
+  return writer.render_sample(scene, _view(), _grid(), _opts(), np.random.default_rng(0))
+
+
+def test_default_geometry_is_carla_scaled():
+  g = writer.resolve_geometry()
+  assert (g["image_w"], g["image_h"], g["n_hmap"], g["max_disp"]) == (192, 112, 48, 32)
+  assert g["f"] == pytest.approx(179.2531 * 192 / 512)
+  assert (g["cx"], g["cy"], g["tx"]) == (96.0, 56.0, 0.2)
+  assert (g["camera_ext_x"], g["camera_ext_y"], g["camera_height"]) == (0.9, -0.1, 1.5)
+
+
+def _warp_right_to_left(right, disp):
+  """left_hat[v, i] = right[v] read at index position i - d (pixel centres, bilinear)."""
+  h, w = disp.shape
+  pos = np.arange(w)[None, :] - disp
+  i0 = np.floor(pos).astype(int)
+  f = (pos - i0)[..., None]
+  ok = (i0 >= 0) & (i0 + 1 < w)
+  rows = np.arange(h)[:, None]
+  a = right[rows, np.clip(i0, 0, w - 1)]
+  b = right[rows, np.clip(i0 + 1, 0, w - 1)]
+  return a * (1 - f) + b * f, ok
+
+
+def test_disparity_warp_reproduces_left():
+  opts = _opts()
+  scene, view, s = writer.make_sample(opts, "train", 3)
+  left, right = s["left"].astype(np.float64), s["right"].astype(np.float64)
+  disp = s["disparity"]
+  # occlusion by left-right consistency against the right camera's own depth
+  _, t_right = render.render_view(scene, view, True, 1)
+  d_right = render.disparity_from_depth(t_right, view)
+  h, w = disp.shape
+  col = np.clip(np.rint(np.arange(w)[None, :] - disp).astype(int), 0, w - 1)
+  consistent = np.abs(d_right[np.arange(h)[:, None], col] - disp) < 0.5
+  errs = {}
+  for name, dd in (("exact", disp), ("zero", np.zeros_like(disp)), ("plus1", disp + 1),
+                   ("minus1", disp - 1)):
+    warped, ok = _warp_right_to_left(right, dd)
+    valid = ok & consistent & (disp > 0.5)
+    errs[name] = np.abs(warped - left)[valid].mean()
+  assert valid.mean() > 0.3
+  assert errs["exact"] < 0.3 * errs["zero"], errs
+  assert errs["exact"] < 0.7 * errs["plus1"] and errs["exact"] < 0.7 * errs["minus1"], errs
+
+
+def test_disparity_of_ground_is_closed_form():
+  scene = sc.empty_scene(_straight_road(), light=_light())
+  s = _sample(scene)
+  v = _view()
+  rows = np.arange(v.image_h)
+  vc = rows + 0.5
+  below = vc > v.cam.cy + 1
+  depth = v.cam.f * v.height / (vc[below] - v.cam.cy)      # ground seen by row v
+  want = v.cam.f * v.cam.tx / depth
+  np.testing.assert_allclose(s["disparity"][below, v.image_w // 2], want, rtol=1e-6)
+  assert np.all(s["disparity"][vc < v.cam.cy] == 0)         # sky: unknown
+
+
+def test_car_at_known_position_in_top_seg_and_image(tmp_path):
+  scene = sc.empty_scene(_straight_road(), light=_light())
+  x0, y0, length, width = 15.0, 2.3, 4.4, 1.8
+  sc.add_car(scene, x0, y0, 0.0, length, width, color=(0.9, 0.0, 0.0))
+  s = _sample(scene)
+  writer.write_sample(str(tmp_path), "train", 0, s)
+  got = af.decode_label(str(tmp_path / writer.rel_path("train", "top_seg", 0)))
+  g = _grid()
+  X = np.arange(g.n)
+  Y = np.arange(g.n)
+  xs = g.xmin + X * (g.xmax - g.xmin) / g.n        # lower-edge points, by hand
+  ys = g.ymin + Y * (g.ymax - g.ymin) / g.n
+  in_x = (xs >= x0 - length / 2) & (xs <= x0 + length / 2)
+  in_y = (ys >= y0 - width / 2) & (ys <= y0 + width / 2)
+  want = in_y[:, None] & in_x[None, :]             # [Y, X]
+  assert want.sum() >= 4
+  np.testing.assert_array_equal(got == sc.CAR, want)
+  # the ground around it is the road / sidewalk / other of the road layout
+  assert got[g.cell_of(20.0, -1.75)] == sc.ROAD
+  assert got[g.cell_of(20.0, 4.5)] == sc.SIDEWALK
+  assert got[g.cell_of(20.0, 12.0)] == sc.OTHER
+  # the car appears in the left image where the pinhole model puts it: its near face spans
+  # columns cx + f (y -+ w/2 - ext_y) / (x - l/2 - ext_x)
+  v = _view()
+  d = x0 - length / 2 - v.ext_x
+  u_lo = v.cam.cx + v.cam.f * (y0 - width / 2 - v.ext_y) / d
+  u_hi = v.cam.cx + v.cam.f * (y0 + width / 2 - v.ext_y) / d
+  row = int(v.cam.cy + v.cam.f * (v.height - 0.6) / d)
+  red = (s["left"][row, :, 0].astype(int) - s["left"][row, :, 1]) > 60
+  cols = np.nonzero(red)[0]
+  assert abs(cols.min() - u_lo) <= 1.5 and abs(cols.max() + 1 - u_hi) <= 1.5, (cols, u_lo, u_hi)
+  # and the mask sees the car's near cells
+  assert s["mask"][want].any()
+
+
+def test_cells_behind_a_building_are_masked():
+  scene = sc.empty_scene(_straight_road(), light=_light())
+  sc.add_building(scene, 12.0, -0.1, 0.0, 4.0, 6.0, 10.0)    # x 10..14, y -3.1..2.9
+  s = _sample(scene)
+  g = _grid()
+  mask, label = s["mask"], s["label"]
+  x, y = geometry.bev_cell_points(g)
+  behind = (x > 16) & (np.abs(y + 0.1) < 1.0)
+  front = (x > 3) & (x < 9) & (np.abs(y + 0.1) < 1.0)
+  v = _view()
+  fov = geometry.fov_mask(v.cam, g, v.image_w, v.image_h, 10 ** 6, v.height)
+  aside = (x > 4) & (x < 12) & (y > 6) & (y < 9) & fov      # clear of the building's shadow
+  assert behind.sum() > 10 and front.sum() > 3 and aside.sum() > 5
+  assert not mask[behind].any()
+  assert mask[front].all()
+  assert mask[aside].all()
+  # the facade is visible (label building)
+  facade = (label == sc.BUILDING) & (x < 11)
+  assert facade.any() and mask[facade].all()
+  # the same scene without the building: those cells are seen
+  s2 = _sample(sc.empty_scene(_straight_road(), light=_light()))
+  assert s2["mask"][behind].all()
+
+
+def test_visibility_is_within_image():
+  s = _sample(sc.empty_scene(_straight_road(), light=_light()))
+  v, g = _view(), _grid()
+  fov = geometry.fov_mask(v.cam, g, v.image_w, v.image_h, 10 ** 6, v.height)
+  np.testing.assert_array_equal(s["mask"], fov)     # flat ground: visible = inside the image
+
+
+def test_top_ipm_matches_warp_through_top_ipm_m(tmp_path):
+  scene, view, s = writer.make_sample(_opts(), "train", 1)
+  writer.write_sample(str(tmp_path), "train", 1, s)
+  vec = af.decode_ipm_m(str(tmp_path / writer.rel_path("train", "top_ipm_m", 1)))
+  m, h, w = geometry.homography_from_ipm_m(vec)
+  assert (h, w) == (view.image_h, view.image_w)
+  shift = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])     # index -> continuous pixel
+  n = GEOM["n_hmap"]
+  warp = cv2.warpPerspective(s["left"], m @ shift, (n, n), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)   # rows r, cols q
+  file_ipm = cv2.imread(str(tmp_path / writer.rel_path("train", "top_ipm", 1)))[:, :, ::-1]
+  diff = np.abs(file_ipm.astype(int) - warp[:, ::-1].astype(int))   # file col Y = n-1-q
+  assert diff.mean() < 1.0 and np.percentile(diff, 99) <= 4
+  # M agrees with the closed-form inverse of the parity README
+  g = _grid()
+  c = view.cam
+  a0, b0 = g.ymin - g.ext_y + g.dy * (n - 1), g.xmin - g.ext_x
+  minv = np.array([[-c.f * g.dy, c.cx * g.dx, c.f * a0 + c.cx * b0],
+                   [0, c.cy * g.dx, c.f * view.height + c.cy * b0], [0, g.dx, b0]])
+  np.testing.assert_allclose(np.linalg.inv(m) / np.linalg.inv(m)[2, 2], minv / b0, rtol=1e-5,
+                             atol=1e-6)
+
+
+def test_ipm_shows_ground_texture_at_cell_points():
+  """The decoded IPM at cell (Y, X) shows the ground texture at that cell's metric point."""
+  light = dict(_light(), sun=np.array([0.0, 0.0, 1.0]))
+  scene = sc.empty_scene(_straight_road(), light=light, tex_seed=5)
+  s = _sample(scene)
+  ipm = af.normalize_rgb(s["ipm_file"]).transpose(1, 0, 2)     # [Y, X] as the reader does
+  g = _grid()
+  x, y = geometry.bev_cell_points(g)
+  off = np.random.default_rng(scene.tex_seed).uniform(-500, 500, 2)
+  tex, _ = textures.ground(x.reshape(-1), y.reshape(-1), scene.roads, scene.style, off)
+  tex = tex.reshape(g.n, g.n, 3).mean(-1)
+  near = s["mask"] & (x < 12)
+  got = ipm.mean(-1)
+  corr = np.corrcoef(got[near], tex[near])[0, 1]
+  corr_t = np.corrcoef(got.T[near], tex[near])[0, 1]
+  assert near.sum() > 30
+  assert corr > 0.8, corr
+  assert corr_t < 0.5, corr_t
+
+
+def test_samples_are_deterministic_and_towns_differ():
+  opts = _opts(noise_std=1.0)
+  a = writer.make_sample(opts, "train", 2)[2]
+  b = writer.make_sample(opts, "train", 2)[2]
+  for k in ("left", "right", "label", "mask", "disparity"):
+    np.testing.assert_array_equal(a[k], b[k])
+  assert writer.town_of("train", 0).name != writer.town_of("test", 0).name
+  tr = [writer.town_of("train", i) for i in range(4)]
+  te = writer.town_of("test", 0)
+  assert all(t.lane_w[1] <= te.lane_w[0] for t in tr)           # disjoint layout ranges
+  assert all(t.building_h[1] <= te.building_h[0] for t in tr)
+  assert not set(te.facade_colors) & {c for t in tr for c in t.facade_colors}
+
+
+def test_jittered_cameras_are_stored_per_sample():
+  opts = _opts(jitter_camera=True)
+  cams, ms = [], []
+  for i in range(3):
+    _, view, s = writer.make_sample(opts, "train", i)
+    cams.append(s["cam"])
+    m, _, _ = geometry.homography_from_ipm_m(s["ipm_m"])
+    np.testing.assert_allclose(m, geometry.ground_homography(view.cam, _grid(), view.height),
+                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s["cam"], view.cam.as_array())
+  assert len({tuple(c) for c in cams}) == 3
