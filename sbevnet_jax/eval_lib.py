@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
+import os
 import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -407,3 +409,149 @@ def markdown_table(rep: Mapping) -> str:
         [f"{100 * e['miou']:.2f}"] + [f"{100 * e['iou'][n]:.2f}" for n in names])
     row("ensemble gain", [f"{100 * gain[k]:+.2f}" for k in keys])
   return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- run directories
+
+
+def member_names(run_dirs: Sequence[str]) -> list[str]:
+  """Short unique names: the folder name (ckpt_0), or parent/folder when those collide."""
+  paths = [os.path.normpath(os.path.abspath(d)) for d in run_dirs]
+  base = [os.path.basename(p) for p in paths]
+  if len(set(base)) == len(base):
+    return base
+  return [os.path.join(os.path.basename(os.path.dirname(p)), b) for p, b in zip(paths, base)]
+
+
+def load_members(run_dirs: Sequence[str], step: int | None = None):
+  """Rebuilds every member from its saved config: (names, configs, models, variables).
+
+  Raises ValueError when the members do not share the BEV grid and classes.
+  """
+  from sbevnet_jax import checkpoints, models
+  if not run_dirs:
+    raise ValueError("no checkpoint directory given (--ensemble DIR [DIR ...])")
+  names = member_names(run_dirs)
+  configs, mods, variables = [], [], []
+  for d in run_dirs:
+    config, v = checkpoints.restore_for_inference(d, step)
+    configs.append(config)
+    mods.append(models.build_model(config))
+    variables.append(v)
+  check_compatible(configs, names)
+  return names, configs, mods, variables
+
+
+def source_batches(source, batch_size: int, limit: int | None = None):
+  """(iterator over batches, number of batches) of a random-access source of sample dicts.
+
+  Samples are stacked in order; the last batch is padded (`valid` False) so every sample
+  counts once and the step keeps one shape.
+  """
+  n = len(source) if limit is None else min(int(limit), len(source))
+
+  def gen():
+    for s in range(0, n, batch_size):
+      samples = [source[i] for i in range(s, min(s + batch_size, n))]
+      batch = {k: np.stack([np.asarray(x[k]) for x in samples]) for k in samples[0]}
+      yield pad_batch(batch, batch_size)
+
+  return gen(), -(-n // batch_size)
+
+
+def dataset_batches(config, split: str, batch_size: int, limit: int | None = None):
+  """Eval batches of `config.data.dataset_json`'s split via the data package."""
+  from sbevnet_jax.data import authors_format
+  path = config.data.dataset_json
+  if not path:
+    raise ValueError("config.data.dataset_json is empty: pass --dataset_json=PATH/dataset.json")
+  return source_batches(authors_format.AuthorsDataset.from_config(config, split), batch_size,
+                        limit)
+
+
+class PredictionWriter:
+  """`on_batch` callback: per sample the raw id PNG (authors' orientation, file[X, Y]), the
+  colourised top view, and side-by-side panels for the first `n_panels` samples."""
+
+  def __init__(self, out_dir: str, class_ids: Mapping[str, int], n_panels: int = 8):
+    from sbevnet_jax import viz
+    self.viz, self.class_ids, self.n_panels = viz, dict(class_ids), int(n_panels)
+    self.palette = viz.palette_for(class_ids)
+    self.pred_dir = os.path.join(out_dir, "predictions")
+    self.panel_dir = os.path.join(out_dir, "panels")
+    os.makedirs(self.pred_dir, exist_ok=True)
+    os.makedirs(self.panel_dir, exist_ok=True)
+    viz.save_png(os.path.join(out_dir, "legend.png"), viz.legend(self.class_ids, self.palette))
+    self.count, self.panels = 0, []
+
+  def __call__(self, batch: Mapping[str, np.ndarray], preds: np.ndarray) -> None:
+    v = self.viz
+    for b in np.flatnonzero(batch["valid"]):
+      idx = int(batch["index"][b]) if "index" in batch else self.count
+      pred = preds[-1, b]                              # the ensemble when there are several
+      v.save_png(os.path.join(self.pred_dir, f"{idx:06d}.png"), v.to_authors_png(pred))
+      v.save_png(os.path.join(self.pred_dir, f"{idx:06d}_color.png"), v.colorize(pred, self.palette))
+      if len(self.panels) < self.n_panels:
+        pic = v.panel(batch["left"][b], batch.get("ipm_rgb", [None] * (b + 1))[b],
+                      batch["label"][b], pred, batch["mask"][b], self.class_ids, self.palette,
+                      title=f"sample {idx}")
+        path = os.path.join(self.panel_dir, f"{idx:06d}.png")
+        v.save_png(path, pic)
+        self.panels.append(path)
+      self.count += 1
+
+
+def output_paths(out_dir: str) -> dict:
+  """Where `write_outputs` puts the metrics, the table and the distance curves."""
+  return {k: os.path.join(out_dir, f) for k, f in (
+      ("metrics", "metrics.json"), ("table", "table.md"), ("curves_json", "distance_curves.json"),
+      ("curves_png", "distance_curves.png"))}
+
+
+def write_outputs(rep: Mapping, out_dir: str) -> dict:
+  """metrics.json, table.md, distance_curves.json and .png in `out_dir`; returns the paths."""
+  from sbevnet_jax import viz
+  os.makedirs(out_dir, exist_ok=True)
+  paths = output_paths(out_dir)
+  with open(paths["metrics"], "w") as f:
+    json.dump({k: v for k, v in rep.items() if k != "distance_curves"}, f, indent=2)
+  with open(paths["table"], "w") as f:
+    f.write(markdown_table(rep))
+  with open(paths["curves_json"], "w") as f:
+    json.dump(rep["distance_curves"], f, indent=2)
+  viz.plot_distance_curves(rep["distance_curves"], paths["curves_png"])
+  return paths
+
+
+def evaluate_run_dirs(run_dirs: Sequence[str], *, split: str = "test", out_dir: str | None = None,
+                      dataset_json: str | None = None, batch_size: int | None = None,
+                      save_predictions: bool = False, num_panels: int = 8,
+                      max_samples: int | None = None, step: int | None = None,
+                      batches=None, progress: bool = True) -> dict:
+  """`evaluate.py`: every member, their ensemble, the table, curves and pictures.
+
+  The dataset is the first member's `config.data.dataset_json` (or `dataset_json`), read with
+  the members' shared geometry; `batches` (an iterable of batch dicts) replaces it in tests.
+  Returns the report (`report`) with `outputs` (written paths) added.
+  """
+  names, configs, mods, variables = load_members(run_dirs, step)
+  config = configs[0]
+  if dataset_json:
+    config.data.dataset_json = dataset_json
+  bs = int(batch_size or config.eval.batch_size)
+  total = None
+  if batches is None:
+    batches, total = dataset_batches(config, split, bs, max_samples)
+  out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(run_dirs[0])), f"eval_{split}")
+  writer = (PredictionWriter(out_dir, class_ids_of(config), num_panels)
+            if save_predictions else None)
+  res = run_evaluation(mods, variables, batches, config, names=names, on_batch=writer,
+                       total=total, progress=progress)
+  rep = report(res)
+  rep.update(split=split, dataset_json=config.data.dataset_json, run_dirs=list(run_dirs),
+             outputs=output_paths(out_dir))
+  if writer is not None:
+    rep["outputs"].update(predictions=writer.pred_dir, panels=writer.panels,
+                          legend=os.path.join(out_dir, "legend.png"))
+  write_outputs(rep, out_dir)
+  return rep

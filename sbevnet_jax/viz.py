@@ -201,3 +201,32 @@ def panel(left: np.ndarray, ipm_rgb: np.ndarray | None, label: np.ndarray, pred:
 def save_png(path, picture: np.ndarray) -> None:
   """Writes a uint8 picture ([H, W] grey/ids or [H, W, 3] RGB) as PNG."""
   Image.fromarray(np.asarray(picture, np.uint8)).save(str(path))
+
+
+def plot_distance_curves(curves: Mapping[str, Mapping], path, *, title: str = "") -> None:
+  """Writes a PNG: mIoU over cells within d (left) and beyond d (right), one line per model.
+
+  Args:
+    curves: model name -> `eval_lib.distance_curves(...)` output ({'d', 'within', 'beyond'}).
+  """
+  import matplotlib
+  matplotlib.use("Agg")
+  from matplotlib import pyplot as plt
+
+  fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+  for ax, side, label in ((axes[0], "within", "cells at most d from the camera"),
+                          (axes[1], "beyond", "cells more than d from the camera")):
+    for name, c in curves.items():
+      y = [np.nan if v is None else 100 * v for v in c[side]["miou"]]
+      ax.plot(c["d"], y, marker="o", lw=2.5 if name == "ensemble" else 1.2,
+              ls="-" if name == "ensemble" else "--", label=name)
+    ax.set_xlabel("d (m)")
+    ax.set_title(label)
+    ax.grid(alpha=0.3)
+  axes[0].set_ylabel("mIoU (%)")
+  axes[1].legend(fontsize=8)
+  if title:
+    fig.suptitle(title)
+  fig.tight_layout()
+  fig.savefig(str(path), dpi=100)
+  plt.close(fig)

@@ -1,0 +1,65 @@
+"""Evaluates checkpoints with the authors' masked-IoU protocol; several = a seed ensemble.
+
+  python evaluate.py --ensemble runs/synthetic/ckpt_*  [--split test] [--out OUT_DIR]
+                     [--save-predictions] [--num_panels 8] [--dataset_json PATH]
+  python evaluate.py --ensemble=runs/carla/ckpt_0,runs/carla/ckpt_1
+
+Each DIR is a run directory (train.py, or the torch converter's `save_for_inference`); the
+model is rebuilt from its config.json. Writes table.md, metrics.json, distance_curves.{json,png}
+(and predictions/, panels/, legend.png) to OUT_DIR (default: DIR/../eval_<split>).
+See docs/evaluation.md.
+"""
+import sys
+
+from absl import app, flags
+
+flags.DEFINE_list("ensemble", None, "checkpoint dirs (space- or comma-separated)")
+flags.DEFINE_string("split", "test", "dataset.json split to evaluate")
+flags.DEFINE_string("out", None, "output directory (default: <first DIR>/../eval_<split>)")
+flags.DEFINE_string("dataset_json", None, "override the saved config's data.dataset_json")
+flags.DEFINE_integer("batch_size", None, "eval batch size (default: config.eval.batch_size)")
+flags.DEFINE_boolean("save_predictions", False, "write per-sample PNGs and panels")
+flags.DEFINE_integer("num_panels", 8, "side-by-side panels for the first N samples")
+flags.DEFINE_integer("max_samples", None, "evaluate only the first N samples")
+flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)")
+flags.mark_flag_as_required("ensemble")
+FLAGS = flags.FLAGS
+
+
+def normalise_argv(argv):
+  """`--ensemble a b c` -> `--ensemble=a,b,c`; `--save-predictions` -> `--save_predictions`."""
+  out, i = [argv[0]], 1
+  while i < len(argv):
+    arg = argv[i]
+    if arg.startswith("--"):
+      name, eq, value = arg[2:].partition("=")
+      arg = "--" + name.replace("-", "_") + eq + value
+    if arg == "--ensemble":
+      j = i + 1
+      while j < len(argv) and not argv[j].startswith("-"):
+        j += 1
+      out.append("--ensemble=" + ",".join(argv[i + 1:j]))
+      i = j
+      continue
+    out.append(arg)
+    i += 1
+  return out
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments {argv[1:]}")
+  from sbevnet_jax import eval_lib
+  rep = eval_lib.evaluate_run_dirs(
+      FLAGS.ensemble, split=FLAGS.split, out_dir=FLAGS.out, dataset_json=FLAGS.dataset_json,
+      batch_size=FLAGS.batch_size, save_predictions=FLAGS.save_predictions,
+      num_panels=FLAGS.num_panels, max_samples=FLAGS.max_samples, step=FLAGS.step)
+  print(eval_lib.markdown_table(rep))
+  print(f"{rep['frames']} frames in {rep['seconds']:.1f} s: {rep['frames_per_s']:.2f} frames/s "
+        f"({len(rep['members'])} model(s), compile excluded)")
+  for key, path in rep["outputs"].items():
+    print(f"{key}: {path if isinstance(path, str) else ', '.join(path[:3]) + ' ...'}")
+
+
+if __name__ == "__main__":
+  app.run(main, argv=normalise_argv(sys.argv))

@@ -1,0 +1,134 @@
+"""evaluate.py end to end: a tiny real model saved as run dirs, a tiny synthetic split on disk."""
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+from PIL import Image
+
+import evaluate
+from configs import common
+from sbevnet_jax import checkpoints, eval_lib, models, viz
+from sbevnet_jax.data import authors_format, synthetic
+
+
+def tiny_config():
+  c = common.base_config()
+  common.tiny_model(c)
+  c.name = "tiny"
+  g = c.geometry
+  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
+  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
+  c.eval.batch_size = 2
+  c.eval.distance_bins_m = (10.0, 20.0, 30.0)
+  return c
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+  old = jax.config.read("jax_disable_most_optimizations")
+  jax.config.update("jax_disable_most_optimizations", True)   # compile speed only
+  root = tmp_path_factory.mktemp("eval")
+  c = tiny_config()
+  c.data.dataset_json = synthetic.generate(str(root / "data"), num_train=0, num_test=3,
+                                           geometry=c.geometry, workers=0, progress=False,
+                                           supersample=1)
+  model = models.build_model(c)
+  variables = models.init_variables(model, jax.random.key(0), c)
+  dirs = [str(root / "runs" / f"ckpt_{s}") for s in (0, 1)]
+  for d in dirs:                                   # two copies of one model
+    checkpoints.save_for_inference(d, c, variables)
+  yield c, model, variables, dirs, root
+  jax.config.update("jax_disable_most_optimizations", old)
+
+
+def test_normalise_argv():
+  argv = ["evaluate.py", "--ensemble", "a/ckpt_0", "a/ckpt_1", "--split", "test",
+          "--save-predictions", "--out=o"]
+  assert evaluate.normalise_argv(argv) == [
+      "evaluate.py", "--ensemble=a/ckpt_0,a/ckpt_1", "--split", "test", "--save_predictions",
+      "--out=o"]
+  assert evaluate.normalise_argv(["e", "--ensemble=x,y"]) == ["e", "--ensemble=x,y"]
+
+
+@pytest.fixture(scope="module")
+def cli_run(setup):
+  """`python evaluate.py --ensemble ckpt_0 ckpt_1 --save-predictions` (in-process)."""
+  c, model, variables, dirs, root = setup
+  out = str(root / "out")
+  argv = evaluate.normalise_argv(["evaluate.py", "--ensemble", *dirs, "--out", out,
+                                  "--save-predictions", "--num_panels", "2"])
+  evaluate.FLAGS.unparse_flags()
+  evaluate.FLAGS(argv)
+  try:
+    rep = eval_lib.evaluate_run_dirs(
+        evaluate.FLAGS.ensemble, out_dir=evaluate.FLAGS.out, progress=False,
+        save_predictions=evaluate.FLAGS.save_predictions, num_panels=evaluate.FLAGS.num_panels)
+  finally:
+    evaluate.FLAGS.unparse_flags()
+  return out, rep
+
+
+def test_cli_writes_table_curves_and_pictures(cli_run, capsys):
+  out, _ = cli_run
+  rep = json.load(open(os.path.join(out, "metrics.json")))
+  assert rep["frames"] == 3 and rep["members"] == ["ckpt_0", "ckpt_1"]
+  table = open(os.path.join(out, "table.md")).read()
+  assert "| ckpt_1 |" in table and "| mean ± std (2 seeds) |" in table
+  assert "| ensemble (2) |" in table and "| ensemble gain | +0.00 |" in table
+  for f in ("distance_curves.png", "legend.png"):
+    assert os.path.getsize(os.path.join(out, f)) > 0
+  curves = json.load(open(os.path.join(out, "distance_curves.json")))
+  assert set(curves) == {"ckpt_0", "ckpt_1", "ensemble"} and curves["ensemble"]["d"] == [10, 20, 30]
+  assert sorted(os.listdir(os.path.join(out, "panels"))) == ["000000.png", "000001.png"]
+  assert len(os.listdir(os.path.join(out, "predictions"))) == 6   # raw + colour per sample
+
+
+def test_ensemble_of_two_copies_equals_the_single_model(setup, cli_run):
+  c, model, variables, dirs, root = setup
+  out, ens_rep = cli_run
+  names, configs, mods, var = eval_lib.load_members(dirs[:1])
+  batches, total = eval_lib.dataset_batches(configs[0], "test", 2)
+  preds = {}
+
+  def keep(batch, p):
+    for b in np.flatnonzero(batch["valid"]):
+      preds[int(batch["index"][b])] = p[-1, b]
+  res = eval_lib.run_evaluation(mods, var, batches, configs[0], names=names, on_batch=keep,
+                                total=total, progress=False)
+  assert total == 2 and sorted(preds) == [0, 1, 2]
+  single_rep = eval_lib.report(res)
+  single = single_rep["models"]["ckpt_0"]
+  table = eval_lib.markdown_table(single_rep).splitlines()
+  assert len(table) == 3 and table[2].startswith("| ckpt_0 | ")     # one model: one row
+  ens = ens_rep["models"]["ensemble"]
+  assert single["tp"] == ens["tp"] and single["fp"] == ens["fp"] and single["fn"] == ens["fn"]
+  assert ens_rep["ensemble_gain"]["miou"] == 0.0 and ens_rep["seed_std"]["miou"] == 0.0
+  # The raw PNG is the arg-max in the authors' orientation (file rows = depth X).
+  for i, pred in preds.items():
+    raw = np.asarray(Image.open(os.path.join(out, "predictions", f"{i:06d}.png")))
+    np.testing.assert_array_equal(raw.T, pred)
+    colour = np.asarray(Image.open(os.path.join(out, "predictions", f"{i:06d}_color.png")))
+    np.testing.assert_array_equal(colour, viz.colorize(pred))
+
+
+def test_main_prints_table_and_throughput(setup, cli_run, capsys, monkeypatch):
+  out, rep = cli_run
+  monkeypatch.setattr(eval_lib, "evaluate_run_dirs", lambda *a, **k: rep)
+  evaluate.FLAGS(["evaluate.py", "--ensemble=x,y"])
+  try:
+    evaluate.main(["evaluate.py"])
+  finally:
+    evaluate.FLAGS.unparse_flags()
+  printed = capsys.readouterr().out
+  assert "| ensemble (2) |" in printed and "frames/s" in printed and "table.md" in printed
+
+
+def test_members_with_another_grid_are_refused(setup):
+  c, model, variables, dirs, root = setup
+  other = tiny_config()
+  other.geometry.n_hmap = 32
+  bad = checkpoints.save_for_inference(str(root / "runs" / "ckpt_9"), other, variables)
+  with pytest.raises(ValueError, match="geometry.n_hmap=16, ckpt_9 has geometry.n_hmap=32"):
+    eval_lib.evaluate_run_dirs([dirs[0], bad], out_dir=str(root / "bad"), progress=False)
