@@ -442,31 +442,39 @@ def load_members(run_dirs: Sequence[str], step: int | None = None):
   return names, configs, mods, variables
 
 
-def source_batches(source, batch_size: int, limit: int | None = None):
-  """(iterator over batches, number of batches) of a random-access source of sample dicts.
+class _Head:
+  """The first `n` samples of a random-access source (picklable, for grain workers)."""
 
-  Samples are stacked in order; the last batch is padded (`valid` False) so every sample
-  counts once and the step keeps one shape.
-  """
-  n = len(source) if limit is None else min(int(limit), len(source))
+  def __init__(self, source, n: int):
+    self.source, self.n = source, min(int(n), len(source))
 
-  def gen():
-    for s in range(0, n, batch_size):
-      samples = [source[i] for i in range(s, min(s + batch_size, n))]
-      batch = {k: np.stack([np.asarray(x[k]) for x in samples]) for k in samples[0]}
-      yield pad_batch(batch, batch_size)
+  def __len__(self):
+    return self.n
 
-  return gen(), -(-n // batch_size)
+  def __getitem__(self, i):
+    if not 0 <= int(i) < self.n:
+      raise IndexError(i)
+    return self.source[i]
 
 
 def dataset_batches(config, split: str, batch_size: int, limit: int | None = None):
-  """Eval batches of `config.data.dataset_json`'s split via the data package."""
-  from sbevnet_jax.data import authors_format
-  path = config.data.dataset_json
-  if not path:
+  """(eval batches, number of batches) of `config.data.dataset_json`'s split.
+
+  Read by the data package's grain eval pipeline: every sample once, in order, the last batch
+  padded with `valid = False` samples. A synthetic dataset that is missing is rendered first
+  when `config.data.generate_if_missing` is set.
+  """
+  from sbevnet_jax.data import authors_format, pipeline
+  from sbevnet_jax.data.synthetic import writer
+  if not config.data.dataset_json:
     raise ValueError("config.data.dataset_json is empty: pass --dataset_json=PATH/dataset.json")
-  return source_batches(authors_format.AuthorsDataset.from_config(config, split), batch_size,
-                        limit)
+  writer.ensure_dataset(config)
+  src = authors_format.AuthorsDataset.from_config(config, split)
+  if limit is not None:
+    src = _Head(src, limit)
+  ds = pipeline.eval_dataset(src, batch_size=batch_size, num_workers=int(config.data.num_workers),
+                             prefetch=int(config.data.prefetch), shard_index=0, shard_count=1)
+  return ds, pipeline.num_eval_batches(len(src), batch_size=batch_size)
 
 
 class PredictionWriter:
