@@ -210,14 +210,20 @@ def shadowed(prims, points, sun) -> np.ndarray:
     return out
   sun = np.asarray(sun, np.float64)
   k = sun[:2] / sun[2]
+  order = np.argsort(points[:, 0])
+  xs = points[order, 0]
   for prim in prims:
     c = prim_corners(prim)
     shadow_xy = c[:, :2] - k[None] * c[:, 2:3]      # where each corner's shadow falls
     allxy = np.concatenate([c[:, :2], shadow_xy])
     lo, hi = allxy.min(0), allxy.max(0)
-    sel = ((points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0]) & (points[:, 1] >= lo[1]) &
-           (points[:, 1] <= hi[1]) & ~out)
-    idx = np.nonzero(sel)[0]
+    i0, i1 = np.searchsorted(xs, lo[0]), np.searchsorted(xs, hi[0], side="right")
+    if i0 >= i1:
+      continue
+    cand = order[i0:i1]
+    py = points[cand, 1]
+    idx = cand[(py >= lo[1]) & (py <= hi[1])]
+    idx = idx[~out[idx]]
     if idx.size == 0:
       continue
     t = _T[prim.kind](prim.p, points[idx], np.broadcast_to(sun, (idx.size, 3)))

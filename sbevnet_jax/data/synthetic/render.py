@@ -85,14 +85,12 @@ def shade(scene: sc.Scene, o, d, hits: rc.Hits) -> np.ndarray:
       c_ = tx.foliage(pts[m], prim.color, 2.0)
     col[m] = c_
     lit[m] = np.clip(nrm @ sun, 0, 1)
-  solid = ~sky
-  gain = light["ambient"] + light["sun_gain"] * lit[solid]
-  col[solid] *= gain[:, None]
-  dist = np.where(solid, hits.t * np.linalg.norm(d, axis=-1), 0)
-  fog = 1 - np.exp(-dist[solid] / 400.0)
-  col[solid] = col[solid] * (1 - fog[:, None]) + np.asarray(light["haze"])[None] * fog[:, None]
+  gain = np.where(sky, 1.0, light["ambient"] + light["sun_gain"] * lit)
+  dist = np.where(sky, 0.0, hits.t) * np.sqrt(np.einsum("ij,ij->i", d, d))
+  fog = 1 - np.exp(-dist / 400.0)
+  col = (col * (gain * (1 - fog))[:, None] + np.asarray(light["haze"])[None] * fog[:, None])
   col *= light["exposure"] * np.asarray(light["tint"])[None]
-  return np.clip(col, 0, 1)
+  return np.clip(col, 0, 1, out=col)
 
 
 def render_view(scene: sc.Scene, view: View, right: bool, supersample: int = 2):

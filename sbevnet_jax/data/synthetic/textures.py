@@ -14,8 +14,12 @@ _PERM = np.concatenate([_RNG.permutation(256)] * 2).astype(np.int64)
 _VALS = _RNG.random(256)
 
 
+_TABLE2 = _VALS[_PERM[(_PERM[np.arange(256)][:, None] + np.arange(256)[None, :]) & 255]].reshape(-1)
+
+
 def _hash2(ix, iy):
-  return _VALS[_PERM[(_PERM[ix & 255] + iy) & 255]]
+  """Lattice value of integer point (ix, iy), in [0, 1) (period 256)."""
+  return _TABLE2[((ix & 255) << 8) | (iy & 255)]
 
 
 def value_noise2(x, y):
