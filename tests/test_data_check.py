@@ -38,3 +38,14 @@ def test_check_cli_reports_located_errors(tiny, tmp_path, capsys):
   assert "ERROR train[2] top_ipm: " in text and "file not found" in text
   assert "ERROR test[0] mask: " in text and "unreadable" in text
   assert "2 invalid sample(s)" in text
+
+
+def test_check_picture(tiny, tmp_path):
+  import cv2
+  out = tmp_path / "p.png"
+  assert check.main([tiny, "--split", "test", "--picture", str(out), "0", "1"]) == 0
+  img = cv2.imread(str(out))
+  assert img.shape[0] == 2 * 48 and img.shape[1] > 3 * 64
+  s = {"label": np.zeros((4, 4), np.int32), "mask": np.zeros((4, 4), bool)}
+  s["label"][0, 3] = 10                  # Y = 0 (far left), X = 3 (farthest)
+  assert check.top_view(s["label"])[0, 0] == 10      # top-left corner of the picture

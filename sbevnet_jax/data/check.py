@@ -1,6 +1,7 @@
 """Validates an authors'-layout dataset and dumps decoded samples.
 
   python -m sbevnet_jax.data.check DATASET_JSON [--split S] [--dump INDEX OUT.npz]
+                                   [--picture OUT.png INDEX [INDEX ...]]
                                    [--config configs/x.py[:arg]] [--size WxH] [--n-classes K]
 
 Every sample of the split(s) is decoded exactly as the model receives it (files present and
@@ -99,6 +100,42 @@ def dump(dataset_json: str, split: str, index: int, spec: af.ReaderSpec, path: s
   return {k: [list(v.shape), str(v.dtype)] for k, v in s.items()}
 
 
+# Label colours (RGB) for pictures: the CARLA ids of the five classes, grey for the rest.
+PALETTE = {0: (70, 70, 70), 1: (70, 70, 220), 7: (128, 64, 128), 8: (244, 35, 232),
+           9: (107, 142, 35), 10: (200, 0, 0)}
+
+
+def top_view(bev: np.ndarray) -> np.ndarray:
+  """[Y, X, ...] network order -> usual top-view picture (far at the top, left on the left)."""
+  return np.swapaxes(bev, 0, 1)[::-1]
+
+
+def picture(sample: dict, height: int | None = None) -> np.ndarray:
+  """A uint8 RGB panel: left, right, [disparity], BEV label, mask, label outside mask dimmed,
+  IPM; BEV pictures as top views scaled to the image height."""
+  import cv2
+  left, right = af.denormalize_rgb(sample["left"]), af.denormalize_rgb(sample["right"])
+  h = height or left.shape[0]
+  lab = np.full(sample["label"].shape + (3,), 255, np.uint8)
+  for k, col in PALETTE.items():
+    lab[sample["label"] == k] = col
+  dim = lab.copy()
+  dim[~sample["mask"]] //= 3
+  mask = np.repeat(sample["mask"][..., None].astype(np.uint8) * 255, 3, -1)
+  ipm = af.denormalize_rgb(sample["ipm_rgb"])
+  tiles = [left, right]
+  if "disparity" in sample:
+    d = sample["disparity"]
+    d8 = np.clip(d / max(float(d.max()), 1e-6) * 255, 0, 255).astype(np.uint8)
+    tiles.append(cv2.applyColorMap(d8, cv2.COLORMAP_JET)[:, :, ::-1])
+  tiles = [cv2.resize(t, (round(t.shape[1] * h / t.shape[0]), h), interpolation=cv2.INTER_NEAREST)
+           for t in tiles]
+  tiles += [cv2.resize(top_view(b), (h, h), interpolation=cv2.INTER_NEAREST)
+            for b in (lab, mask, dim, ipm)]
+  sep = np.full((h, 2, 3), 255, np.uint8)
+  return np.concatenate(sum(([t, sep] for t in tiles), [])[:-1], 1)
+
+
 def _size(text):
   w, h = (int(v) for v in text.lower().split("x"))
   return w, h
@@ -117,6 +154,9 @@ def main(argv=None) -> int:
   p.add_argument("dataset_json")
   p.add_argument("--split", choices=af.SPLITS, default=None, help="default: train and test")
   p.add_argument("--dump", nargs=2, metavar=("INDEX", "OUT.npz"))
+  p.add_argument("--picture", nargs="+", metavar="ARG",
+                 help="OUT.png INDEX [INDEX ...]: a panel per sample (left, right, disparity, "
+                 "label, mask, masked label, IPM as top views), stacked")
   p.add_argument("--config", default=None, help="config file[:arg] for sizes and class count")
   p.add_argument("--size", type=_size, default=None, help="decoded image WxH")
   p.add_argument("--n-classes", type=int, default=None)
@@ -139,6 +179,13 @@ def main(argv=None) -> int:
       keys = dump(a.dataset_json, split, int(a.dump[0]), _spec(a, split), a.dump[1])
       print(json.dumps({"dumped": a.dump[1], "split": split, "index": int(a.dump[0]),
                         "arrays": keys}))
+    if a.picture:
+      import cv2
+      split = a.split or "train"
+      src = af.AuthorsDataset(a.dataset_json, split, _spec(a, split))
+      rows = [picture(src[int(i)]) for i in a.picture[1:] or ["0"]]
+      cv2.imwrite(a.picture[0], np.concatenate(rows, 0)[:, :, ::-1])
+      print(json.dumps({"picture": a.picture[0], "split": split, "indices": a.picture[1:] or [0]}))
   except af.DatasetError as e:
     print(f"ERROR {e}")
     return 1

@@ -229,6 +229,8 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
     with mp.get_context("spawn").Pool(workers) as pool:
       for _ in pool.imap_unordered(_work, tasks, chunksize=4):
         bar.update(1)
+      pool.close()
+      pool.join()
   bar.close()
   meta = dict(generator="sbevnet_jax.data.synthetic", geometry=g,
               options=dict(seed=opts.seed, jitter_camera=opts.jitter_camera,
