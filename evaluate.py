@@ -58,7 +58,9 @@ def main(argv):
   print(f"{rep['frames']} frames in {rep['seconds']:.1f} s: {rep['frames_per_s']:.2f} frames/s "
         f"({len(rep['members'])} model(s), compile excluded)")
   for key, path in rep["outputs"].items():
-    print(f"{key}: {path if isinstance(path, str) else ', '.join(path[:3]) + ' ...'}")
+    if not isinstance(path, str):                 # the list of panels
+      path = ", ".join(path[:2]) + (f" (+{len(path) - 2} more)" if len(path) > 2 else "")
+    print(f"{key}: {path}")
 
 
 if __name__ == "__main__":

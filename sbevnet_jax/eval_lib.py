@@ -500,9 +500,9 @@ class PredictionWriter:
       v.save_png(os.path.join(self.pred_dir, f"{idx:06d}.png"), v.to_authors_png(pred))
       v.save_png(os.path.join(self.pred_dir, f"{idx:06d}_color.png"), v.colorize(pred, self.palette))
       if len(self.panels) < self.n_panels:
-        pic = v.panel(batch["left"][b], batch.get("ipm_rgb", [None] * (b + 1))[b],
-                      batch["label"][b], pred, batch["mask"][b], self.class_ids, self.palette,
-                      title=f"sample {idx}")
+        ipm = batch["ipm_rgb"][b] if "ipm_rgb" in batch else None
+        pic = v.panel(batch["left"][b], ipm, batch["label"][b], pred, batch["mask"][b],
+                      self.class_ids, self.palette, title=f"sample {idx}")
         path = os.path.join(self.panel_dir, f"{idx:06d}.png")
         v.save_png(path, pic)
         self.panels.append(path)

@@ -305,3 +305,15 @@ def test_pad_batch_and_missing_keys():
   del b["mask"]
   with pytest.raises(KeyError, match="mask"):
     eval_lib._device_batch(b)
+
+
+def test_flushing_int32_counts_to_the_host_total_loses_nothing(monkeypatch):
+  rng = np.random.default_rng(4)
+  labels, preds, masks = _random_split(rng, 5)
+  cfg = _config()
+  run = lambda: eval_lib.run_evaluation([EchoModel()], [_echo_vars()],
+                                        _batches(labels, preds, masks, 2), cfg, progress=False)
+  ref = run().confusion
+  monkeypatch.setattr(eval_lib, "_INT32_SAFE", 2)        # flush after every batch
+  np.testing.assert_array_equal(run().confusion, ref)
+  assert ref.sum() == masks.sum()
