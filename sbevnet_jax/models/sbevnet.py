@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
+from flax import traverse_util
 
 from sbevnet_jax import geometry
 from sbevnet_jax.models.bev import StereoBEVReduce, warp_to_bev
@@ -233,7 +234,36 @@ def build_model(config) -> SBEVNet:
 
 
 def init_variables(model: SBEVNet, rng, config=None, batch_size: int = 1) -> dict:
-  """Initial {'params', 'batch_stats'} (flax default initialisers)."""
-  batch = {k: jnp.asarray(v) for k, v in dummy_batch(model.spec, batch_size).items()}
-  variables = jax.jit(lambda r: model.init(r, batch, train=False))(rng)
-  return dict(variables)
+  """Initial {'params', 'batch_stats'} drawn as PyTorch's defaults (the authors' network does
+  not re-initialise): conv kernels and biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (kaiming-
+  uniform with a = sqrt(5)), BatchNorm scale 1, bias 0, running mean 0, var 1.
+
+  Drawn with numpy from a seed derived from `rng` (a jax key or an int): shapes come from
+  `jax.eval_shape`, so nothing is compiled (jit-compiling Flax's random initialisers costs
+  tens of seconds on a CPU).
+  """
+  batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype)
+           for k, v in dummy_batch(model.spec, batch_size).items()}
+  shapes = jax.eval_shape(lambda b: model.init(jax.random.key(0), b, train=False), batch)
+  if isinstance(rng, (int, np.integer)):
+    seed = [int(rng)]
+  else:
+    seed = np.asarray(jax.random.key_data(rng)).ravel().tolist()
+  gen = np.random.default_rng(seed)
+  flat = traverse_util.flatten_dict({k: dict(v) for k, v in shapes.items()})
+  bn = {p[1:-1] for p in flat if p[0] == "batch_stats"}
+  kernels = {p[:-1]: v.shape for p, v in flat.items() if p[-1] == "kernel"}
+  out = {}
+  for path in sorted(flat):
+    shape, mod = flat[path].shape, path[:-1]
+    if path[1:-1] in bn:
+      fill = {"scale": 1.0, "var": 1.0}.get(path[-1], 0.0)
+      out[path] = np.full(shape, fill, np.float32)
+      continue
+    k = kernels[mod]
+    # torch fan_in: weight.size(1) * receptive field; ConvTranspose2d weights are (in, out, ..)
+    fan_in = int(np.prod(k[:-2])) * (k[-1] if "up_sample" in mod[-1] else k[-2])
+    bound = 1.0 / np.sqrt(fan_in)
+    out[path] = gen.uniform(-bound, bound, size=shape).astype(np.float32)
+  return {c: jax.tree_util.tree_map(jnp.asarray, v)
+          for c, v in traverse_util.unflatten_dict(out).items()}

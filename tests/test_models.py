@@ -1,0 +1,162 @@
+"""Model blocks and variants on a tiny configuration (same architecture, fewer channels)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import common
+from sbevnet_jax import models
+from sbevnet_jax.models import cost_volume, layers
+
+
+def tiny_config(variant="full", n=20, w=64, h=32, max_disp=16, fixed_cam=True):
+  c = common.base_config()
+  common.tiny_model(c)
+  g = c.geometry
+  s = w / 512
+  g.image_w, g.image_h, g.max_disp, g.n_hmap = w, h, max_disp, n
+  g.f, g.cx, g.cy = 179.2531 * s, w / 2, h / 2
+  g.fixed_cam = fixed_cam
+  c.model.variant = variant
+  c.model.n_classes = 6
+  return c
+
+
+def random_batch(config, b=2, seed=0):
+  batch = models.dummy_batch(config, b)
+  rng = np.random.default_rng(seed)
+  for k in ("left", "right", "ipm_rgb"):
+    batch[k] = rng.standard_normal(batch[k].shape).astype(np.float32)
+  return batch
+
+
+@pytest.fixture(scope="module")
+def full_model():
+  c = tiny_config("full")
+  m = models.build_model(c)
+  return c, m, models.init_variables(m, jax.random.key(0), c)
+
+
+@pytest.mark.parametrize("variant", models.VARIANTS)
+def test_every_variant_outputs_normalised_bev_log_probs(variant):
+  c = tiny_config(variant, n=20)                       # 20: not divisible by 16
+  m = models.build_model(c)
+  v = models.init_variables(m, jax.random.key(1), c)
+  lp, aux = jax.jit(lambda v, b: m.apply(v, b, train=False))(v, random_batch(c))
+  assert lp.shape == (2, 20, 20, 6)
+  np.testing.assert_allclose(np.exp(lp).sum(-1), 1.0, atol=1e-5)
+  assert ("bev_stereo" in aux) == (variant != "ipm_unet")
+  assert ("bev_ipm_feats" in aux) == (variant in ("stereo+feat_ipm", "full", "cmd"))
+  assert "log_probs_ipm" not in aux                    # IPM head of cmd runs only in training
+  head_in = {"stereo": 16, "stereo+rgb_ipm": 19, "stereo+feat_ipm": 24, "full": 27, "cmd": 16,
+             "ipm_unet": 3}[variant]
+  assert aux["bev_concat"].shape[-1] == head_in
+
+
+def test_cmd_trains_both_heads_and_infers_with_stereo_head():
+  c = tiny_config("cmd")
+  m = models.build_model(c)
+  v = models.init_variables(m, jax.random.key(2), c)
+  assert "ipm_seg_head" in v["params"] and "bev_seg_head" in v["params"]
+  b = random_batch(c)
+  (lp, aux), upd = m.apply(v, b, train=True, mutable=["batch_stats"])
+  assert aux["log_probs_ipm"].shape == lp.shape
+  assert aux["bev_ipm_feats"].shape[-1] == 8 and aux["bev_stereo"].shape[-1] == 16
+  # the IPM head does not influence the inference output
+  v2 = jax.tree_util.tree_map(lambda a: a, v)
+  v2["params"] = dict(v["params"], ipm_seg_head=jax.tree_util.tree_map(jnp.zeros_like,
+                                                                         v["params"]["ipm_seg_head"]))
+  np.testing.assert_array_equal(m.apply(v, b, train=False)[0], m.apply(v2, b, train=False)[0])
+
+
+def test_cmd_k_larger_than_channels_is_refused():
+  c = tiny_config("cmd")
+  c.model.cmd_k = 9                                    # tiny feat_channels = 8
+  with pytest.raises(ValueError, match="model.cmd_k=9"):
+    models.build_model(c)
+  c.model.cmd_k = -1                                   # "all channels" is allowed
+  assert models.build_model(c).spec.k == 8
+
+
+def test_wrong_image_size_is_a_clear_error_before_compiling(full_model):
+  c, m, v = full_model
+  b = random_batch(c)
+  b["left"] = b["left"][:, :, :60]
+  with pytest.raises(ValueError, match=r"batch\['left'\] has shape \(2, 32, 60, 3\)"):
+    jax.jit(lambda v, b: m.apply(v, b, train=False)).lower(v, b)
+
+
+def test_camera_putting_bev_behind_it_is_refused():
+  c = tiny_config()
+  c.geometry.camera_ext_x = 5.0                        # xmin = 1 m is behind the camera
+  with pytest.raises(ValueError, match="xmin=1.0"):
+    models.build_model(c)
+  c = tiny_config()
+  c.geometry.image_w = 66
+  with pytest.raises(ValueError, match="geometry.image_w=66"):
+    models.build_model(c)
+
+
+def test_per_sample_cameras_equal_fixed_camera_when_identical(full_model):
+  c, m, v = full_model
+  m2 = models.build_model(tiny_config("full", fixed_cam=False))
+  b = random_batch(c)
+  fwd = lambda mod, b: mod.apply(v, b, train=False)[1]["bev_stereo"]
+  out_fixed = fwd(m, b)
+  scale = np.abs(out_fixed).max()                      # untrained: tiny activations
+  np.testing.assert_allclose(fwd(m2, b), out_fixed, atol=1e-5 * scale)
+  b["cam"][1, 3] *= 1.3                                # another baseline for sample 1 only
+  out_changed = fwd(m2, b)
+  np.testing.assert_allclose(out_changed[0], out_fixed[0], atol=1e-5 * scale)
+  assert np.abs(out_changed[1] - out_fixed[1]).max() > 0.1 * scale
+
+
+def test_train_mode_updates_batch_stats(full_model):
+  c, m, v = full_model
+  (_, _), upd = m.apply(v, random_batch(c), train=True, mutable=["batch_stats"])
+  before = jax.tree_util.tree_leaves(v["batch_stats"])
+  after = jax.tree_util.tree_leaves(upd["batch_stats"])
+  assert len(before) == len(after) and any(not np.allclose(a, b) for a, b in zip(before, after))
+
+
+def test_conv3x3x3_as_2d_convs_equals_conv3d():
+  x = jax.random.normal(jax.random.key(3), (2, 5, 6, 7, 4))
+  mod = layers.Conv3x3x3(3)
+  v = mod.init(jax.random.key(4), x)
+  ours = mod.apply(v, x)
+  ref = jax.lax.conv_general_dilated(x, v["params"]["kernel"], (1, 1, 1), [(1, 1)] * 3,
+                                     dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
+                                     precision="highest")
+  np.testing.assert_allclose(ours, ref, atol=1e-5)
+
+
+def test_cost_volume_levels_shift_right_features():
+  fl = jax.random.normal(jax.random.key(5), (1, 3, 8, 2))
+  fr = jax.random.normal(jax.random.key(6), (1, 3, 8, 2))
+  vol = np.asarray(cost_volume.build_cost_volume(fl, fr, 4))
+  assert vol.shape == (1, 4, 3, 8, 4)
+  for d in range(4):
+    np.testing.assert_array_equal(vol[0, d, :, d:, :2], fl[0, :, d:])
+    np.testing.assert_array_equal(vol[0, d, :, d:, 2:], fr[0, :, :8 - d])
+    np.testing.assert_array_equal(vol[0, d, :, :d], 0)
+
+
+def test_conv_transpose_matches_torch_formula():
+  x = jax.random.normal(jax.random.key(7), (1, 2, 3, 4))
+  mod = layers.ConvTranspose2x2(5)
+  v = mod.init(jax.random.key(8), x)
+  v = {"params": {"kernel": v["params"]["kernel"], "bias": jnp.arange(5.0)}}
+  y = np.asarray(mod.apply(v, x))
+  k = np.asarray(v["params"]["kernel"])
+  for i, j, a, bb in [(0, 0, 0, 0), (1, 2, 1, 0), (0, 1, 1, 1)]:
+    want = np.arange(5.0) + np.einsum("c,co->o", np.asarray(x)[0, i, j], k[a, bb])
+    np.testing.assert_allclose(y[0, 2 * i + a, 2 * j + bb], want, atol=1e-5)
+
+
+@pytest.mark.parametrize("n", [16, 25, 36, 100])
+def test_unet_any_bev_size(n):
+  from sbevnet_jax.models.unet import UNet
+  x = jnp.ones((1, n, n, 3))
+  mod = UNet(3, (4, 4, 4, 4, 4))
+  v = mod.init(jax.random.key(9), x, train=False)
+  assert mod.apply(v, x, train=False).shape == (1, n, n, 3)
