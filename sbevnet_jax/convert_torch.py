@@ -54,11 +54,10 @@ def load_config(spec: str):
 
 
 def convert(state: dict, config, out_dir: str) -> dict:
-  import jax
   from sbevnet_jax import checkpoints, models
   from sbevnet_jax.models import torch_port
   model = models.build_model(config)
-  template = jax.eval_shape(lambda: models.init_variables(model, jax.random.key(0), config))
+  template = models.variable_shapes(model)
   variables = torch_port.torch_to_flax(state, template)
   checkpoints.save_for_inference(out_dir, config, variables)
   return variables

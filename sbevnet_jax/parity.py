@@ -160,7 +160,7 @@ def run(fixture_dir: str, save: str | None = None, tol: float = 1e-3, verbose: b
   batch = inputs_from_fixture(meta, arrays)
   t0 = time.perf_counter()
   state = rebuild_weights(meta["weights"])
-  template = jax.eval_shape(lambda: models.init_variables(model, jax.random.key(0), config))
+  template = models.variable_shapes(model)
   variables = torch_port.torch_to_flax(state, template)
   t_weights = time.perf_counter() - t0
 

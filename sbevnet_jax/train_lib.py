@@ -402,9 +402,13 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> str:
         "--config.data.dataset_json=/path/to/dataset.json; docs/data.md describes the layout.")
   if jax.process_index() == 0:
     from sbevnet_jax.data import synthetic  # heavy; only when generating
+    generate = getattr(synthetic, "generate", None)
+    if generate is None:
+      from sbevnet_jax.data.synthetic import writer
+      generate = writer.generate
     out_dir = os.path.dirname(os.path.abspath(path))
     logging.info("rendering the synthetic dataset into %s", out_dir)
-    synthetic.generate(out_dir, **config.data.synthetic.to_dict())
+    generate(out_dir, geometry=config.geometry.to_dict(), **config.data.synthetic.to_dict())
   _barrier("dataset")
   if not os.path.exists(path):
     raise FileNotFoundError(f"{path}: the synthetic generator did not write it")
@@ -434,16 +438,21 @@ def _zeros_like_batch(sample: Mapping[str, np.ndarray]) -> dict:
 
 def init_state(model: Any, config: ml_collections.ConfigDict, sample: Mapping, mesh: Mesh,
                tx: optax.GradientTransformation) -> TrainState:
-  """A fresh replicated state from `config.seed` (the same on every process)."""
-  dummy = _zeros_like_batch(sample)
-  rng = jax.random.PRNGKey(int(config.seed))
+  """A fresh replicated state from `config.seed` (the same on every process).
 
-  def init(r):
+  The zero batch is an argument of the jitted init, not a closure constant: as a constant, XLA
+  would constant-fold the whole forward pass at compile time (minutes on a CPU).
+  """
+  replicated = NamedSharding(mesh, P())
+  dummy = put_replicated(_zeros_like_batch(sample), mesh)
+  rng = put_replicated(np.asarray(jax.random.PRNGKey(int(config.seed))), mesh)
+
+  def init(r, batch):
     init_rng, state_rng = jax.random.split(r)
-    variables = model.init(init_rng, dummy, train=False)
+    variables = model.init(init_rng, batch, train=False)
     return create_train_state(variables, tx, state_rng)
 
-  return jax.jit(init, out_shardings=NamedSharding(mesh, P()))(rng)
+  return jax.jit(init, out_shardings=replicated)(rng, dummy)
 
 
 def _train_items(state: TrainState) -> dict:

@@ -1,7 +1,7 @@
 """SBEVNet model blocks; `build_model(config)` is the entry point."""
 from sbevnet_jax.models.sbevnet import (VARIANTS, ModelSpec, SBEVNet, batch_shapes, build_model,
                                         dummy_batch, init_variables, spec_from_config,
-                                        validate_spec)
+                                        validate_spec, variable_shapes)
 
 __all__ = ["VARIANTS", "ModelSpec", "SBEVNet", "batch_shapes", "build_model", "dummy_batch",
-           "init_variables", "spec_from_config", "validate_spec"]
+           "init_variables", "spec_from_config", "validate_spec", "variable_shapes"]

@@ -233,6 +233,13 @@ def build_model(config) -> SBEVNet:
   return SBEVNet(spec_from_config(config))
 
 
+def variable_shapes(model: SBEVNet, batch_size: int = 1) -> dict:
+  """{'params', 'batch_stats'} as jax.ShapeDtypeStruct trees (traced, nothing computed)."""
+  batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype)
+           for k, v in dummy_batch(model.spec, batch_size).items()}
+  return jax.eval_shape(lambda b: model.init(jax.random.key(0), b, train=False), batch)
+
+
 def init_variables(model: SBEVNet, rng, config=None, batch_size: int = 1) -> dict:
   """Initial {'params', 'batch_stats'} drawn as PyTorch's defaults (the authors' network does
   not re-initialise): conv kernels and biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (kaiming-
@@ -242,9 +249,7 @@ def init_variables(model: SBEVNet, rng, config=None, batch_size: int = 1) -> dic
   `jax.eval_shape`, so nothing is compiled (jit-compiling Flax's random initialisers costs
   tens of seconds on a CPU).
   """
-  batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype)
-           for k, v in dummy_batch(model.spec, batch_size).items()}
-  shapes = jax.eval_shape(lambda b: model.init(jax.random.key(0), b, train=False), batch)
+  shapes = variable_shapes(model, batch_size)
   if isinstance(rng, (int, np.integer)):
     seed = [int(rng)]
   else:

@@ -1,0 +1,31 @@
+"""make_predict_fn: one compile, the model's output, clear errors."""
+import jax
+import numpy as np
+import pytest
+
+import sbevnet_jax
+from sbevnet_jax import models
+from test_models import random_batch, tiny_config
+
+
+def test_predict_fn_matches_apply_and_compiles_once():
+  c = tiny_config("cmd")
+  m = models.build_model(c)
+  v = models.init_variables(m, jax.random.key(0), c)
+  predict = sbevnet_jax.make_predict_fn(c)
+  outs = [predict(v, random_batch(c, seed=s)) for s in range(3)]
+  assert predict._cache_size() == 1                        # same shapes: no retrace
+  np.testing.assert_allclose(outs[2], m.apply(v, random_batch(c, seed=2), train=False)[0],
+                             atol=1e-6)
+  assert outs[0].shape == (2, 20, 20, 6)
+
+
+def test_predict_fn_rejects_wrong_sizes_before_compiling():
+  c = tiny_config("stereo")
+  predict = sbevnet_jax.make_predict_fn(c)
+  m = models.build_model(c)
+  v = models.init_variables(m, 0, c)
+  b = random_batch(c)
+  b["right"] = np.zeros((2, 36, 64, 3), np.float32)
+  with pytest.raises(ValueError, match=r"batch\['right'\]"):
+    predict(v, b)
