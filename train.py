@@ -24,6 +24,9 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   train_lib.maybe_initialize_distributed()   # before anything touches a device
   logging.set_verbosity(logging.INFO)
+  # Orbax logs every save at INFO; keep its warnings only.
+  logging.get_absl_handler().addFilter(
+      lambda r: r.levelno >= logging.converter.STANDARD_WARNING or "orbax" not in r.pathname)
   result = train_lib.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
   summary = " ".join(f"{k}={v:.4f}" for k, v in result.items()
                      if k.startswith(("miou", "iou/")))

@@ -116,14 +116,14 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], *, model: Any,
   (loss, (parts, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
   updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
-  grad_norm = optax.global_norm(grads)
+  grad_norm = optax.tree.norm(grads)
   finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
   new = state.replace(step=state.step + 1, params=params, batch_stats=batch_stats,
                       opt_state=opt_state)
   keep = lambda n, o: jnp.where(finite, n, o)
   new = jax.tree.map(keep, new, state.replace(step=state.step + 1))
-  metrics = dict(parts, loss=loss, grad_norm=grad_norm, param_norm=optax.global_norm(params),
-                 update_norm=optax.global_norm(updates), lr=learning_rate(config)(state.step),
+  metrics = dict(parts, loss=loss, grad_norm=grad_norm, param_norm=optax.tree.norm(params),
+                 update_norm=optax.tree.norm(updates), lr=learning_rate(config)(state.step),
                  finite=finite.astype(jnp.float32))
   return new, metrics
 
@@ -140,6 +140,24 @@ def compile_train_step(model: Any, config: ml_collections.ConfigDict, mesh: Mesh
   step = functools.partial(train_step, model=model, config=config)
   return jax.jit(step, in_shardings=(replicated, NamedSharding(mesh, P("data"))),
                  out_shardings=(replicated, replicated), donate_argnums=(0,))
+
+
+def aot_compile(jitted, *args, opt_level: int = -1):
+  """`jitted.lower(*args).compile()`: compiled exactly once, for these shapes and shardings.
+
+  `opt_level` >= 0 sets XLA's backend optimisation level for this function only (0 compiles
+  the CPU code several times faster and runs it somewhat slower: right for run-once init and
+  for smoke runs; -1 keeps XLA's default).
+  """
+  options = None if opt_level < 0 else {"xla_backend_optimization_level": int(opt_level)}
+  return jitted.lower(*args).compile(compiler_options=options)
+
+
+def abstract_batch(sample: Mapping[str, Any], global_batch: int, mesh: Mesh) -> dict:
+  """ShapeDtypeStructs of a global batch of `sample`s, sharded along the batch axis."""
+  sharding = NamedSharding(mesh, P("data"))
+  return {k: jax.ShapeDtypeStruct((global_batch,) + np.shape(v), np.asarray(v).dtype,
+                                  sharding=sharding) for k, v in sample.items()}
 
 
 def put_replicated(tree: Any, mesh: Mesh) -> Any:
@@ -452,7 +470,7 @@ def init_state(model: Any, config: ml_collections.ConfigDict, sample: Mapping, m
     variables = model.init(init_rng, batch, train=False)
     return create_train_state(variables, tx, state_rng)
 
-  return jax.jit(init, out_shardings=replicated)(rng, dummy)
+  return aot_compile(jax.jit(init, out_shardings=replicated), rng, dummy, opt_level=0)(rng, dummy)
 
 
 def _train_items(state: TrainState) -> dict:
@@ -552,6 +570,20 @@ def setup_run(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = N
                                  enabled=jax.process_index() == 0), mngr=mngr)
 
 
+def compile_steps(run: Run, state: TrainState, sample: Mapping[str, Any]) -> None:
+  """Replaces the jitted train and eval steps by their compiled forms (once per run)."""
+  c, mesh = run.config, run.mesh
+  opt = int(c.train.get("xla_opt_level", -1))
+  t0 = time.time()
+  run.step_fn = aot_compile(run.step_fn, state, abstract_batch(sample, run.batches.global_batch,
+                                                               mesh), opt_level=opt)
+  eval_sample = dict(sample, valid=np.bool_(True))
+  run.eval_fn = aot_compile(run.eval_fn, state.variables,
+                            abstract_batch(eval_sample, int(c.eval.batch_size) * mesh.size, mesh),
+                            opt_level=opt)
+  logging.info("compiled the train and eval steps in %.1f s", time.time() - t0)
+
+
 def _meta(run: Run, step: int) -> dict:
   return dict(run.batches.position(step), seed=int(run.config.seed), name=run.config.name,
               total_steps=run.total_steps, saved_at=time.time())
@@ -590,7 +622,8 @@ def check_collapse(run: Run, step: int, variables: Any) -> None:
   """The authors' check on the first `train.collapse_samples` training samples (eval mode)."""
   c = run.config
   n = min(int(c.train.get("collapse_samples", 100)), len(run.train_source))
-  batches = eval_batches(run.train_source, per_device=1, n_devices=run.mesh.size,
+  batches = eval_batches(run.train_source, per_device=int(c.eval.batch_size),
+                         n_devices=run.mesh.size,
                          process_index=jax.process_index(), process_count=jax.process_count(),
                          limit=n)
   out = run_eval(run.eval_fn, variables, batches, run.mesh, int(c.model.n_classes),
@@ -678,6 +711,7 @@ def train_once(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = 
     sample = {k: run.train_source[0][k] for k in TRAIN_KEYS}
     state, how = restore_or_init(run.mngr, run.model, config, sample, run.mesh,
                                  make_optimizer(config))
+    compile_steps(run, state, sample)
     start = int(jax.device_get(state.step))
     stop = run.total_steps if stop_after_steps is None else min(run.total_steps,
                                                                  int(stop_after_steps))

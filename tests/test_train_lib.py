@@ -1,0 +1,245 @@
+"""The training loop with a fake model (tests/fakes.py): data order, resume, guards, logging."""
+import json
+import os
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+import fakes
+from sbevnet_jax import checkpoints
+from sbevnet_jax import train_lib
+
+
+def _run(config, workdir, model=None, n_train=16, n_test=4, nan_index=None, **kw):
+  sources = (fakes.FakeSource(16 if n_train is None else n_train, nan_index=nan_index),
+             fakes.FakeSource(n_test, seed=1))
+  return train_lib.train_and_evaluate(config, str(workdir), model=model or fakes.FakeSBEVNet(),
+                                      sources=sources, **kw)
+
+
+def _records(run_dir):
+  with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+    return [json.loads(l) for l in f]
+
+
+def _assert_trees_equal(a, b):
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+# ----------------------------------------------------------------------------- data order
+
+
+def test_train_subset_is_seeded_nested_and_sized():
+  a = train_lib.train_subset(100, 0.1)
+  assert len(a) == 10 and np.array_equal(a, train_lib.train_subset(100, 0.1))
+  assert set(a) <= set(train_lib.train_subset(100, 0.5))
+  assert np.array_equal(train_lib.train_subset(7, 1.0), np.arange(7))
+  with pytest.raises(ValueError, match="train_fraction"):
+    train_lib.train_subset(10, 0.0)
+
+
+def test_train_batches_cover_each_epoch_once_and_shard_by_process():
+  src = fakes.FakeSource(10)
+  idx = np.arange(10)
+  full = train_lib.TrainBatches(src, indices=idx, global_batch=4, seed=3)
+  assert full.steps_per_epoch == 2  # drop remainder
+  for epoch in (0, 1):
+    seen = np.concatenate([full.local_indices(epoch * 2 + b) for b in range(2)])
+    assert len(set(seen)) == 8
+  assert not np.array_equal(full.local_indices(0), full.local_indices(2))  # reshuffled
+  halves = [train_lib.TrainBatches(src, indices=idx, global_batch=4, seed=3, process_index=p,
+                                   process_count=2) for p in (0, 1)]
+  for step in range(4):
+    np.testing.assert_array_equal(
+        np.concatenate([h.local_indices(step) for h in halves]), full.local_indices(step))
+  batch = full.batch(1)
+  assert batch["left"].shape == (4, 16, 32, 3) and batch["mask"].dtype == bool
+  got = [s for s, _ in full.iterate(3, 6)]
+  assert got == [3, 4, 5]
+
+
+def test_eval_batches_pad_and_mark_valid():
+  batches = list(train_lib.eval_batches(fakes.FakeSource(5), per_device=2, n_devices=1))
+  assert [b["valid"].tolist() for b in batches] == [[True, True], [True, True], [True, False]]
+  np.testing.assert_array_equal(batches[-1]["left"][1], batches[-1]["left"][0])
+
+
+def test_collapse_rule():
+  assert train_lib.is_collapsed(np.array([86, 10, 4])) == (True, 0, 0.86)
+  collapsed, cls, frac = train_lib.is_collapsed(np.array([10, 85, 5]))
+  assert not collapsed and cls == 1 and frac == pytest.approx(0.85)
+
+
+# ----------------------------------------------------------------------------- the step
+
+
+def test_train_step_compiles_once_without_implicit_transfers():
+  c = fakes.fake_config()
+  model = fakes.FakeSBEVNet()
+  mesh = train_lib.make_mesh()
+  src = fakes.FakeSource(8)
+  sample = {k: src[0][k] for k in train_lib.TRAIN_KEYS}
+  state = train_lib.init_state(model, c, sample, mesh, train_lib.make_optimizer(c))
+  step_fn = train_lib.compile_train_step(model, c, mesh)
+  batches = train_lib.TrainBatches(src, indices=np.arange(8), global_batch=4, seed=0)
+  for step in range(6):
+    batch = train_lib.shard_batch(batches.batch(step), mesh)
+    with jax.transfer_guard("disallow"):
+      state, metrics = step_fn(state, batch)
+  assert step_fn._cache_size() == 1
+  assert int(jax.device_get(state.step)) == 6
+  assert float(jax.device_get(metrics["finite"])) == 1.0
+
+
+def test_nonfinite_step_keeps_the_previous_state():
+  c = fakes.fake_config()
+  model = fakes.FakeSBEVNet()
+  mesh = train_lib.make_mesh()
+  src = fakes.FakeSource(4, nan_index=2)
+  sample = {k: src[0][k] for k in train_lib.TRAIN_KEYS}
+  state = train_lib.init_state(model, c, sample, mesh, train_lib.make_optimizer(c))
+  before = jax.device_get(state.params)
+  batch = train_lib.shard_batch(train_lib.stack([src[i] for i in range(4)], train_lib.TRAIN_KEYS),
+                                mesh)
+  state, metrics = train_lib.compile_train_step(model, c, mesh)(state, batch)
+  assert float(jax.device_get(metrics["finite"])) == 0.0
+  _assert_trees_equal(state.params, before)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def test_loop_lowers_loss_and_writes_everything(tmp_path):
+  c = fakes.fake_config()
+  c.optim.num_epochs = 4
+  out = _run(c, tmp_path / "run")
+  run_dir = out["run_dir"]
+  train = [r for r in _records(run_dir) if "train/loss" in r]
+  assert len(train) == 16
+  first, last = train[0]["train/loss"], np.mean([r["train/loss"] for r in train[-3:]])
+  assert last < 0.8 * first
+  evals = [r for r in _records(run_dir) if "eval/miou" in r]
+  assert len(evals) == 4 and evals[-1]["eval/miou"] > evals[0]["eval/miou"]
+  assert {"train/grad_norm", "train/lr", "train/steps_per_second"} <= set(train[-1])
+  assert out["miou"] == evals[-1]["eval/miou"]
+  assert os.listdir(os.path.join(run_dir, "tb"))
+  assert len(os.listdir(os.path.join(run_dir, "images"))) == 4
+  assert checkpoints.latest_step(run_dir) == 16
+  assert checkpoints.load_config(run_dir).name == "fake"
+  _, variables = checkpoints.restore_for_inference(run_dir)
+  _assert_trees_equal(variables["params"], out["state"].params)
+
+
+def test_resume_after_interruption_ends_bitwise_equal(tmp_path):
+  c = fakes.fake_config()  # 4 steps per epoch, 2 epochs, checkpoints every 2 steps
+  straight = _run(c, tmp_path / "a")
+  part = _run(c, tmp_path / "b", stop_after_steps=3)
+  assert part["step"] == 3
+  # Simulate a kill after step 3 but before its save: only the step-2 checkpoint survives.
+  shutil.rmtree(os.path.join(checkpoints.checkpoint_dir(part["run_dir"]), "3"))
+  resumed = _run(c, tmp_path / "b")
+  assert resumed["how"] == "resumed from step 2"
+  # Same batches, same order of float operations on the same CPU: bitwise equal.
+  _assert_trees_equal(resumed["state"].params, straight["state"].params)
+  _assert_trees_equal(resumed["state"].opt_state, straight["state"].opt_state)
+  _assert_trees_equal(resumed["state"].batch_stats, straight["state"].batch_stats)
+  steps = [r["step"] for r in _records(resumed["run_dir"]) if "train/loss" in r]
+  assert steps == list(range(1, 9))  # records past the resumed step were dropped, none doubled
+
+
+def test_nonfinite_loss_stops_with_step_and_keeps_last_checkpoint(tmp_path):
+  c = fakes.fake_config()
+  probe = train_lib.TrainBatches(fakes.FakeSource(16), indices=np.arange(16), global_batch=4,
+                                 seed=0)
+  bad_step = next(s for s in range(8) if 9 in probe.local_indices(s) and s >= 2)
+  with pytest.raises(train_lib.NonFiniteError, match=f"at step {bad_step}") as err:
+    _run(c, tmp_path / "run", nan_index=9)
+  good = (bad_step // 2) * 2
+  assert f"last good checkpoint: step {good}" in str(err.value)
+  assert checkpoints.latest_step(str(tmp_path / "run")) == good
+
+
+def test_collapse_is_reported_and_restarts_with_next_seed(tmp_path):
+  c = fakes.fake_config(check_degenerate=True)
+  c.optim.num_epochs = 1
+  with pytest.raises(train_lib.TrainingCollapsed, match="class 0 takes 100.0%"):
+    _run(c, tmp_path / "run", model=fakes.FakeSBEVNet(collapse=True))
+  assert json.load(open(tmp_path / "run" / "COLLAPSED.json"))["seed"] == 0
+  c.train.restart_on_collapse = True
+  c.train.max_collapse_restarts = 2
+  with pytest.raises(train_lib.TrainingCollapsed):
+    _run(c, tmp_path / "run", model=fakes.FakeSBEVNet(collapse=True))
+  # seed 0 was known to have collapsed; seeds 1 and 2 were tried from scratch.
+  assert (tmp_path / "run_seed1" / "COLLAPSED.json").exists()
+  assert json.load(open(tmp_path / "run_seed2" / "COLLAPSED.json"))["seed"] == 2
+
+
+def test_restart_on_collapse_continues_with_a_healthy_seed(tmp_path, monkeypatch):
+  c = fakes.fake_config(check_degenerate=True, restart_on_collapse=True)
+  c.optim.num_epochs = 1
+  calls = []
+  real = train_lib.train_once
+
+  def flaky(config, run_dir, **kw):   # seed 0 collapses, seed 1 trains normally
+    calls.append(int(config.seed))
+    if config.seed == 0:
+      kw["model"] = fakes.FakeSBEVNet(collapse=True)
+    return real(config, run_dir, **kw)
+
+  monkeypatch.setattr(train_lib, "train_once", flaky)
+  out = _run(c, tmp_path / "run")
+  assert calls == [0, 1] and out["run_dir"] == str(tmp_path / "run_seed1")
+  assert checkpoints.load_config(out["run_dir"]).seed == 1
+
+
+def test_init_from_another_run(tmp_path):
+  c = fakes.fake_config()
+  c.optim.num_epochs = 1
+  src = _run(c, tmp_path / "src")
+  c2 = fakes.fake_config()
+  c2.seed = 5
+  c2.init_from = src["run_dir"]
+  out = _run(c2, tmp_path / "dst", stop_after_steps=0)
+  assert out["how"].startswith("initialised from") and out["step"] == 0
+  _assert_trees_equal(out["state"].params, src["state"].params)
+  _assert_trees_equal(out["state"].batch_stats, src["state"].batch_stats)
+  c3 = fakes.fake_config()
+  c3.init_from = src["run_dir"]
+  with pytest.raises(ValueError, match="do not fit this model"):
+    _run(c3, tmp_path / "bad", model=fakes.FakeSBEVNet(width=6), stop_after_steps=0)
+
+
+def test_cmd_variant_logs_its_parts(tmp_path):
+  c = fakes.fake_config()
+  c.model.variant, c.model.cmd_k = "cmd", 2
+  c.optim.num_epochs = 1
+  out = _run(c, tmp_path / "run", model=fakes.FakeSBEVNet(variant="cmd"))
+  last = [r for r in _records(out["run_dir"]) if "train/loss" in r][-1]
+  np.testing.assert_allclose(last["train/loss"], last["train/ce"] + last["train/ce_ipm"]
+                             + last["train/cmd_l1"], rtol=1e-5)
+
+
+def test_train_fraction_trains_on_a_subset(tmp_path):
+  c = fakes.fake_config()
+  c.train_fraction = 0.5
+  c.optim.num_epochs = 1
+  out = _run(c, tmp_path / "run")
+  assert out["step"] == 2  # 8 of 16 samples, batch 4
+
+
+def test_missing_authors_data_says_where_to_put_it(tmp_path):
+  c = fakes.fake_config()
+  c.data.dataset_json = str(tmp_path / "datasets/carla/dataset.json")
+  with pytest.raises(FileNotFoundError, match="huggingface.*dataset.json|dataset.json.*huggingface"):
+    train_lib.open_sources(c)
+
+
+def test_batch_not_divisible_by_devices_is_clear(tmp_path):
+  c = fakes.fake_config()
+  c.optim.batch_size = 3
+  with pytest.raises(ValueError, match="not divisible by the 2 processes"):
+    train_lib.TrainBatches(fakes.FakeSource(8), indices=np.arange(8), global_batch=3, seed=0,
+                           process_count=2)
