@@ -1,0 +1,174 @@
+"""Shared helpers for the benchmarks in bench/: timing, machine facts, XLA cost analysis.
+
+Everything here is measurement plumbing; nothing depends on the model. Import it after
+`sbevnet_jax` (which sets the CPU XLA flags before jax is first imported).
+"""
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# The authors' PyTorch network on this 2-core CPU (torch 2.13, 2 threads, CARLA config,
+# float32), from ../shared/design/jax-stack.md, with the float32 2048^3 matmul rate measured in
+# JAX on the same machine at the time; ratios divide by this rate so machine drift cancels.
+REFERENCE_CPU = {
+    "forward": {"batch": 1, "seconds": 1.44, "gflop": 441.6},
+    "train": {"batch": 3, "seconds": 21.0},
+    "matmul_gflops": 345.0,
+}
+# The issue's CPU targets, as a fraction of the reference's matmul-normalised time.
+TARGETS = {"forward": 0.95, "train": 1.0}
+
+
+def versions() -> dict:
+  out = {"python": platform.python_version()}
+  for pkg in ("jax", "jaxlib", "flax", "optax", "grain", "numpy"):
+    try:
+      out[pkg] = importlib.metadata.version(pkg)
+    except importlib.metadata.PackageNotFoundError:
+      out[pkg] = None
+  return out
+
+
+def device_info() -> dict:
+  """The device the default backend runs on, plus the facts that move timings."""
+  d = jax.devices()[0]
+  kind = getattr(d, "device_kind", d.platform)
+  info = {"device": f"{d.platform}:{kind}", "platform": d.platform, "device_kind": kind,
+          "n_devices": jax.device_count(), "cpu_count": os.cpu_count(),
+          "xla_flags": os.environ.get("XLA_FLAGS", ""),
+          "machine": platform.machine()}
+  return info | versions()
+
+
+def load_avg() -> list[float]:
+  return [round(v, 2) for v in os.getloadavg()]
+
+
+def peak_rss_gb() -> float:
+  """Peak resident set size of this process so far (Linux reports KiB, macOS bytes)."""
+  r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+  return round(r / (1024 ** 3 if sys.platform == "darwin" else 1024 ** 2), 3)
+
+
+def device_peak_gb() -> float | None:
+  """Peak bytes in use on the first device (accelerators; None where not reported)."""
+  try:
+    stats = jax.devices()[0].memory_stats() or {}
+  except Exception:  # noqa: BLE001  (CPU backends may not implement it)
+    return None
+  peak = stats.get("peak_bytes_in_use")
+  return None if peak is None else round(peak / 1024 ** 3, 3)
+
+
+def block(tree: Any) -> Any:
+  return jax.block_until_ready(tree)
+
+
+def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int,
+               desc: str | None = None) -> list[float]:
+  """Wall seconds of `runs` calls of `fn` (each blocked until its results are ready), after
+  `warmup` untimed calls."""
+  import tqdm
+  total = warmup + runs
+  times = []
+  for i in tqdm.tqdm(range(total), desc=desc, leave=False, disable=desc is None or total < 3):
+    t0 = time.perf_counter()
+    block(fn())
+    if i >= warmup:
+      times.append(time.perf_counter() - t0)
+  return times
+
+
+def summarize(times: Sequence[float]) -> dict:
+  return {"median_s": round(statistics.median(times), 5), "min_s": round(min(times), 5),
+          "max_s": round(max(times), 5), "runs": len(times),
+          "times_s": [round(t, 5) for t in times]}
+
+
+def compile_timed(jitted, *args) -> tuple[Any, float]:
+  """(compiled executable, seconds for lowering + compiling)."""
+  t0 = time.perf_counter()
+  compiled = jitted.lower(*args).compile()
+  return compiled, time.perf_counter() - t0
+
+
+def cost_gflop(compiled) -> float | None:
+  """FLOPs of one call from XLA's cost analysis, in GFLOP (None if the backend gives none)."""
+  try:
+    ca = compiled.cost_analysis()
+  except Exception:  # noqa: BLE001
+    return None
+  if isinstance(ca, (list, tuple)):
+    ca = ca[0] if ca else {}
+  flops = (ca or {}).get("flops")
+  return None if flops is None or flops < 0 else round(float(flops) / 1e9, 3)
+
+
+def memory_analysis_gb(compiled) -> dict:
+  """XLA's static buffer sizes for the executable (arguments, outputs, temporaries)."""
+  try:
+    m = compiled.memory_analysis()
+  except Exception:  # noqa: BLE001
+    return {}
+  if m is None:
+    return {}
+  out = {}
+  for key in ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
+              "generated_code_size_in_bytes"):
+    v = getattr(m, key, None)
+    if v is not None:
+      out[key.replace("_size_in_bytes", "_gb")] = round(v / 1024 ** 3, 3)
+  return out
+
+
+def matmul_gflops(n: int = 2048, *, runs: int = 10, dtype=jnp.float32) -> dict:
+  """The rate of an n x n x n float32 matmul on the default device (the machine's yardstick)."""
+  k1, k2 = jax.random.split(jax.random.key(0))
+  a = jax.random.normal(k1, (n, n), dtype)
+  b = jax.random.normal(k2, (n, n), dtype)
+  f = jax.jit(jnp.dot)
+  times = time_calls(lambda: f(a, b), warmup=2, runs=runs)
+  med = statistics.median(times)
+  return {"n": n, "dtype": jnp.dtype(dtype).name, "median_s": round(med, 5),
+          "gflops": round(2 * n ** 3 / med / 1e9, 1)}
+
+
+def ratio_to_reference(what: str, seconds: float, batch: int, matmul: dict | None) -> dict:
+  """Our time against the reference's, both in units of the float32 matmul of their runs.
+
+  `ratio` = (our seconds x our matmul GFLOP/s) / (reference seconds x its matmul GFLOP/s);
+  below 1 is faster. Only defined for the CPU at the reference's batch size.
+  """
+  ref = REFERENCE_CPU.get(what)
+  if ref is None or matmul is None or batch != ref["batch"]:
+    return {}
+  ours = seconds * matmul["gflops"]
+  theirs = ref["seconds"] * REFERENCE_CPU["matmul_gflops"]
+  ratio = ours / theirs
+  return {"reference_s": ref["seconds"], "reference_matmul_gflops": REFERENCE_CPU["matmul_gflops"],
+          "ratio_to_reference": round(ratio, 3), "target_ratio": TARGETS[what],
+          "reference_s_at_this_matmul": round(theirs / matmul["gflops"], 3),
+          "meets_target": bool(ratio <= TARGETS[what])}
+
+
+def random_batch(spec, batch_size: int, seed: int = 0) -> dict:
+  """A model batch with random images/IPM and labels (the camera fields of `dummy_batch`)."""
+  from sbevnet_jax import models
+  out = models.dummy_batch(spec, batch_size)
+  rng = np.random.default_rng(seed)
+  for key in ("left", "right", "ipm_rgb"):
+    out[key] = rng.standard_normal(out[key].shape).astype(np.float32)
+  out["label"] = rng.integers(0, spec.n_classes, out["label"].shape).astype(np.int32)
+  out["mask"] = rng.random(out["mask"].shape) < 0.7
+  return out

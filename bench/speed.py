@@ -1,0 +1,312 @@
+"""Speed benchmark: inference forward, one full train step, or the input pipeline.
+
+  python bench/speed.py --config=configs/carla.py --what=forward --batch=1 [--json=OUT.json]
+  python bench/speed.py --config=configs/carla.py --what=train --batch=3
+  python bench/speed.py --config=configs/carla.py --what=pipeline --batch=3 --workers=0,2
+  python bench/speed.py --config=configs/carla.py \
+      --plan=forward:1,forward:8,train:3,train:12 --dtypes=float32,bfloat16 \
+      --parity=../shared/parity/carla --json=OUT.json          # what bench/gpu.sh runs
+
+Each timed item is compiled once (lowering + XLA compile time reported as `compile_s`), run
+`--warmup` times untimed, then `--runs` times with every result blocked until ready; the
+record holds the median, FLOPs from XLA's cost analysis, the achieved GFLOP/s, peak memory
+(process RSS; device peak on accelerators), the device and the library versions. A float32
+2048^3 matmul is timed in the same process (`--matmul`, default on) so CPU results can be
+expressed as a ratio to the authors' PyTorch network measured on this machine (`bench/common.py`
+REFERENCE_CPU). `forward` times `sbevnet_jax.inference.make_predict_fn`, `train` the jitted
+`train_lib.compile_train_step` that train.py runs (loss, gradients, Adam update, BatchNorm
+statistics), `pipeline` the grain input pipeline alone (`data.pipeline.train_dataset` over the
+authors'-layout reader), with and without worker processes. Model sizes and dtype come from
+the config (`--config.model.dtype=bfloat16` or `--dtypes=...`). Results: docs/benchmarks.md.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
+
+from absl import app, flags  # noqa: E402
+import jax  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+import common as bc  # noqa: E402  (bench/common.py)
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/carla.py", lock_config=True)
+_WHAT = flags.DEFINE_string("what", "forward", "forward | train | pipeline (comma list allowed)")
+_BATCH = flags.DEFINE_integer("batch", 0, "batch size (0: 1 for forward, optim.batch_size "
+                              "otherwise)")
+_PLAN = flags.DEFINE_string("plan", "", "comma list of what:batch items (overrides --what and "
+                            "--batch), e.g. forward:1,train:3")
+_DTYPES = flags.DEFINE_string("dtypes", "", "comma list of model.dtype values to run each "
+                              "forward/train item in (default: the config's)")
+_WARMUP = flags.DEFINE_integer("warmup", 1, "untimed calls after compiling")
+_RUNS = flags.DEFINE_integer("runs", 0, "timed calls (0: 5 for forward, 3 for train)")
+_MATMUL = flags.DEFINE_bool("matmul", True, "time a float32 2048^3 matmul in the same run")
+_PRECISION = flags.DEFINE_enum("precision", "default", ["default", "high", "highest"],
+                               "jax_default_matmul_precision for the timed functions")
+_PARITY = flags.DEFINE_string("parity", "", "fixture dir: run the parity check first "
+                              "(highest matmul precision) and its bf16 forward error")
+_JSON = flags.DEFINE_string("json", "", "write the results here")
+_DATASET = flags.DEFINE_string("dataset_json", "", "pipeline: dataset to read (default: the "
+                               "config's; if missing, a synthetic one in the config's geometry "
+                               "is rendered under --cache_dir)")
+_CACHE = flags.DEFINE_string("cache_dir", "data/bench", "where the pipeline's synthetic data go")
+_SAMPLES = flags.DEFINE_integer("pipeline_samples", 24, "training samples rendered when needed")
+_WORKERS = flags.DEFINE_string("workers", "0,2", "pipeline: grain worker counts to time")
+_PBATCHES = flags.DEFINE_integer("pipeline_batches", 16, "pipeline: timed batches per setting")
+
+
+# ----------------------------------------------------------------------------- forward / train
+
+
+def with_dtype(config, dtype: str | None):
+  c = copy.deepcopy(config)
+  if dtype:
+    with c.unlocked():
+      c.model.dtype = dtype
+  return c
+
+
+def default_batch(config, what: str) -> int:
+  return 1 if what == "forward" else int(config.optim.batch_size)
+
+
+def bench_forward(config, batch_size: int, *, warmup: int, runs: int) -> dict:
+  """The jit-compiled inference function (`make_predict_fn`) on a random batch."""
+  from sbevnet_jax import inference, models
+  model = models.build_model(config)
+  variables = jax.device_put(models.init_variables(model, 0, config))
+  inputs = bc.random_batch(model.spec, batch_size)
+  batch = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
+  compiled, compile_s = bc.compile_timed(inference.make_predict_fn(config), variables, batch)
+  times = bc.time_calls(lambda: compiled(variables, batch), warmup=warmup, runs=runs,
+                        desc=f"forward b{batch_size}")
+  rec = _timing_record(compiled, compile_s, times)
+  rec["frames_per_s"] = round(batch_size / rec["median_s"], 3)
+  return rec
+
+
+def bench_train(config, batch_size: int, *, warmup: int, runs: int) -> dict:
+  """`train_lib.compile_train_step` (exactly train.py's step) on a random batch."""
+  from sbevnet_jax import models, train_lib
+  with config.unlocked():
+    config.optim.batch_size = batch_size
+  model = models.build_model(config)
+  mesh = train_lib.make_mesh()
+  tx = train_lib.make_optimizer(config)
+  variables = models.init_variables(model, 0, config)
+  state = train_lib.put_replicated(
+      train_lib.create_train_state(variables, tx, jax.random.key_data(jax.random.key(0))), mesh)
+  inputs = bc.random_batch(model.spec, batch_size)
+  batch = train_lib.shard_batch({k: inputs[k] for k in train_lib.TRAIN_KEYS}, mesh)
+  compiled, compile_s = bc.compile_timed(train_lib.compile_train_step(model, config, mesh),
+                                         state, batch)
+  holder = {"state": state}
+
+  def step():
+    holder["state"], metrics = compiled(holder["state"], batch)
+    return metrics
+  times = bc.time_calls(step, warmup=warmup, runs=runs, desc=f"train b{batch_size}")
+  loss = float(jax.device_get(step()["loss"]))
+  rec = _timing_record(compiled, compile_s, times)
+  rec["samples_per_s"] = round(batch_size / rec["median_s"], 3)
+  rec["loss_finite"] = bool(loss == loss and abs(loss) != float("inf"))
+  return rec
+
+
+def _timing_record(compiled, compile_s: float, times) -> dict:
+  rec = {"compile_s": round(compile_s, 3)} | bc.summarize(times)
+  rec["gflop"] = bc.cost_gflop(compiled)
+  rec["gflops_per_s"] = (round(rec["gflop"] / rec["median_s"], 1) if rec["gflop"] else None)
+  rec["peak_rss_gb"] = bc.peak_rss_gb()
+  rec["device_peak_gb"] = bc.device_peak_gb()
+  rec["xla_memory"] = bc.memory_analysis_gb(compiled)
+  return rec
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+
+def pipeline_dataset(config) -> str:
+  """The dataset the pipeline benchmark reads: the flag's, the config's, or a cached render."""
+  if _DATASET.value:
+    if not os.path.exists(_DATASET.value):
+      raise FileNotFoundError(f"--dataset_json={_DATASET.value}: no such file")
+    return _DATASET.value
+  if os.path.exists(config.data.dataset_json):
+    return config.data.dataset_json
+  g = config.geometry
+  out = os.path.join(_CACHE.value, f"{config.name}_{g.image_w}x{g.image_h}_n{g.n_hmap}_"
+                     f"{_SAMPLES.value}")
+  path = os.path.join(out, "dataset.json")
+  if not os.path.exists(path):
+    from sbevnet_jax.data import synthetic
+    print(f"config.data.dataset_json={config.data.dataset_json!r} does not exist: rendering "
+          f"{_SAMPLES.value} synthetic samples in its geometry into {out}", flush=True)
+    synthetic.generate(out, num_train=_SAMPLES.value, num_test=1, geometry=config.geometry,
+                       overwrite=True)
+  return path
+
+
+def time_pipeline(source, batch_size: int, workers: int, n_batches: int) -> dict:
+  from sbevnet_jax.data import pipeline as pl
+  ds = pl.train_dataset(source, batch_size=batch_size, seed=0, num_workers=workers,
+                        prefetch=4, shard_index=0, shard_count=1)
+  t0 = time.perf_counter()
+  it = iter(ds)
+  next(it)
+  t1, c1 = time.perf_counter(), time.process_time()
+  for _ in range(n_batches):
+    next(it)
+  t2, c2 = time.perf_counter(), time.process_time()
+  if hasattr(it, "close"):
+    it.close()
+  n = n_batches * batch_size
+  rec = {"workers": workers, "startup_s": round(t1 - t0, 3),
+         "samples_per_s": round(n / (t2 - t1), 2)}
+  if workers == 0:
+    rec["cpu_s_per_sample"] = round((c2 - c1) / n, 4)
+  return rec
+
+
+def bench_pipeline(config, batch_size: int) -> dict:
+  from sbevnet_jax.data import authors_format as af
+  path = pipeline_dataset(config)
+  source = af.AuthorsDataset(path, "train", af.ReaderSpec.from_config(config))
+  rows = [time_pipeline(source, batch_size, int(w), _PBATCHES.value)
+          for w in _WORKERS.value.split(",") if w.strip()]
+  rec = {"dataset_json": path, "runs_by_workers": rows, "timed_batches": _PBATCHES.value,
+         "samples_per_s": max(r["samples_per_s"] for r in rows), "peak_rss_gb": bc.peak_rss_gb()}
+  cpu = [r["cpu_s_per_sample"] for r in rows if "cpu_s_per_sample" in r]
+  if cpu:
+    # Decoding is per-sample work with no shared state: with k workers on k free cores the
+    # rate is about k / (CPU seconds per sample). An estimate, not a measurement.
+    rec["estimated_samples_per_s_16_workers"] = round(16 / cpu[0], 1)
+  rec["median_s"] = round(batch_size / rec["samples_per_s"], 5)   # seconds per batch
+  rec["compile_s"], rec["gflop"] = 0.0, None
+  return rec
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def parse_plan(config) -> list[tuple[str, int]]:
+  if _PLAN.value:
+    items = []
+    for item in _PLAN.value.split(","):
+      what, _, b = item.strip().partition(":")
+      items.append((what, int(b) if b else default_batch(config, what)))
+  else:
+    items = [(w.strip(), _BATCH.value or default_batch(config, w.strip()))
+             for w in _WHAT.value.split(",")]
+  for what, b in items:
+    if what not in ("forward", "train", "pipeline"):
+      raise app.UsageError(f"--what/--plan: {what!r} is not forward, train or pipeline")
+    if b <= 0:
+      raise app.UsageError(f"--batch/--plan: batch {b} for {what} must be positive")
+  return items
+
+
+def is_reference_config(config, dtype: str | None) -> bool:
+  """The configuration the reference timings were taken at (CARLA sizes and widths, float32)."""
+  from configs import common
+  from sbevnet_jax import models
+  ref = common.base_config()
+  ref.model.variant = "full"
+  return (models.spec_from_config(with_dtype(config, dtype)) == models.spec_from_config(ref))
+
+
+def run_item(config, what: str, batch: int, dtype: str | None) -> dict:
+  c = with_dtype(config, dtype)
+  head = {"what": what, "batch": batch, "config": c.name,
+          "image": f"{c.geometry.image_w}x{c.geometry.image_h}", "n_hmap": c.geometry.n_hmap,
+          "variant": c.model.variant}
+  if what == "pipeline":
+    return head | bench_pipeline(c, batch)
+  head["dtype"] = c.model.dtype
+  runs = _RUNS.value or (5 if what == "forward" else 3)
+  print(f"[speed] {what} batch {batch} {c.model.dtype} ...", flush=True)
+  with jax.default_matmul_precision(_PRECISION.value):
+    fn = bench_forward if what == "forward" else bench_train
+    rec = fn(c, batch, warmup=_WARMUP.value, runs=runs)
+  return head | rec
+
+
+def parity_record(fixture_dir: str) -> dict:
+  from sbevnet_jax import parity
+  import mixed_precision
+  t0 = time.perf_counter()
+  with jax.default_matmul_precision("highest"):
+    results, _, ok = parity.run(fixture_dir, verbose=True)
+  rec = {"fixture": fixture_dir, "pass": bool(ok), "top_seg_max_abs": results["top_seg"][0],
+         "stages_max_abs": {k: v[0] for k, v in results.items()},
+         "seconds": round(time.perf_counter() - t0, 2)}
+  rec["bfloat16_vs_float32"] = mixed_precision.forward_error(fixture_dir, "bfloat16")
+  return rec
+
+
+def main(argv):
+  del argv
+  config = _CONFIG.value
+  items = parse_plan(config)
+  dtypes = [d.strip() for d in _DTYPES.value.split(",") if d.strip()] or [None]
+  out = {"bench": "speed", "argv": sys.argv[1:], "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+         "load_avg_before": bc.load_avg(), "matmul_precision": _PRECISION.value}
+  out |= bc.device_info()
+  print(f"[speed] device {out['device']} ({out['n_devices']}), jax {out['jax']}, jaxlib "
+        f"{out['jaxlib']}, load {out['load_avg_before']}", flush=True)
+  if _PARITY.value:
+    out["parity"] = parity_record(_PARITY.value)
+  matmul = bc.matmul_gflops() if _MATMUL.value else None
+  out["matmul_f32_2048"] = matmul
+  results = []
+  for what, batch in items:
+    for dtype in (dtypes if what != "pipeline" else [None]):
+      rec = run_item(config, what, batch, dtype)
+      if what != "pipeline" and out["platform"] == "cpu" and is_reference_config(config, dtype):
+        rec |= bc.ratio_to_reference(what, rec["median_s"], batch, matmul)
+      results.append(rec)
+      print("[speed] " + json.dumps({k: v for k, v in rec.items() if not isinstance(v, (list, dict))}),
+            flush=True)
+  _link_pipeline_to_train(results)
+  out["results"] = results
+  if _MATMUL.value and len(items) > 1:
+    out["matmul_f32_2048_after"] = bc.matmul_gflops()
+  out["load_avg_after"] = bc.load_avg()
+  if len(results) == 1:
+    out |= results[0]
+  print_table(results)
+  if _JSON.value:
+    os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
+    with open(_JSON.value, "w") as f:
+      json.dump(out, f, indent=1)
+    print(f"[speed] wrote {_JSON.value}")
+
+
+def _link_pipeline_to_train(results: list[dict]) -> None:
+  """When one run times both, how many times the train step's sample rate the pipeline gives."""
+  train = [r for r in results if r["what"] == "train"]
+  for r in results:
+    if r["what"] == "pipeline" and train:
+      r["train_samples_per_s"] = train[0]["samples_per_s"]
+      r["pipeline_over_train"] = round(r["samples_per_s"] / train[0]["samples_per_s"], 1)
+
+
+def print_table(results: list[dict]) -> None:
+  print(f"{'what':9s} {'batch':>5s} {'dtype':9s} {'median_s':>9s} {'compile_s':>9s} "
+        f"{'GFLOP':>8s} {'GFLOP/s':>8s} {'rss_GB':>7s} {'ratio':>6s}")
+  for r in results:
+    print(f"{r['what']:9s} {r['batch']:5d} {r.get('dtype', '-'):9s} {r['median_s']:9.4f} "
+          f"{r['compile_s']:9.2f} {r['gflop'] or 0:8.1f} {r.get('gflops_per_s') or 0:8.1f} "
+          f"{r['peak_rss_gb']:7.2f} {r.get('ratio_to_reference', float('nan')):6.3f}")
+
+
+if __name__ == "__main__":
+  app.run(main)
