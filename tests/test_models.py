@@ -160,3 +160,35 @@ def test_unet_any_bev_size(n):
   mod = UNet(3, (4, 4, 4, 4, 4))
   v = mod.init(jax.random.key(9), x, train=False)
   assert mod.apply(v, x, train=False).shape == (1, n, n, 3)
+
+
+def test_batchnorm_train_gradient_and_running_stats_follow_torch():
+  x = jax.random.normal(jax.random.key(10), (3, 5, 4, 6)) * 2 + 1
+  bn = layers.BatchNorm(train=True)
+  v = bn.init(jax.random.key(11), x)
+  v = {"params": {"scale": jnp.linspace(0.5, 1.5, 6), "bias": jnp.linspace(-1, 1, 6)},
+       "batch_stats": v["batch_stats"]}
+  dy = jax.random.normal(jax.random.key(12), x.shape)
+
+  def ref(x, s, b):
+    m, var = x.mean((0, 1, 2)), x.var((0, 1, 2))
+    return (x - m) / jnp.sqrt(var + layers.BN_EPS) * s + b
+
+  def ours(x, s, b):
+    return bn.apply({"params": {"scale": s, "bias": b}, "batch_stats": v["batch_stats"]}, x,
+                    mutable=["batch_stats"])[0]
+
+  args = (x, v["params"]["scale"], v["params"]["bias"])
+  np.testing.assert_allclose(ours(*args), ref(*args), atol=1e-5)
+  g_ours = jax.grad(lambda *a: jnp.sum(ours(*a) * dy), argnums=(0, 1, 2))(*args)
+  g_ref = jax.grad(lambda *a: jnp.sum(ref(*a) * dy), argnums=(0, 1, 2))(*args)
+  for a, b in zip(g_ours, g_ref):
+    np.testing.assert_allclose(a, b, atol=1e-4)
+  _, upd = bn.apply(v, x, mutable=["batch_stats"])
+  n = x.size // 6
+  np.testing.assert_allclose(upd["batch_stats"]["mean"], 0.1 * x.mean((0, 1, 2)), atol=1e-6)
+  np.testing.assert_allclose(upd["batch_stats"]["var"],
+                             0.9 + 0.1 * x.var((0, 1, 2)) * n / (n - 1), atol=1e-5)
+  ev = layers.BatchNorm(train=False).apply({"params": v["params"], **upd}, x)  # running stats
+  np.testing.assert_allclose(ev, (x - upd["batch_stats"]["mean"]) / jnp.sqrt(
+      upd["batch_stats"]["var"] + 1e-5) * v["params"]["scale"] + v["params"]["bias"], atol=1e-5)

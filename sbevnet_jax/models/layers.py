@@ -16,9 +16,79 @@ BN_EPS = 1e-5          # torch BatchNorm default
 BN_MOMENTUM = 0.9      # flax convention: torch momentum 0.1
 
 
-def batch_norm(train: bool, dtype: Any, name: str) -> nn.BatchNorm:
-  return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPS,
-                      dtype=dtype, param_dtype=jnp.float32, name=name)
+@jax.custom_vjp
+def _bn_train(x, scale, bias):
+  """Train-mode BatchNorm over all axes but the last: (y, batch mean, biased batch var)."""
+  y, mean, var, _ = _bn_train_fwd_impl(x, scale, bias)
+  return y, mean, var
+
+
+def _bn_train_fwd_impl(x, scale, bias):
+  axes = tuple(range(x.ndim - 1))
+  xf = x.astype(jnp.float32)
+  mean = jnp.mean(xf, axes)
+  var = jnp.mean(jnp.square(xf - mean), axes)
+  inv = jax.lax.rsqrt(var + BN_EPS)
+  a = scale * inv
+  y = (xf * a + (bias - mean * a)).astype(x.dtype)
+  return y, mean, var, inv
+
+
+def _bn_train_fwd(x, scale, bias):
+  y, mean, var, inv = _bn_train_fwd_impl(x, scale, bias)
+  return (y, mean, var), (x, mean, inv, scale)
+
+
+def _bn_train_bwd(res, cts):
+  """The closed-form BatchNorm gradient: two channel reductions instead of autodiff's many."""
+  x, mean, inv, scale = res
+  dy = cts[0].astype(jnp.float32)                   # mean/var only feed the running averages
+  axes = tuple(range(x.ndim - 1))
+  n = x.size // x.shape[-1]
+  xhat = (x.astype(jnp.float32) - mean) * inv
+  sum_dy = jnp.sum(dy, axes)
+  sum_dy_xhat = jnp.sum(dy * xhat, axes)
+  dx = (scale * inv) * (dy - (sum_dy + xhat * sum_dy_xhat) / n)
+  return dx.astype(x.dtype), sum_dy_xhat, sum_dy
+
+
+_bn_train.defvjp(_bn_train_fwd, _bn_train_bwd)
+
+
+class BatchNorm(nn.Module):
+  """PyTorch BatchNorm semantics over the channel (last) axis.
+
+  Variables as Flax's BatchNorm (`params`: scale, bias; `batch_stats`: mean, var). Eval mode
+  folds the running statistics into one per-channel multiply-add. Train mode normalises with
+  the batch statistics (under a sharded jit these are global-batch statistics), has a
+  hand-written backward pass (XLA's CPU reductions for autodiff's version are slow), and
+  updates the running averages as torch does: momentum 0.1, unbiased variance.
+  """
+  train: bool = False
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    c = x.shape[-1]
+    scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+    ra_mean = self.variable("batch_stats", "mean", jnp.zeros, (c,), jnp.float32)
+    ra_var = self.variable("batch_stats", "var", jnp.ones, (c,), jnp.float32)
+    x = x.astype(self.dtype)
+    if not self.train:
+      a = scale * jax.lax.rsqrt(ra_var.value + BN_EPS)
+      return x * a.astype(self.dtype) + (bias - ra_mean.value * a).astype(self.dtype)
+    y, mean, var = _bn_train(x, scale, bias)
+    if not self.is_initializing():
+      n = x.size // c
+      m = 1.0 - BN_MOMENTUM
+      ra_mean.value = (1 - m) * ra_mean.value + m * jax.lax.stop_gradient(mean)
+      ra_var.value = (1 - m) * ra_var.value + m * jax.lax.stop_gradient(var) * (n / max(n - 1, 1))
+    return y
+
+
+def batch_norm(train: bool, dtype: Any, name: str) -> BatchNorm:
+  return BatchNorm(train=train, dtype=dtype, name=name)
 
 
 def conv2d(features: int, kernel: int = 3, *, stride: int = 1, dilation: int = 1,
