@@ -1,0 +1,178 @@
+"""predict.py and the numpy API end to end: a tiny real model saved as a run dir, three frames
+of a tiny synthetic test split on disk."""
+import dataclasses
+import os
+import shutil
+
+import cv2
+import jax
+import numpy as np
+import pytest
+from PIL import Image
+
+import predict
+from configs import common
+from sbevnet_jax import checkpoints, eval_lib, geometry, inference, models, predict_lib, viz
+from sbevnet_jax.data import synthetic
+
+
+def tiny_config():
+  c = common.base_config()
+  common.tiny_model(c)
+  c.name = "tiny"
+  g = c.geometry
+  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
+  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
+  c.eval.distance_bins_m = (10.0, 20.0, 30.0)
+  return c
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+  old = jax.config.read("jax_disable_most_optimizations")
+  jax.config.update("jax_disable_most_optimizations", True)   # compile speed only
+  root = tmp_path_factory.mktemp("predict")
+  c = tiny_config()
+  c.data.dataset_json = synthetic.generate(str(root / "data"), num_train=0, num_test=3,
+                                           geometry=c.geometry, workers=0, progress=False,
+                                           supersample=1)
+  variables = models.init_variables(models.build_model(c), jax.random.key(0), c)
+  run_dir = checkpoints.save_for_inference(str(root / "runs" / "ckpt_0"), c, variables)
+  yield c, variables, run_dir, root, str(root / "data" / "test")
+  jax.config.update("jax_disable_most_optimizations", old)
+
+
+def run_cli(*args):
+  """`python predict.py ARGS` in-process (its own FlagValues, parsed and reset here)."""
+  rest = predict.parse_flags(["predict.py", *args])
+  try:
+    predict.main(rest)
+  finally:
+    predict.FLAGS.unparse_flags()
+
+
+def frame(split, i):
+  return (os.path.join(split, "rgb_left", f"{i:06d}.png"),
+          os.path.join(split, "rgb_right", f"{i:06d}.png"))
+
+
+def read_ids(path):
+  return cv2.imread(path, cv2.IMREAD_UNCHANGED).T          # authors' orientation -> [Y, X]
+
+
+def test_predict_gives_the_same_prediction_as_evaluate(setup, capsys):
+  c, variables, run_dir, root, split = setup
+  ev_out = str(root / "eval")
+  eval_lib.evaluate_run_dirs([run_dir], out_dir=ev_out, save_predictions=True, num_panels=0,
+                             max_samples=1, progress=False)
+  out = str(root / "pred_one")
+  left, right = frame(split, 0)
+  run_cli("--checkpoint", run_dir, "--left", left, "--right", right, "--out", out)
+  printed = capsys.readouterr().out
+  assert "camera (checkpoint config)" in printed and "WARNING" not in printed
+  assert "1 frame in" in printed and "'precomputed': 1" in printed
+  theirs = read_ids(os.path.join(ev_out, "predictions", "000000.png"))
+  ours = read_ids(os.path.join(out, "000000_ids.png"))
+  assert ours.shape == (16, 16)
+  np.testing.assert_array_equal(ours, theirs)
+  assert len(np.unique(ours)) > 1                   # a real prediction, not a constant map
+  layout = np.asarray(Image.open(os.path.join(out, "000000_layout.png")))
+  panel = np.asarray(Image.open(os.path.join(out, "000000_panel.png")))
+  assert layout.shape[1] > layout.shape[0] and panel.shape[1] > 3 * panel.shape[0]
+  # the layout's top view shows the ids in the palette (outside the field of view dimmed)
+  s = layout.shape[0] // 16
+  fov = viz.top_view(predict_lib.make_setup(c, None, 64, 32).fov)
+  want = viz.colorize(ours)
+  r, q = np.argwhere(fov)[len(np.argwhere(fov)) // 2]
+  assert tuple(layout[r * s + s // 2, q * s + s // 2]) == tuple(want[r, q])
+
+
+def test_folder_of_three_frames_writes_three_panels_and_one_gif(setup, capsys):
+  _, _, run_dir, root, split = setup
+  out = str(root / "pred_seq")
+  run_cli("--checkpoint", run_dir, "--left-dir", os.path.join(split, "rgb_left"),
+          "--right-dir", os.path.join(split, "rgb_right"), "--out", out, "--ipm", "compute")
+  printed = capsys.readouterr().out
+  assert "3 frames in" in printed and "frames/s after the first frame" in printed
+  assert "'computed': 3" in printed
+  files = sorted(os.listdir(out))
+  assert [f for f in files if f.endswith("_panel.png")] == [
+      "000000_panel.png", "000001_panel.png", "000002_panel.png"]
+  assert [f for f in files if f.endswith(".gif")] == ["sequence.gif"]
+  with Image.open(os.path.join(out, "sequence.gif")) as gif:
+    assert gif.n_frames == 3
+    panel = Image.open(os.path.join(out, "000001_panel.png"))
+    assert gif.size == panel.size
+
+
+def test_numpy_api_reuses_one_compiled_function_per_camera(setup):
+  c, variables, _, _, split = setup
+  predictor = inference.Predictor(c, variables)
+  left = [predict_lib.load_rgb(frame(split, i)[0]) for i in range(3)]
+  right = [predict_lib.load_rgb(frame(split, i)[1]) for i in range(3)]
+  cam = geometry.Camera.from_config(c.geometry)
+  cam = dataclasses.replace(cam, f=cam.f * 1.0625)          # a camera no other test uses
+  before = inference.TRACE_COUNTS["predict_frame"]
+  outs = [predictor(l, r, cam) for l, r in zip(left, right)]
+  assert inference.TRACE_COUNTS["predict_frame"] == before + 1        # 3 frames, one trace
+  o = outs[0]
+  assert o.probs.shape == (16, 16, 25) and o.probs.dtype == np.float32
+  np.testing.assert_allclose(o.probs.sum(-1), 1.0, rtol=1e-5)
+  np.testing.assert_array_equal(o.label, o.probs.argmax(-1))
+  np.testing.assert_array_equal(o.color, viz.colorize(o.label))
+  assert o.setup.warnings == []                                      # 6% is within tolerance
+  assert not np.array_equal(outs[0].probs, outs[1].probs)            # frames differ
+  # the same camera given for 2x images: resized to the network size, same table, no retrace
+  big = [np.repeat(np.repeat(a, 2, 0), 2, 1) for a in (left[0], right[0])]
+  cam2 = geometry.Camera(cam.f * 2, cam.cx * 2, cam.cy * 2, cam.tx)
+  o2 = inference.predict_frame(c, variables, *big, cam2)
+  assert o2.setup.camera == o.setup.camera and o2.setup.resize.scale == (0.5, 0.5)
+  assert inference.TRACE_COUNTS["predict_frame"] == before + 1
+  # a new camera is a new stereo table: one more trace, and a warning that says by how much
+  far = inference.predict_frame(c, variables, left[0], right[0], dataclasses.replace(cam, tx=0.3))
+  assert inference.TRACE_COUNTS["predict_frame"] == before + 2
+  assert any("baseline 0.300 m vs 0.200 m (+50.0%" in w for w in far.setup.warnings)
+
+
+def test_mismatched_camera_warns(setup, capsys):
+  c, _, run_dir, root, split = setup
+  g = c.geometry
+  left, right = frame(split, 1)
+  run_cli("--checkpoint", run_dir, "--left", left, "--right", right, "--out", str(root / "warn"),
+          "--camera", f"{g.f * 1.0625},{g.cx},{g.cy},0.3", "--camera-height", "1.8")
+  printed = capsys.readouterr().out
+  assert "WARNING: camera (--camera" in printed
+  assert "baseline 0.300 m vs 0.200 m (+50.0%, tolerance ±10%)" in printed
+  assert "height 1.80 m vs 1.50 m (+20.0%, tolerance ±10%)" in printed
+  assert "focal length" not in printed                # 6.25% is inside its tolerance
+  assert os.path.exists(str(root / "warn" / "000001_panel.png"))
+
+
+def test_impossible_camera_refuses(setup):
+  c, _, run_dir, root, split = setup
+  left, right = frame(split, 2)
+  out = root / "refused"
+  with pytest.raises(SystemExit) as e:
+    run_cli("--checkpoint", run_dir, "--left", left, "--right", right, "--out", str(out),
+            "--camera", f"{c.geometry.f},32,16,40")
+  msg = str(e.value.code)
+  assert msg.startswith("refused: ") and "max_disp=16" in msg and "stereo table would be empty" in msg
+  assert not any(f.endswith(".png") for f in os.listdir(out)) if out.exists() else True
+
+
+def test_user_pngs_of_another_size(setup, tmp_path, capsys):
+  """A pair of 'own' PNGs at 2x the network size, outside any dataset layout."""
+  c, _, run_dir, _, split = setup
+  paths = []
+  for side, src in zip(("l", "r"), frame(split, 0)):
+    img = Image.open(src).resize((128, 64))
+    paths.append(str(tmp_path / f"my_{side}.png"))
+    img.save(paths[-1])
+  g = c.geometry
+  run_cli("--checkpoint", run_dir, "--left", paths[0], "--right", paths[1], "--out",
+          str(tmp_path / "out"), "--camera", f"{g.f * 2},{g.cx * 2},{g.cy * 2},{g.tx}")
+  printed = capsys.readouterr().out
+  assert "images 128x64 -> resize to 64x32" in printed and "'computed': 1" in printed
+  assert "WARNING" not in printed
+  assert read_ids(str(tmp_path / "out" / "my_l_ids.png")).shape == (16, 16)
+  shutil.rmtree(tmp_path / "out")
