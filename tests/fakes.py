@@ -25,7 +25,7 @@ class FakeSBEVNet(nn.Module):
     x = batch["ipm_rgb"]                                                     # (B, N, N, 3)
     b, n, _, _ = x.shape
     img = jnp.mean(batch["left"], axis=(1, 2))[:, None, None, :]            # (B, 1, 1, 3)
-    h = nn.Conv(self.width, (3, 3), name="conv")(x + 0.1 * img)
+    h = nn.Conv(self.width, (3, 3), use_bias=False, name="conv")(x + 0.1 * img)
     h = nn.BatchNorm(use_running_average=not train, momentum=0.9, name="bn")(h)
     feats = nn.relu(h)
     logits = nn.Conv(self.n_classes, (1, 1), name="head")(feats)
