@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import glob
 import json
 import math
 import os
+import re
 import time
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -423,6 +425,21 @@ def member_names(run_dirs: Sequence[str]) -> list[str]:
   return [os.path.join(os.path.basename(os.path.dirname(p)), b) for p, b in zip(paths, base)]
 
 
+def expand_dirs(patterns: Sequence[str]) -> list[str]:
+  """Run dirs from paths or unexpanded globs (`'runs/x/ckpt_*'`), in order, naturally sorted."""
+  out = []
+  for p in patterns:
+    if any(ch in p for ch in "*?[") and not os.path.exists(p):
+      hits = sorted(glob.glob(p), key=lambda s: [int(t) if t.isdigit() else t
+                                                 for t in re.split(r"(\d+)", s)])
+      if not hits:
+        raise FileNotFoundError(f"--ensemble {p!r}: no directory matches")
+      out += hits
+    else:
+      out.append(p)
+  return out
+
+
 def load_members(run_dirs: Sequence[str], step: int | None = None):
   """Rebuilds every member from its saved config: (names, configs, models, variables).
 
@@ -431,6 +448,7 @@ def load_members(run_dirs: Sequence[str], step: int | None = None):
   from sbevnet_jax import checkpoints, models
   if not run_dirs:
     raise ValueError("no checkpoint directory given (--ensemble DIR [DIR ...])")
+  run_dirs = expand_dirs(run_dirs)
   names = member_names(run_dirs)
   configs, mods, variables = [], [], []
   for d in run_dirs:
@@ -542,6 +560,7 @@ def evaluate_run_dirs(run_dirs: Sequence[str], *, split: str = "test", out_dir: 
   the members' shared geometry; `batches` (an iterable of batch dicts) replaces it in tests.
   Returns the report (`report`) with `outputs` (written paths) added.
   """
+  run_dirs = expand_dirs(run_dirs)
   names, configs, mods, variables = load_members(run_dirs, step)
   config = configs[0]
   if dataset_json:

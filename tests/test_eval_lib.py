@@ -317,3 +317,13 @@ def test_flushing_int32_counts_to_the_host_total_loses_nothing(monkeypatch):
   monkeypatch.setattr(eval_lib, "_INT32_SAFE", 2)        # flush after every batch
   np.testing.assert_array_equal(run().confusion, ref)
   assert ref.sum() == masks.sum()
+
+
+def test_expand_dirs_globs_in_natural_order(tmp_path):
+  for s in (10, 2, 1):
+    (tmp_path / f"ckpt_{s}").mkdir()
+  got = eval_lib.expand_dirs([str(tmp_path / "ckpt_*"), "plain/dir"])
+  assert [p.rsplit("/", 1)[-1] for p in got] == ["ckpt_1", "ckpt_2", "ckpt_10", "dir"]
+  with pytest.raises(FileNotFoundError, match="no directory matches"):
+    eval_lib.expand_dirs([str(tmp_path / "run_*")])
+  assert eval_lib.member_names(["a/x/ckpt_0", "b/y/ckpt_0"]) == ["x/ckpt_0", "y/ckpt_0"]
