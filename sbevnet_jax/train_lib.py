@@ -408,28 +408,21 @@ class Subset:
 
 
 def ensure_dataset(config: ml_collections.ConfigDict) -> str:
-  """The dataset.json path; renders the synthetic dataset first when configured and absent."""
+  """The dataset.json path. With `data.generate_if_missing` (the synthetic config) the data
+  package renders the dataset when absent and checks that an existing one has the config's
+  geometry; otherwise a missing file stops the run with where to put the authors' data."""
   path = config.data.dataset_json
-  if os.path.exists(path):
-    return path
-  if not config.data.generate_if_missing:
+  if config.data.generate_if_missing:
+    if jax.process_index() == 0:
+      from sbevnet_jax.data.synthetic import writer  # heavy; only for synthetic data
+      writer.ensure_dataset(config)
+    _barrier("dataset")
+  if not os.path.exists(path):
     raise FileNotFoundError(
         f"config.data.dataset_json={path!r} does not exist. Download the authors' data "
         "(https://huggingface.co/datasets/divamgupta/sbevnet_data) and unzip it so that this "
         f"file exists (e.g. datasets/{config.name}/dataset.json), or pass "
         "--config.data.dataset_json=/path/to/dataset.json; docs/data.md describes the layout.")
-  if jax.process_index() == 0:
-    from sbevnet_jax.data import synthetic  # heavy; only when generating
-    generate = getattr(synthetic, "generate", None)
-    if generate is None:
-      from sbevnet_jax.data.synthetic import writer
-      generate = writer.generate
-    out_dir = os.path.dirname(os.path.abspath(path))
-    logging.info("rendering the synthetic dataset into %s", out_dir)
-    generate(out_dir, geometry=config.geometry.to_dict(), **config.data.synthetic.to_dict())
-  _barrier("dataset")
-  if not os.path.exists(path):
-    raise FileNotFoundError(f"{path}: the synthetic generator did not write it")
   return path
 
 

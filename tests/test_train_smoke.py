@@ -1,0 +1,28 @@
+"""End to end with the real model: configs/synthetic.py:smoke renders a tiny dataset, trains,
+checkpoints, and `evaluate.py`'s loader rebuilds the model from the run directory alone."""
+import jax
+import numpy as np
+import pytest
+
+from configs import synthetic
+from sbevnet_jax import checkpoints
+from sbevnet_jax import eval_lib
+from sbevnet_jax import train_lib
+
+
+@pytest.mark.slow
+def test_synthetic_smoke_trains_and_evaluate_can_load_it(tmp_path):
+  c = synthetic.get_config("smoke")
+  c.data.dataset_json = str(tmp_path / "data" / "dataset.json")
+  c.data.synthetic.num_train, c.data.synthetic.num_test = 6, 2
+  c.data.synthetic.workers = 0
+  c.workdir_root = str(tmp_path / "runs")
+  out = train_lib.train_and_evaluate(c)
+  run_dir = checkpoints.default_run_dir(c)
+  assert out["run_dir"] == run_dir and out["step"] == 2
+  assert np.isfinite(out["miou"])
+  names, configs, models_, variables = eval_lib.load_members([run_dir])
+  assert configs[0].to_dict() == c.to_dict()
+  for a, b in zip(jax.tree.leaves(variables[0]["params"]), jax.tree.leaves(out["state"].params),
+                  strict=True):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
