@@ -36,16 +36,20 @@ flags.DEFINE_float("gif_fps", 4.0, "frames per second of sequence.gif", **_F)
 flags.DEFINE_boolean("save_probs", False, "also write NAME_probs.npy (float16 [N, N, C])", **_F)
 
 
-def parse_flags(argv):
-  """Our flags (dashes or underscores), then absl's own (--verbosity ...) on what is left."""
+def parse_own_flags(argv):
+  """This module's flags (dashes or underscores); returns argv without them."""
   from sbevnet_jax.predict_lib import normalise_argv
   argv = normalise_argv(argv)
   if any(a in ("--help", "-h", "--helpshort") for a in argv[1:]):
     print(__doc__ + "\nflags:\n" + FLAGS.get_help())
     sys.exit(0)
+  return FLAGS(argv, known_only=True)
+
+
+def parse_flags(argv):
+  """`app.run`'s parser: our flags, then absl's own (--verbosity ...) on what is left."""
   try:
-    rest = FLAGS(argv, known_only=True)
-    return flags.FLAGS(rest)
+    return flags.FLAGS(parse_own_flags(argv))
   except flags.Error as e:
     sys.exit(f"FATAL Flags parsing error: {e}\nPass --help to see the flags.")
 

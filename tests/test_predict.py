@@ -43,8 +43,9 @@ def setup(tmp_path_factory):
 
 
 def run_cli(*args):
-  """`python predict.py ARGS` in-process (its own FlagValues, parsed and reset here)."""
-  rest = predict.parse_flags(["predict.py", *args])
+  """`python predict.py ARGS` in-process (its own FlagValues, parsed and reset here; absl's
+  global flags are left alone, evaluate.py's tests use them)."""
+  rest = predict.parse_own_flags(["predict.py", *args])
   try:
     predict.main(rest)
   finally:
