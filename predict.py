@@ -30,6 +30,9 @@ flags.DEFINE_float("camera_height", None, "metres above a flat ground (default: 
 flags.DEFINE_float("pitch", 0.0, "camera pitch down, degrees", **_F)
 flags.DEFINE_enum("ipm", "auto", ["auto", "compute"], "auto: use a precomputed IPM stored next "
                   "to the images (authors' layout) when there is one; compute: always compute", **_F)
+flags.DEFINE_enum("resize", "crop", ["crop", "stretch"], "images of another aspect ratio: crop "
+                  "= centre crop to it, then resize; stretch = resize the whole image (fy != fx)",
+                  **_F)
 flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)", **_F)
 flags.DEFINE_integer("max_frames", None, "predict only the first N pairs of the folders", **_F)
 flags.DEFINE_float("gif_fps", 4.0, "frames per second of sequence.gif", **_F)
@@ -77,8 +80,9 @@ def main(argv):
   try:
     rep = predict_lib.run(FLAGS.checkpoint, pairs, FLAGS.out, camera=FLAGS.camera,
                           calib=FLAGS.calib, camera_height=FLAGS.camera_height,
-                          pitch_deg=FLAGS.pitch, ipm=FLAGS.ipm, step=FLAGS.step, gif=folder,
-                          gif_fps=FLAGS.gif_fps, save_probs=FLAGS.save_probs)
+                          pitch_deg=FLAGS.pitch, ipm=FLAGS.ipm, resize=FLAGS.resize,
+                          step=FLAGS.step, gif=folder, gif_fps=FLAGS.gif_fps,
+                          save_probs=FLAGS.save_probs)
   except predict_lib.CameraError as e:
     sys.exit(f"refused: {e}")
   if rep["frames"] > 1:

@@ -111,12 +111,14 @@ class Predictor:
 
   `camera`: None (the checkpoint's), a `geometry.Camera` or 4 numbers (f, cx, cy, tx) in the
   pixels of the given images, or a `predict_lib.CameraSpec`. Images of another size than the
-  network's are cropped to its aspect ratio and resized, the intrinsics following. Setups are
-  cached per (camera, image size); `CameraError` when the camera cannot see the BEV grid.
+  network's are cropped to its aspect ratio and resized (`resize='stretch'`: resized whole, fx
+  and fy scaling apart), the intrinsics following. Setups are cached per (camera, image size);
+  `CameraError` when the camera cannot see the BEV grid.
   """
 
-  def __init__(self, config, variables, *, palette: np.ndarray | None = None):
-    self.config, self.variables = config, variables
+  def __init__(self, config, variables, *, palette: np.ndarray | None = None,
+               resize: str = "crop"):
+    self.config, self.variables, self.resize = config, variables, resize
     self.class_ids = _class_ids(config)
     self.palette = viz.palette_for(self.class_ids) if palette is None else palette
     self._setups: dict = {}
@@ -135,7 +137,7 @@ class Predictor:
   def setup(self, spec: predict_lib.CameraSpec, in_w: int, in_h: int) -> predict_lib.Setup:
     key = (spec, in_w, in_h)
     if key not in self._setups:
-      self._setups[key] = predict_lib.make_setup(self.config, spec, in_w, in_h)
+      self._setups[key] = predict_lib.make_setup(self.config, spec, in_w, in_h, self.resize)
     return self._setups[key]
 
   def __call__(self, left: np.ndarray, right: np.ndarray, camera=None, *, camera_height=None,

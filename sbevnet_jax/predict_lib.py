@@ -179,10 +179,14 @@ class Resize:
   out_h: int
 
   @classmethod
-  def plan(cls, in_w: int, in_h: int, out_w: int, out_h: int) -> "Resize":
+  def plan(cls, in_w: int, in_h: int, out_w: int, out_h: int, mode: str = "crop") -> "Resize":
+    """mode 'crop': centre crop to the output aspect ratio, then resize (square pixels stay
+    square); 'stretch': resize the whole image (fx and fy scale differently)."""
     if in_w < 1 or in_h < 1:
       raise ValueError(f"image size {in_w}x{in_h} is empty")
-    if math.isclose(in_w / in_h, out_w / out_h, rel_tol=1e-3):
+    if mode not in ("crop", "stretch"):
+      raise ValueError(f"--resize={mode!r}: expected 'crop' or 'stretch'")
+    if mode == "stretch" or math.isclose(in_w / in_h, out_w / out_h, rel_tol=1e-3):
       return cls(in_w, in_h, 0, 0, in_w, in_h, out_w, out_h)
     if in_w / in_h > out_w / out_h:                       # too wide: crop columns
       cw, ch = min(in_w, round(in_h * out_w / out_h)), in_h
@@ -204,10 +208,16 @@ class Resize:
     return self.out_w / self.crop_w, self.out_h / self.crop_h
 
   def camera(self, cam: geometry.Camera) -> geometry.Camera:
-    """The camera of the cropped and resized image. f scales with the horizontal factor (the
-    one disparities and lateral positions live in); the two factors differ only by rounding."""
+    """The camera of the cropped and resized image. f is fx: it scales with the horizontal
+    factor (the one disparities and lateral positions live in); fy is `fy(cam)`."""
     sx, sy = self.scale
     return geometry.Camera(cam.f * sx, (cam.cx - self.x0) * sx, (cam.cy - self.y0) * sy, cam.tx)
+
+  def fy(self, cam: geometry.Camera) -> float:
+    """The vertical focal length of the resized image: fx unless stretched (a crop to the
+    aspect ratio leaves a rounding difference under 1%, ignored)."""
+    sx, sy = self.scale
+    return cam.f * (sy if abs(sy - sx) > 1e-2 * sx else sx)
 
   def image(self, img: np.ndarray) -> np.ndarray:
     """uint8 [in_h, in_w, 3] -> uint8 [out_h, out_w, 3] (PIL default filter, as the reader)."""
@@ -242,9 +252,9 @@ def load_rgb(path: str) -> np.ndarray:
 
 
 def project_ground(cam: geometry.Camera, grid: geometry.BEVGrid, x, y, height: float,
-                   pitch_deg: float = 0.0):
+                   pitch_deg: float = 0.0, fy: float | None = None):
   """Projects ground points (z = 0, vehicle frame) into the left image of a camera at `height`
-  pitched down by `pitch_deg`.
+  pitched down by `pitch_deg` (vertical focal length `fy`, default f).
 
   Returns (u, v, depth, d): continuous column and row (px), depth along the optical axis (m),
   disparity f tx / depth (px). Points behind the camera have depth <= 0.
@@ -256,23 +266,25 @@ def project_ground(cam: geometry.Camera, grid: geometry.BEVGrid, x, y, height: f
   down = -dx * math.sin(t) + height * math.cos(t)
   with np.errstate(divide="ignore", invalid="ignore"):
     u = cam.cx + cam.f * dy / depth
-    v = cam.cy + cam.f * down / depth
+    v = cam.cy + (cam.f if fy is None else fy) * down / depth
     d = cam.f * cam.tx / depth
   return u, v, depth, d
 
 
 def ground_homography(cam: geometry.Camera, grid: geometry.BEVGrid, height: float,
-                      pitch_deg: float = 0.0) -> np.ndarray:
+                      pitch_deg: float = 0.0, fy: float | None = None) -> np.ndarray:
   """The authors' IPM homography M (image point -> warp pixel (n-1-Y, X)) for a camera at
-  `height` over flat ground, pitched down by `pitch_deg`, with BEV cells on the level ground
-  of the vehicle frame. Level: exactly `geometry.ground_homography`. float64 (3, 3), M[2,2]=1."""
-  if pitch_deg == 0:
+  `height` over flat ground, pitched down by `pitch_deg` (vertical focal length `fy`, default
+  f), with BEV cells on the level ground of the vehicle frame. Level with fy = f: exactly
+  `geometry.ground_homography`. float64 (3, 3), M[2,2] = 1."""
+  fy = cam.f if fy is None else float(fy)
+  if pitch_deg == 0 and fy == cam.f:
     return geometry.ground_homography(cam, grid, height)
   t = math.radians(pitch_deg)
   c, s, h = math.cos(t), math.sin(t), float(height)
   # ground point (x, y) relative to the camera -> homogeneous image point (u depth, v depth, depth)
   g2i = np.array([[cam.cx * c, cam.f, cam.cx * h * s],
-                  [cam.cy * c - cam.f * s, 0.0, (cam.cy * s + cam.f * c) * h],
+                  [cam.cy * c - fy * s, 0.0, (cam.cy * s + fy * c) * h],
                   [c, 0.0, h * s]])
   b0 = grid.xmin - grid.ext_x
   a0 = grid.ymin - grid.ext_y + grid.dy * (grid.n - 1)
@@ -322,12 +334,12 @@ def compute_ipm_rgb(left_u8: np.ndarray, table, n: int) -> np.ndarray:
 
 
 def field_of_view(cam: geometry.Camera, grid: geometry.BEVGrid, image_w: int, image_h: int,
-                  height: float, pitch_deg: float = 0.0):
+                  height: float, pitch_deg: float = 0.0, fy: float | None = None):
   """(in_view bool [n, n], disparity float64 [n, n]) in [Y, X] order: the cells whose ground
   point projects inside the left image in front of the camera, and each cell's ground
   disparity (px; inf behind the camera)."""
   x, y = geometry.bev_cell_points(grid)
-  u, v, depth, d = project_ground(cam, grid, x, y, height, pitch_deg)
+  u, v, depth, d = project_ground(cam, grid, x, y, height, pitch_deg, fy)
   in_view = (depth > 1e-6) & (u >= 0) & (u < image_w) & (v >= 0) & (v < image_h)
   return in_view, np.where(depth > 1e-6, d, np.inf)
 
@@ -354,6 +366,7 @@ class Setup:
   ipm_table: tuple
   fov: np.ndarray
   warnings: list
+  fy: float | None = None          # vertical focal length (differs from f when stretched)
 
   @property
   def n(self) -> int:
@@ -380,29 +393,31 @@ def camera_at_input(spec: CameraSpec, in_w: int, in_h: int) -> geometry.Camera:
   return spec.camera.scaled(in_w / w, in_h / h)
 
 
-def make_setup(config, spec: CameraSpec | None, in_w: int, in_h: int) -> Setup:
+def make_setup(config, spec: CameraSpec | None, in_w: int, in_h: int,
+               resize_mode: str = "crop") -> Setup:
   """Resolves the camera for (in_w x in_h) inputs, checks it against the checkpoint's training
   camera (warnings) and against the BEV grid (CameraError), and builds the IPM table."""
   g = config.geometry
   spec = spec or spec_from_config(config)
   validate_spec(spec)
   width, height_px = int(g.image_w), int(g.image_h)
-  resize = Resize.plan(in_w, in_h, width, height_px)
-  cam = resize.camera(camera_at_input(spec, in_w, in_h))
+  resize = Resize.plan(in_w, in_h, width, height_px, resize_mode)
+  cam_in = camera_at_input(spec, in_w, in_h)
+  cam, fy = resize.camera(cam_in), resize.fy(cam_in)
   grid = geometry.BEVGrid.from_config(g)
-  in_view, disp = field_of_view(cam, grid, width, height_px, spec.height, spec.pitch_deg)
+  in_view, disp = field_of_view(cam, grid, width, height_px, spec.height, spec.pitch_deg, fy)
   fov = check_view(config, cam, grid, spec, in_view, disp)
   cfg = ml_collections.ConfigDict(config.to_dict())
   cfg.geometry.f, cfg.geometry.cx, cfg.geometry.cy, cfg.geometry.tx = cam.f, cam.cx, cam.cy, cam.tx
   cfg.geometry.camera_height = float(spec.height)
-  m = ground_homography(cam, grid, spec.height, spec.pitch_deg)
+  m = ground_homography(cam, grid, spec.height, spec.pitch_deg, fy)
   x, y = geometry.bev_cell_points(grid)
-  ahead = project_ground(cam, grid, x, y, spec.height, spec.pitch_deg)[2] > 1e-6
+  ahead = project_ground(cam, grid, x, y, spec.height, spec.pitch_deg, fy)[2] > 1e-6
   warnings = camera_warnings(config, cam, spec, fov)
   if uses_stereo(config) and spec.pitch_deg:
     warnings.append(stereo_pitch_warning(cam, grid, spec, fov))
   return Setup(cfg, cam, spec, resize, geometry.ipm_m_vector(m, height_px, width),
-               rgb_ipm_table(m, grid.n, height_px, width, ahead), fov, warnings)
+               rgb_ipm_table(m, grid.n, height_px, width, ahead), fov, warnings, fy)
 
 
 def check_view(config, cam, grid, spec: CameraSpec, in_view, disp) -> np.ndarray:
@@ -554,7 +569,8 @@ def grid_outline_points(setup: Setup, samples: int = 64) -> list[list[tuple[floa
            (np.full_like(t, xs[0]), ys[1] - (ys[1] - ys[0]) * t)]
   lines = []
   for x, y in edges:
-    u, v, depth, _ = project_ground(setup.camera, grid, x, y, setup.spec.height, setup.spec.pitch_deg)
+    u, v, depth, _ = project_ground(setup.camera, grid, x, y, setup.spec.height,
+                                    setup.spec.pitch_deg, setup.fy)
     cur = []
     for ui, vi, di in zip(u, v, depth):
       if di > 1e-3 and abs(ui) < 1e5 and abs(vi) < 1e5:
@@ -668,8 +684,10 @@ def cli_camera_spec(config, *, camera: str | None = None, calib: str | None = No
 
 def describe_setup(setup: Setup) -> str:
   c, s = setup.camera, setup.spec
-  return (f"camera ({s.source}): f={c.f:.3f} cx={c.cx:.3f} cy={c.cy:.3f} px, tx={c.tx:.4f} m, "
-          f"height {s.height:g} m, pitch {s.pitch_deg:g} deg at the network size "
+  stretched = setup.fy is not None and abs(setup.fy - c.f) > 1e-9
+  return (f"camera ({s.source}): f={c.f:.3f} cx={c.cx:.3f} cy={c.cy:.3f} px"
+          + (f" (fy={setup.fy:.3f}: images stretched)" if stretched else "")
+          + f", tx={c.tx:.4f} m, height {s.height:g} m, pitch {s.pitch_deg:g} deg at the network size "
           f"{setup.resize.out_w}x{setup.resize.out_h}; images {setup.resize.describe()}; "
           f"{100 * float(np.mean(setup.fov)):.0f}% of the BEV cells in view")
 
@@ -697,10 +715,12 @@ def write_frame(pred, out_dir: str, stem: str, class_ids, palette, *, save_probs
 
 def run(checkpoint: str, pairs: Sequence[tuple[str, str]], out_dir: str, *,
         camera: str | None = None, calib: str | None = None, camera_height: float | None = None,
-        pitch_deg: float = 0.0, ipm: str = "auto", step: int | None = None, gif: bool | None = None,
+        pitch_deg: float = 0.0, ipm: str = "auto", resize: str = "crop", step: int | None = None,
+        gif: bool | None = None,
         gif_fps: float = 4.0, save_probs: bool = False, progress: bool = True, log=print) -> dict:
   """`predict.py`: predicts every (left, right) pair with the checkpoint in `checkpoint`.
 
+  resize: 'crop' (centre crop to the network's aspect ratio, then resize) or 'stretch'.
   ipm: 'auto' uses a precomputed IPM stored next to the images (authors' layout, images at the
   network size) and computes it otherwise; 'compute' always computes it from the camera.
   gif: write `sequence.gif` of the panels (default: when there are several pairs).
@@ -717,7 +737,7 @@ def run(checkpoint: str, pairs: Sequence[tuple[str, str]], out_dir: str, *,
   config, variables = checkpoints.restore_for_inference(checkpoint, step)
   spec = cli_camera_spec(config, camera=camera, calib=calib, camera_height=camera_height,
                          pitch_deg=pitch_deg)
-  predictor = inference.Predictor(config, variables)
+  predictor = inference.Predictor(config, variables, resize=resize)
   os.makedirs(out_dir, exist_ok=True)
   seen, warnings, outputs, panels, times = set(), [], [], [], []
   ipm_sources = collections.Counter()

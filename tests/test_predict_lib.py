@@ -122,6 +122,28 @@ def test_resize_crops_to_the_aspect_ratio_and_shifts_the_principal_point():
   assert tall.camera(geometry.Camera(22.4, 32.0, 32.0, 0.2)).cy == 16.0
 
 
+def test_stretch_scales_fx_and_fy_apart_and_the_ipm_follows_fy():
+  c = tiny_config()
+  r = predict_lib.Resize.plan(64, 64, 64, 32, "stretch")
+  assert not r.cropped and r.scale == (1.0, 0.5)
+  cam = geometry.Camera(22.4, 32.0, 32.0, 0.2)
+  assert r.camera(cam) == geometry.Camera(22.4, 32.0, 16.0, 0.2) and r.fy(cam) == 11.2
+  spec = predict_lib.CameraSpec(cam, None, 1.5)
+  s = predict_lib.make_setup(c, spec, 64, 64, "stretch")
+  assert s.fy == 11.2 and s.camera.f == 22.4
+  # the homography maps the stretched image's projection (v with fy) of each cell to its pixel
+  x, y = geometry.bev_cell_points(s.grid)
+  u, v, _, _ = predict_lib.project_ground(s.camera, s.grid, x, y, 1.5, 0.0, fy=11.2)
+  _, v_true, _, _ = predict_lib.project_ground(cam, s.grid, x, y, 1.5)
+  np.testing.assert_allclose(v, v_true * 0.5)                 # a point moves with the stretch
+  m = geometry.homography_from_ipm_m(s.ipm_m)[0]
+  q = np.einsum("ij,jyx->iyx", m, np.stack([u, v, np.ones_like(u)]))
+  np.testing.assert_allclose(q[1] / q[2], np.broadcast_to(np.arange(16), (16, 16)), atol=1e-3)
+  assert "fy=11.200: images stretched" in predict_lib.describe_setup(s)
+  crop = predict_lib.make_setup(c, spec, 64, 64)               # default: crop, square pixels
+  assert crop.fy == crop.camera.f and crop.resize.cropped
+
+
 def test_setup_scales_the_checkpoint_camera_with_the_image():
   c = tiny_config()
   same = predict_lib.make_setup(c, None, 128, 64)               # the training camera, 2x images
