@@ -753,8 +753,13 @@ def run(checkpoint: str, pairs: Sequence[tuple[str, str]], out_dir: str, *,
         warnings.append(w)
     stored = precomputed_ipm(left_path) if ipm == "auto" and setup.resize.identity else None
     ipm_sources["precomputed" if stored else "computed"] += 1
-    pred = predictor(left, right, spec, ipm_rgb=stored[0] if stored else None,
-                     ipm_m=stored[1] if stored else None)
+    try:
+      pred = predictor(left, right, spec, ipm_rgb=stored[0] if stored else None,
+                       ipm_m=stored[1] if stored else None)
+    except CameraError:
+      raise
+    except ValueError as e:                       # name the files of a bad pair
+      raise ValueError(f"{left_path} / {right_path}: {e}") from None
     stem = os.path.splitext(os.path.basename(left_path))[0]
     paths, pic = write_frame(pred, out_dir, stem, predictor.class_ids, predictor.palette,
                              save_probs=save_probs)

@@ -177,3 +177,13 @@ def test_user_pngs_of_another_size(setup, tmp_path, capsys):
   assert "WARNING" not in printed
   assert read_ids(str(tmp_path / "out" / "my_l_ids.png")).shape == (16, 16)
   shutil.rmtree(tmp_path / "out")
+
+
+def test_a_pair_of_two_sizes_is_an_error_naming_the_files(setup, tmp_path):
+  _, _, run_dir, _, split = setup
+  right = str(tmp_path / "small_right.png")
+  Image.open(frame(split, 0)[1]).resize((32, 16)).save(right)
+  with pytest.raises(ValueError, match=r"000000\.png / .*small_right\.png: left image is 64x32, "
+                     r"right image is 32x16"):
+    run_cli("--checkpoint", run_dir, "--left", frame(split, 0)[0], "--right", right,
+            "--out", str(tmp_path / "out"))
