@@ -679,6 +679,7 @@ def train_loop(run: Run, state: TrainState, start: int, stop: int) -> tuple[Trai
                       sps=f"{scalars['train/steps_per_second']:.2f}")
       history, t_log = [], time.time()
     if done % ckpt_every == 0:
+      _raise_if_nonfinite(run, step, metrics)   # never save past a skipped (non-finite) step
       run.save(state, done)
     if done % spe == 0:
       epoch = done // spe
