@@ -15,8 +15,8 @@ def test_predict_fn_matches_apply_and_compiles_once():
   predict = sbevnet_jax.make_predict_fn(c)
   outs = [predict(v, random_batch(c, seed=s)) for s in range(3)]
   assert predict._cache_size() == 1                        # same shapes: no retrace
-  np.testing.assert_allclose(outs[2], m.apply(v, random_batch(c, seed=2), train=False)[0],
-                             atol=1e-6)
+  direct = jax.jit(lambda v, b: m.apply(v, b, train=False)[0])(v, random_batch(c, seed=2))
+  np.testing.assert_allclose(outs[2], direct, atol=1e-6)
   assert outs[0].shape == (2, 20, 20, 6)
 
 

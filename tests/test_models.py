@@ -59,14 +59,15 @@ def test_cmd_trains_both_heads_and_infers_with_stereo_head():
   v = models.init_variables(m, jax.random.key(2), c)
   assert "ipm_seg_head" in v["params"] and "bev_seg_head" in v["params"]
   b = random_batch(c)
-  (lp, aux), upd = m.apply(v, b, train=True, mutable=["batch_stats"])
+  (lp, aux), upd = jax.jit(lambda v, b: m.apply(v, b, train=True, mutable=["batch_stats"]))(v, b)
   assert aux["log_probs_ipm"].shape == lp.shape
   assert aux["bev_ipm_feats"].shape[-1] == 8 and aux["bev_stereo"].shape[-1] == 16
   # the IPM head does not influence the inference output
   v2 = jax.tree_util.tree_map(lambda a: a, v)
   v2["params"] = dict(v["params"], ipm_seg_head=jax.tree_util.tree_map(jnp.zeros_like,
                                                                          v["params"]["ipm_seg_head"]))
-  np.testing.assert_array_equal(m.apply(v, b, train=False)[0], m.apply(v2, b, train=False)[0])
+  infer = jax.jit(lambda v, b: m.apply(v, b, train=False)[0])
+  np.testing.assert_array_equal(infer(v, b), infer(v2, b))
 
 
 def test_cmd_k_larger_than_channels_is_refused():
@@ -101,7 +102,9 @@ def test_per_sample_cameras_equal_fixed_camera_when_identical(full_model):
   c, m, v = full_model
   m2 = models.build_model(tiny_config("full", fixed_cam=False))
   b = random_batch(c)
-  fwd = lambda mod, b: mod.apply(v, b, train=False)[1]["bev_stereo"]
+  f1 = jax.jit(lambda b: m.apply(v, b, train=False)[1]["bev_stereo"])
+  f2 = jax.jit(lambda b: m2.apply(v, b, train=False)[1]["bev_stereo"])
+  fwd = lambda mod, b: (f1 if mod is m else f2)(b)
   out_fixed = fwd(m, b)
   scale = np.abs(out_fixed).max()                      # untrained: tiny activations
   np.testing.assert_allclose(fwd(m2, b), out_fixed, atol=1e-5 * scale)
@@ -113,7 +116,8 @@ def test_per_sample_cameras_equal_fixed_camera_when_identical(full_model):
 
 def test_train_mode_updates_batch_stats(full_model):
   c, m, v = full_model
-  (_, _), upd = m.apply(v, random_batch(c), train=True, mutable=["batch_stats"])
+  (_, _), upd = jax.jit(lambda v, b: m.apply(v, b, train=True, mutable=["batch_stats"]))(
+      v, random_batch(c))
   before = jax.tree_util.tree_leaves(v["batch_stats"])
   after = jax.tree_util.tree_leaves(upd["batch_stats"])
   assert len(before) == len(after) and any(not np.allclose(a, b) for a, b in zip(before, after))
@@ -122,7 +126,7 @@ def test_train_mode_updates_batch_stats(full_model):
 def test_conv3x3x3_as_2d_convs_equals_conv3d():
   x = jax.random.normal(jax.random.key(3), (2, 5, 6, 7, 4))
   mod = layers.Conv3x3x3(3)
-  v = mod.init(jax.random.key(4), x)
+  v = models.module_init(mod, 4, x)
   ours = mod.apply(v, x)
   ref = jax.lax.conv_general_dilated(x, v["params"]["kernel"], (1, 1, 1), [(1, 1)] * 3,
                                      dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
@@ -144,7 +148,7 @@ def test_cost_volume_levels_shift_right_features():
 def test_conv_transpose_matches_torch_formula():
   x = jax.random.normal(jax.random.key(7), (1, 2, 3, 4))
   mod = layers.ConvTranspose2x2(5)
-  v = mod.init(jax.random.key(8), x)
+  v = models.module_init(mod, 8, x)
   v = {"params": {"kernel": v["params"]["kernel"], "bias": jnp.arange(5.0)}}
   y = np.asarray(mod.apply(v, x))
   k = np.asarray(v["params"]["kernel"])
@@ -158,14 +162,14 @@ def test_unet_any_bev_size(n):
   from sbevnet_jax.models.unet import UNet
   x = jnp.ones((1, n, n, 3))
   mod = UNet(3, (4, 4, 4, 4, 4))
-  v = mod.init(jax.random.key(9), x, train=False)
-  assert mod.apply(v, x, train=False).shape == (1, n, n, 3)
+  v = models.module_init(mod, 9, x, train=False)
+  assert jax.jit(lambda v, x: mod.apply(v, x, train=False))(v, x).shape == (1, n, n, 3)
 
 
 def test_batchnorm_train_gradient_and_running_stats_follow_torch():
   x = jax.random.normal(jax.random.key(10), (3, 5, 4, 6)) * 2 + 1
   bn = layers.BatchNorm(train=True)
-  v = bn.init(jax.random.key(11), x)
+  v = models.module_init(bn, 11, x)
   v = {"params": {"scale": jnp.linspace(0.5, 1.5, 6), "bias": jnp.linspace(-1, 1, 6)},
        "batch_stats": v["batch_stats"]}
   dy = jax.random.normal(jax.random.key(12), x.shape)

@@ -241,15 +241,25 @@ def variable_shapes(model: SBEVNet, batch_size: int = 1) -> dict:
 
 
 def init_variables(model: SBEVNet, rng, config=None, batch_size: int = 1) -> dict:
-  """Initial {'params', 'batch_stats'} drawn as PyTorch's defaults (the authors' network does
-  not re-initialise): conv kernels and biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (kaiming-
-  uniform with a = sqrt(5)), BatchNorm scale 1, bias 0, running mean 0, var 1.
+  """Initial {'params', 'batch_stats'} of the network, drawn as PyTorch's defaults (see
+  `torch_default_init`; the authors' network does not re-initialise)."""
+  return torch_default_init(variable_shapes(model, batch_size), rng)
 
-  Drawn with numpy from a seed derived from `rng` (a jax key or an int): shapes come from
-  `jax.eval_shape`, so nothing is compiled (jit-compiling Flax's random initialisers costs
-  tens of seconds on a CPU).
+
+def module_init(module: nn.Module, rng, *args, **kwargs) -> dict:
+  """`torch_default_init` for any Flax module, given example inputs (arrays or shapes)."""
+  shapes = jax.eval_shape(lambda *a: module.init(jax.random.key(0), *a, **kwargs), *args)
+  return torch_default_init(shapes, rng)
+
+
+def torch_default_init(shapes: Mapping, rng) -> dict:
+  """Fills a variables shape tree like PyTorch's default initialisation.
+
+  Conv kernels and biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (kaiming-uniform, a = sqrt(5));
+  BatchNorm scale 1, bias 0, running mean 0, var 1. Drawn with numpy from a seed derived from
+  `rng` (a jax key or an int), so nothing is compiled: jit-compiling Flax's random
+  initialisers costs tens of seconds on a CPU.
   """
-  shapes = variable_shapes(model, batch_size)
   if isinstance(rng, (int, np.integer)):
     seed = [int(rng)]
   else:
