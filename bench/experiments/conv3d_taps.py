@@ -1,0 +1,121 @@
+"""Prototype: the 3x3x3 convolution's shifted tap sum without materialising a padded tensor.
+
+  python bench/experiments/conv3d_taps.py [--batch 1] [--train] [--rounds 3]
+
+`layers.Conv3x3x3` runs one 2-D convolution with 3*C_out outputs over the disparity levels
+folded into the batch, then `jnp.pad`s the whole [B, D, H, W, 3, C_out] result by one level
+on each side and adds three slices of it. XLA's CPU backend materialises that padded tensor
+(a `bitcast_pad_fusion` of ~57 MB per layer at the CARLA size, ten layers) and then sums it in
+a second pass. Here each tap is sliced first and only the two shifted taps are padded
+(`lax.pad` on a single-consumer slice), which XLA fuses with the add (and the BatchNorm and
+ReLU after it) into one loop. The result is the same sum, bit for bit.
+
+This times the lead's `CostVolumeRefine` at the CARLA size with the stock and the patched
+`Conv3x3x3.__call__`, alternating A/B rounds (the machine is shared: the minimum over rounds
+is the figure to compare), and checks the outputs agree.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, ROOT)
+
+import sbevnet_jax  # noqa: E402,F401
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from flax import linen as nn  # noqa: E402
+
+from sbevnet_jax.models import layers  # noqa: E402
+from sbevnet_jax.models.cost_volume import CostVolumeRefine  # noqa: E402
+
+STOCK = layers.Conv3x3x3
+
+
+def tap_sum(y):
+  """[B, D, H, W, 3, C] per-tap outputs -> [B, D, H, W, C]: out[d] = y0[d-1] + y1[d] + y2[d+1]."""
+  zero = jnp.zeros((), y.dtype)
+  cfg = lambda lo, hi: [(0, 0, 0), (lo, hi, 0)] + [(0, 0, 0)] * (y.ndim - 3)
+  below = jax.lax.pad(y[:, :-1, ..., 0, :], zero, cfg(1, 0))    # y0[d-1], zero at d = 0
+  above = jax.lax.pad(y[:, 1:, ..., 2, :], zero, cfg(0, 1))     # y2[d+1], zero at d = D-1
+  return below + y[:, :, ..., 1, :] + above
+
+
+class TapSumConv3x3x3(nn.Module):
+  """`layers.Conv3x3x3` with `tap_sum` instead of pad-then-slice (same parameter)."""
+  features: int
+  dtype: object = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    b, d, h, w, c = x.shape
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, 3, c, self.features),
+                        jnp.float32)
+    k2 = jnp.transpose(kernel, (1, 2, 3, 0, 4)).reshape(3, 3, c, 3 * self.features)
+    y = jax.lax.conv_general_dilated(
+        x.reshape(b * d, h, w, c).astype(self.dtype), k2.astype(self.dtype), (1, 1),
+        ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return tap_sum(y.reshape(b, d, h, w, 3, self.features))
+
+
+def build(train: bool, batch: int):
+  mod = CostVolumeRefine(32, 4)
+  vol = jax.random.normal(jax.random.key(0), (batch, 16, 72, 128, 64), jnp.float32)
+  variables = mod.init(jax.random.key(1), vol[:1, :2, :8, :8], train=False)
+  if not train:
+    return jax.jit(lambda v, x: mod.apply(v, x, train=False)), variables, vol
+
+  def loss(params, x):
+    out, _ = mod.apply({"params": params, "batch_stats": variables["batch_stats"]}, x,
+                       train=True, mutable=["batch_stats"])
+    return jnp.mean(jnp.square(out))
+  g = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+  return (lambda v, x: g(v["params"], x)), variables, vol
+
+
+def timed(fn, variables, vol, runs: int) -> tuple[float, object]:
+  out = jax.block_until_ready(fn(variables, vol))            # compile
+  best = float("inf")
+  for _ in range(runs):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(variables, vol))
+    best = min(best, time.perf_counter() - t0)
+  return best, out
+
+
+def main():
+  p = argparse.ArgumentParser()
+  p.add_argument("--batch", type=int, default=1)
+  p.add_argument("--train", action="store_true", help="value_and_grad, train-mode BatchNorm")
+  p.add_argument("--rounds", type=int, default=3)
+  p.add_argument("--runs", type=int, default=2)
+  a = p.parse_args()
+  fns = {}
+  for name, cls in (("stock", STOCK), ("tap_sum", TapSumConv3x3x3)):
+    layers.Conv3x3x3 = cls                 # ConvBN3D looks the class up at call time
+    fn, v, vol = build(a.train, a.batch)
+    jax.block_until_ready(fn(v, vol))      # trace + compile now, while the class is patched
+    fns[name] = (fn, v, vol)
+  layers.Conv3x3x3 = STOCK
+  best = {k: float("inf") for k in fns}
+  outs = {}
+  for r in range(a.rounds):
+    for name, (fn, v, vol) in fns.items():
+      t, outs[name] = timed(fn, v, vol, a.runs)
+      best[name] = min(best[name], t)
+    print(f"round {r}: " + ", ".join(f"{k} {v:.3f} s" for k, v in best.items()),
+          f"(load {os.getloadavg()[0]:.1f})", flush=True)
+  diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
+             for x, y in zip(jax.tree.leaves(outs["stock"]), jax.tree.leaves(outs["tap_sum"])))
+  print(f"{'train' if a.train else 'forward'} batch {a.batch}: stock {best['stock']:.3f} s, "
+        f"tap_sum {best['tap_sum']:.3f} s ({best['tap_sum'] / best['stock']:.2f}x); "
+        f"max |diff| {diff:.2e}")
+
+
+if __name__ == "__main__":
+  main()
