@@ -146,9 +146,21 @@ class Conv3x3x3(nn.Module):
     y = jax.lax.conv_general_dilated(
         x.reshape(b * d, h, w, c).astype(self.dtype), k2.astype(self.dtype), (1, 1),
         ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    y = y.reshape(b, d, h, w, 3, self.features)
-    y = jnp.pad(y, ((0, 0), (1, 1), (0, 0), (0, 0), (0, 0), (0, 0)))
-    return y[:, 0:d, ..., 0, :] + y[:, 1:d + 1, ..., 1, :] + y[:, 2:d + 2, ..., 2, :]
+    return _tap_sum(y.reshape(b, d, h, w, 3, self.features))
+
+
+def _tap_sum(y):
+  """[B, D, H, W, 3, C] per-tap outputs -> [B, D, H, W, C]: out[d] = y0[d-1] + y1[d] + y2[d+1].
+
+  Slicing each tap before padding it (rather than padding the whole tensor, then slicing)
+  lets XLA fuse the pads into the sum instead of materialising a padded copy (measured in
+  bench/experiments/conv3d_taps.py: refinement 0.77x forward, 0.67x forward+backward).
+  """
+  zero = jnp.zeros((), y.dtype)
+  cfg = lambda lo, hi: [(0, 0, 0), (lo, hi, 0)] + [(0, 0, 0)] * (y.ndim - 3)
+  below = jax.lax.pad(y[:, :-1, ..., 0, :], zero, cfg(1, 0))    # y0[d-1], zero at d = 0
+  above = jax.lax.pad(y[:, 1:, ..., 2, :], zero, cfg(0, 1))     # y2[d+1], zero at d = D-1
+  return below + y[:, :, ..., 1, :] + above
 
 
 class ConvBN3D(nn.Module):
