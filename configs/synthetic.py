@@ -8,7 +8,9 @@ Data:   rendered by `sbevnet_jax.data.synthetic.generate` into `data/synthetic/`
         train / 100 test samples) the first time the config runs; later runs reuse it.
 Model:  the SBEVNet architecture ("full": stereo + RGB IPM + feature IPM) at reduced widths,
         between `common.tiny_model` and the reference (~1.8M parameters instead of ~36M).
-Result: see docs/training.md (wall time and test mIoU measured on a 2-core CPU).
+Result: 3 epochs (600 steps of batch 3): test mIoU 0.49 (road 0.71, sidewalk 0.44, car 0.52,
+        building 0.56, vegetation 0.23); 24.7 min wall on a 2-core CPU shared with other jobs
+        (about half of that uncontended); details in docs/training.md.
 """
 import ml_collections
 
