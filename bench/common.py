@@ -75,25 +75,31 @@ def block(tree: Any) -> Any:
   return jax.block_until_ready(tree)
 
 
-def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int,
-               desc: str | None = None) -> list[float]:
+def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int, desc: str | None = None,
+               cpu_out: list | None = None) -> list[float]:
   """Wall seconds of `runs` calls of `fn` (each blocked until its results are ready), after
-  `warmup` untimed calls."""
+  `warmup` untimed calls. The CPU seconds of this process (all threads) for each timed call
+  are appended to `cpu_out` when given."""
   import tqdm
   total = warmup + runs
   times = []
   for i in tqdm.tqdm(range(total), desc=desc, leave=False, disable=desc is None or total < 3):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     block(fn())
     if i >= warmup:
       times.append(time.perf_counter() - t0)
+      if cpu_out is not None:
+        cpu_out.append(time.process_time() - c0)
   return times
 
 
-def summarize(times: Sequence[float]) -> dict:
-  return {"median_s": round(statistics.median(times), 5), "min_s": round(min(times), 5),
-          "max_s": round(max(times), 5), "runs": len(times),
-          "times_s": [round(t, 5) for t in times]}
+def summarize(times: Sequence[float], cpu: Sequence[float] = ()) -> dict:
+  out = {"median_s": round(statistics.median(times), 5), "min_s": round(min(times), 5),
+         "max_s": round(max(times), 5), "runs": len(times),
+         "times_s": [round(t, 5) for t in times]}
+  if cpu:
+    out["cpu_median_s"] = round(statistics.median(cpu), 5)
+  return out
 
 
 def compile_timed(jitted, *args) -> tuple[Any, float]:
@@ -138,17 +144,23 @@ def matmul_gflops(n: int = 2048, *, runs: int = 10, dtype=jnp.float32) -> dict:
   a = jax.random.normal(k1, (n, n), dtype)
   b = jax.random.normal(k2, (n, n), dtype)
   f = jax.jit(jnp.dot)
-  times = time_calls(lambda: f(a, b), warmup=2, runs=runs)
-  med = statistics.median(times)
+  cpu = []
+  times = time_calls(lambda: f(a, b), warmup=2, runs=runs, cpu_out=cpu)
+  med, cmed = statistics.median(times), statistics.median(cpu)
   return {"n": n, "dtype": jnp.dtype(dtype).name, "median_s": round(med, 5),
-          "gflops": round(2 * n ** 3 / med / 1e9, 1)}
+          "gflops": round(2 * n ** 3 / med / 1e9, 1),
+          "cpu_median_s": round(cmed, 5), "gflop_per_cpu_s": round(2 * n ** 3 / cmed / 1e9, 1)}
 
 
-def ratio_to_reference(what: str, seconds: float, batch: int, matmul: dict | None) -> dict:
+def ratio_to_reference(what: str, seconds: float, batch: int, matmul: dict | None,
+                       cpu_seconds: float | None = None) -> dict:
   """Our time against the reference's, both in units of the float32 matmul of their runs.
 
-  `ratio` = (our seconds x our matmul GFLOP/s) / (reference seconds x its matmul GFLOP/s);
-  below 1 is faster. Only defined for the CPU at the reference's batch size.
+  `ratio_to_reference` = (our seconds x our matmul GFLOP/s) / (reference seconds x its matmul
+  GFLOP/s); below 1 is faster. Only defined for the CPU at the reference's batch size.
+  `ratio_cpu_time` does the same with CPU seconds (process time, all threads) of both our
+  call and the matmul: on a machine shared with other jobs it is the steadier of the two,
+  and it equals the wall ratio when both use the two cores fully.
   """
   ref = REFERENCE_CPU.get(what)
   if ref is None or matmul is None or batch != ref["batch"]:
@@ -156,10 +168,13 @@ def ratio_to_reference(what: str, seconds: float, batch: int, matmul: dict | Non
   ours = seconds * matmul["gflops"]
   theirs = ref["seconds"] * REFERENCE_CPU["matmul_gflops"]
   ratio = ours / theirs
-  return {"reference_s": ref["seconds"], "reference_matmul_gflops": REFERENCE_CPU["matmul_gflops"],
-          "ratio_to_reference": round(ratio, 3), "target_ratio": TARGETS[what],
-          "reference_s_at_this_matmul": round(theirs / matmul["gflops"], 3),
-          "meets_target": bool(ratio <= TARGETS[what])}
+  out = {"reference_s": ref["seconds"], "reference_matmul_gflops": REFERENCE_CPU["matmul_gflops"],
+         "ratio_to_reference": round(ratio, 3), "target_ratio": TARGETS[what],
+         "reference_s_at_this_matmul": round(theirs / matmul["gflops"], 3),
+         "meets_target": bool(ratio <= TARGETS[what])}
+  if cpu_seconds and matmul.get("gflop_per_cpu_s"):
+    out["ratio_cpu_time"] = round(cpu_seconds * matmul["gflop_per_cpu_s"] / theirs, 3)
+  return out
 
 
 def random_batch(spec, batch_size: int, seed: int = 0) -> dict:

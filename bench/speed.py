@@ -86,9 +86,10 @@ def bench_forward(config, batch_size: int, *, warmup: int, runs: int) -> dict:
   inputs = bc.random_batch(model.spec, batch_size)
   batch = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
   compiled, compile_s = bc.compile_timed(inference.make_predict_fn(config), variables, batch)
+  cpu = []
   times = bc.time_calls(lambda: compiled(variables, batch), warmup=warmup, runs=runs,
-                        desc=f"forward b{batch_size}")
-  rec = _timing_record(compiled, compile_s, times)
+                        desc=f"forward b{batch_size}", cpu_out=cpu)
+  rec = _timing_record(compiled, compile_s, times, cpu)
   rec["frames_per_s"] = round(batch_size / rec["median_s"], 3)
   return rec
 
@@ -111,18 +112,20 @@ def bench_train(config, batch_size: int, *, warmup: int, runs: int) -> dict:
   holder = {"state": state}
 
   def step():
-    holder["state"], metrics = compiled(holder["state"], batch)
-    return metrics
-  times = bc.time_calls(step, warmup=warmup, runs=runs, desc=f"train b{batch_size}")
-  loss = float(jax.device_get(step()["loss"]))
-  rec = _timing_record(compiled, compile_s, times)
+    holder["state"], holder["metrics"] = compiled(holder["state"], batch)
+    return holder["metrics"]
+  cpu = []
+  times = bc.time_calls(step, warmup=warmup, runs=runs, desc=f"train b{batch_size}",
+                        cpu_out=cpu)
+  loss = float(jax.device_get(holder["metrics"]["loss"]))
+  rec = _timing_record(compiled, compile_s, times, cpu)
   rec["samples_per_s"] = round(batch_size / rec["median_s"], 3)
   rec["loss_finite"] = bool(loss == loss and abs(loss) != float("inf"))
   return rec
 
 
-def _timing_record(compiled, compile_s: float, times) -> dict:
-  rec = {"compile_s": round(compile_s, 3)} | bc.summarize(times)
+def _timing_record(compiled, compile_s: float, times, cpu=()) -> dict:
+  rec = {"compile_s": round(compile_s, 3)} | bc.summarize(times, cpu)
   rec["gflop"] = bc.cost_gflop(compiled)
   rec["gflops_per_s"] = (round(rec["gflop"] / rec["median_s"], 1) if rec["gflop"] else None)
   rec["peak_rss_gb"] = bc.peak_rss_gb()
@@ -271,7 +274,8 @@ def main(argv):
     for dtype in (dtypes if what != "pipeline" else [None]):
       rec = run_item(config, what, batch, dtype)
       if what != "pipeline" and out["platform"] == "cpu" and is_reference_config(config, dtype):
-        rec |= bc.ratio_to_reference(what, rec["median_s"], batch, matmul)
+        rec |= bc.ratio_to_reference(what, rec["median_s"], batch, matmul,
+                                     rec.get("cpu_median_s"))
       results.append(rec)
       print("[speed] " + json.dumps({k: v for k, v in rec.items() if not isinstance(v, (list, dict))}),
             flush=True)

@@ -107,6 +107,10 @@ def test_ratio_to_reference_is_normalised_by_the_matmul_rate():
   r = bench_common.ratio_to_reference("train", ref["train"]["seconds"], 3,
                                       {"gflops": ref["matmul_gflops"]})
   assert r["ratio_to_reference"] == pytest.approx(1.0) and r["meets_target"] is True
+  # CPU-time form: 4 CPU seconds at 2x the per-CPU-second matmul rate = 8 s of reference work.
+  r = bench_common.ratio_to_reference("forward", 1.0, 1, {"gflops": 1.0, "gflop_per_cpu_s": (
+      2 * ref["forward"]["seconds"] * ref["matmul_gflops"] / 4.0)}, cpu_seconds=4.0)
+  assert r["ratio_cpu_time"] == pytest.approx(2.0, rel=1e-3)
   assert bench_common.ratio_to_reference("train", 1.0, 12, mm) == {}   # other batch: no ratio
   assert bench_common.ratio_to_reference("forward", 1.0, 1, None) == {}
 

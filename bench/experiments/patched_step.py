@@ -1,0 +1,87 @@
+"""The whole forward / train step with the prototypes of bench/experiments/ patched in, A/B.
+
+  python bench/experiments/patched_step.py --what forward --batch 1 [--rounds 2 --runs 3]
+  python bench/experiments/patched_step.py --what train --batch 1 --rounds 1 --runs 2
+
+Alternates the stock model with the patched one (`--patch tap_sum`: `conv3d_taps.py`'s
+`Conv3x3x3`), each timed with bench/speed.py's own `bench_forward` / `bench_train` (so the
+same compiled functions the harness times), and reports the minimum median over rounds (the
+machine is shared) plus the CPU-time figures. With `--parity DIR` it also runs the parity
+fixture through the patched model and prints top_seg's max |diff|.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench"), HERE]
+
+import sbevnet_jax  # noqa: E402,F401
+
+import jax  # noqa: E402
+
+import common as bc  # noqa: E402
+import conv3d_taps  # noqa: E402
+import speed  # noqa: E402
+from configs import carla  # noqa: E402
+from sbevnet_jax.models import layers  # noqa: E402
+
+PATCHES = {"tap_sum": ("Conv3x3x3", conv3d_taps.TapSumConv3x3x3)}
+
+
+def run(what: str, batch: int, runs: int, patched: bool, patch: str) -> dict:
+  name, cls = PATCHES[patch]
+  stock = getattr(layers, name)
+  setattr(layers, name, cls if patched else stock)
+  try:
+    fn = speed.bench_forward if what == "forward" else speed.bench_train
+    return fn(carla.get_config(), batch, warmup=1, runs=runs)
+  finally:
+    setattr(layers, name, stock)
+
+
+def parity_with_patch(fixture: str, patch: str) -> float:
+  from sbevnet_jax import parity
+  name, cls = PATCHES[patch]
+  stock = getattr(layers, name)
+  setattr(layers, name, cls)
+  try:
+    with jax.default_matmul_precision("highest"):
+      results, _, _ = parity.run(fixture, verbose=False)
+  finally:
+    setattr(layers, name, stock)
+  return results["top_seg"][0]
+
+
+def main():
+  p = argparse.ArgumentParser()
+  p.add_argument("--what", choices=("forward", "train"), default="forward")
+  p.add_argument("--batch", type=int, default=1)
+  p.add_argument("--rounds", type=int, default=2)
+  p.add_argument("--runs", type=int, default=3)
+  p.add_argument("--patch", choices=tuple(PATCHES), default="tap_sum")
+  p.add_argument("--parity", default="")
+  a = p.parse_args()
+  mm = bc.matmul_gflops()
+  best = {}
+  for r in range(a.rounds):
+    for label, patched in (("stock", False), (a.patch, True)):
+      rec = run(a.what, a.batch, a.runs, patched, a.patch)
+      old = best.get(label)
+      if old is None or rec["median_s"] < old["median_s"]:
+        best[label] = rec
+      print(f"round {r} {label}: median {rec['median_s']:.3f} s, cpu {rec['cpu_median_s']:.3f} "
+            f"s, compile {rec['compile_s']:.1f} s (load {bc.load_avg()[0]})", flush=True)
+  s, f = best["stock"], best[a.patch]
+  print(f"{a.what} batch {a.batch}: stock {s['median_s']:.3f} s -> {a.patch} {f['median_s']:.3f} s "
+        f"({f['median_s'] / s['median_s']:.3f}x wall, "
+        f"{f['cpu_median_s'] / s['cpu_median_s']:.3f}x CPU time); matmul {mm['gflops']} GFLOP/s")
+  if a.parity:
+    print(f"parity top_seg max |diff| with {a.patch}: {parity_with_patch(a.parity, a.patch):.3e}")
+
+
+if __name__ == "__main__":
+  main()
