@@ -78,6 +78,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.cmd_ce_ipm_weight = 1.0
   c.loss.cmd_ce_stereo_weight = 1.0
   c.loss.cmd_l1_weight = 1.0
+  c.loss.cmd_stop_grad_ipm = False  # True: the L1 pulls only the stereo features
 
   # Train
   c.train = ml_collections.ConfigDict()
@@ -87,11 +88,18 @@ def base_config() -> ml_collections.ConfigDict:
   c.train.eval_every_epochs = 1
   c.train.check_degenerate = True  # the authors' collapse check after each epoch
   c.train.restart_on_collapse = False
+  c.train.collapse_samples = 100   # training samples the collapse check predicts (authors: 100)
+  c.train.collapse_threshold = 0.85
+  c.train.max_collapse_restarts = 3
+  c.train.log_images = 3           # BEV predictions logged per evaluation
+  c.train.xla_opt_level = -1       # -1: XLA default
+  c.train.transfer_guard = "disallow"  # around the train step: a hidden host transfer fails
 
   # Eval
   c.eval = ml_collections.ConfigDict()
   c.eval.batch_size = 1
   c.eval.class_ids = dict(CARLA_CLASSES)
+  c.eval.max_samples = 0           # 0: the whole split
   c.eval.distance_bins_m = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0)
   return c
 
@@ -112,8 +120,15 @@ def tiny_model(c: ml_collections.ConfigDict) -> None:
 
 
 def make_smoke(c: ml_collections.ConfigDict) -> None:
-  """Shrinks a config so a whole train/eval run finishes in well under a minute on a CPU."""
+  """Shrinks a config so a whole train/eval run finishes in about a minute on a CPU: tiny
+  widths, images at 1/4 size, and a dozen synthetic samples rendered in this config's
+  geometry (so `configs/carla.py:smoke` runs without the authors' data)."""
   tiny_model(c)
+  c.name = f"{c.name}_smoke"
+  c.data.dataset_json = f"data/{c.name}/dataset.json"
+  c.data.generate_if_missing = True
+  c.data.synthetic = ml_collections.ConfigDict(dict(num_train=12, num_test=3, seed=0,
+                                                    supersample=1))
   s = 0.25
   g = c.geometry
   g.image_w, g.image_h = int(g.image_w * s) // 4 * 4, int(g.image_h * s) // 4 * 4
