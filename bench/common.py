@@ -76,10 +76,11 @@ def block(tree: Any) -> Any:
 
 
 def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int, desc: str | None = None,
-               cpu_out: list | None = None) -> list[float]:
+               cpu_out: list | None = None,
+               between: Callable[[], Any] | None = None) -> list[float]:
   """Wall seconds of `runs` calls of `fn` (each blocked until its results are ready), after
   `warmup` untimed calls. The CPU seconds of this process (all threads) for each timed call
-  are appended to `cpu_out` when given."""
+  are appended to `cpu_out` when given; `between()` runs (untimed) after each timed call."""
   import tqdm
   total = warmup + runs
   times = []
@@ -90,6 +91,8 @@ def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int, desc: str | Non
       times.append(time.perf_counter() - t0)
       if cpu_out is not None:
         cpu_out.append(time.process_time() - c0)
+      if between is not None:
+        between()
   return times
 
 
@@ -150,6 +153,33 @@ def matmul_gflops(n: int = 2048, *, runs: int = 10, dtype=jnp.float32) -> dict:
   return {"n": n, "dtype": jnp.dtype(dtype).name, "median_s": round(med, 5),
           "gflops": round(2 * n ** 3 / med / 1e9, 1),
           "cpu_median_s": round(cmed, 5), "gflop_per_cpu_s": round(2 * n ** 3 / cmed / 1e9, 1)}
+
+
+class PairedMatmul:
+  """Times a few float32 2048^3 matmuls right after each timed call (`between=`), so each
+  call has its own yardstick taken under the same load; `rates` are GFLOP/s per call."""
+
+  def __init__(self, n: int = 2048, reps: int = 3):
+    k1, k2 = jax.random.split(jax.random.key(1))
+    self.a, self.b = jax.random.normal(k1, (n, n)), jax.random.normal(k2, (n, n))
+    self.f, self.n, self.reps, self.rates = jax.jit(jnp.dot), n, reps, []
+    block(self.f(self.a, self.b))
+
+  def __call__(self) -> None:
+    t = time_calls(lambda: self.f(self.a, self.b), warmup=0, runs=self.reps)
+    self.rates.append(2 * self.n ** 3 / statistics.median(t) / 1e9)
+
+
+def paired_ratio(what: str, times: Sequence[float], rates: Sequence[float], batch: int) -> dict:
+  """Median over calls of (call seconds x the matmul rate right after it) / reference work."""
+  ref = REFERENCE_CPU.get(what)
+  if ref is None or batch != ref["batch"] or not rates:
+    return {}
+  theirs = ref["seconds"] * REFERENCE_CPU["matmul_gflops"]
+  ratios = [t * g / theirs for t, g in zip(times, rates)]
+  return {"paired_matmul_gflops": [round(g, 1) for g in rates],
+          "ratio_paired": round(statistics.median(ratios), 3),
+          "ratios_paired": [round(r, 3) for r in ratios]}
 
 
 def ratio_to_reference(what: str, seconds: float, batch: int, matmul: dict | None,

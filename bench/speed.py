@@ -86,10 +86,11 @@ def bench_forward(config, batch_size: int, *, warmup: int, runs: int) -> dict:
   inputs = bc.random_batch(model.spec, batch_size)
   batch = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
   compiled, compile_s = bc.compile_timed(inference.make_predict_fn(config), variables, batch)
-  cpu = []
+  cpu, paired = [], _paired()
   times = bc.time_calls(lambda: compiled(variables, batch), warmup=warmup, runs=runs,
-                        desc=f"forward b{batch_size}", cpu_out=cpu)
+                        desc=f"forward b{batch_size}", cpu_out=cpu, between=paired)
   rec = _timing_record(compiled, compile_s, times, cpu)
+  rec["_paired_rates"] = paired.rates if paired else []
   rec["frames_per_s"] = round(batch_size / rec["median_s"], 3)
   return rec
 
@@ -114,14 +115,22 @@ def bench_train(config, batch_size: int, *, warmup: int, runs: int) -> dict:
   def step():
     holder["state"], holder["metrics"] = compiled(holder["state"], batch)
     return holder["metrics"]
-  cpu = []
+  cpu, paired = [], _paired()
   times = bc.time_calls(step, warmup=warmup, runs=runs, desc=f"train b{batch_size}",
-                        cpu_out=cpu)
+                        cpu_out=cpu, between=paired)
   loss = float(jax.device_get(holder["metrics"]["loss"]))
   rec = _timing_record(compiled, compile_s, times, cpu)
+  rec["_paired_rates"] = paired.rates if paired else []
   rec["samples_per_s"] = round(batch_size / rec["median_s"], 3)
   rec["loss_finite"] = bool(loss == loss and abs(loss) != float("inf"))
   return rec
+
+
+def _paired():
+  """A PairedMatmul on the CPU when --matmul is on (None elsewhere: no ratio there)."""
+  if not flags.FLAGS.is_parsed() or not _MATMUL.value or jax.devices()[0].platform != "cpu":
+    return None
+  return bc.PairedMatmul()
 
 
 def _timing_record(compiled, compile_s: float, times, cpu=()) -> dict:
@@ -276,6 +285,8 @@ def main(argv):
       if what != "pipeline" and out["platform"] == "cpu" and is_reference_config(config, dtype):
         rec |= bc.ratio_to_reference(what, rec["median_s"], batch, matmul,
                                      rec.get("cpu_median_s"))
+        rec |= bc.paired_ratio(what, rec["times_s"], rec.get("_paired_rates", []), batch)
+      rec.pop("_paired_rates", None)
       results.append(rec)
       print("[speed] " + json.dumps({k: v for k, v in rec.items() if not isinstance(v, (list, dict))}),
             flush=True)
@@ -309,7 +320,8 @@ def print_table(results: list[dict]) -> None:
   for r in results:
     print(f"{r['what']:9s} {r['batch']:5d} {r.get('dtype', '-'):9s} {r['median_s']:9.4f} "
           f"{r['compile_s']:9.2f} {r['gflop'] or 0:8.1f} {r.get('gflops_per_s') or 0:8.1f} "
-          f"{r['peak_rss_gb']:7.2f} {r.get('ratio_to_reference', float('nan')):6.3f}")
+          f"{r['peak_rss_gb']:7.2f} "
+          f"{r.get('ratio_paired', r.get('ratio_to_reference', float('nan'))):6.3f}")
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ def test_speed_forward_train_pipeline_write_the_json_keys(tmp_path):
   cache = tmp_path / "cache"
   r, rec = _speed(tmp_path, "--plan=forward:1,train:2,pipeline:2", *FAST,
                   f"--cache_dir={cache}", "--pipeline_samples=4", "--pipeline_batches=2",
-                  "--workers=0")
+                  "--workers=0", f"--config.data.dataset_json={tmp_path / 'absent' / 'dataset.json'}")
   assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
   assert rec["device"].startswith("cpu") and rec["jax"] and rec["jaxlib"]
   by_what = {x["what"]: x for x in rec["results"]}
@@ -113,6 +113,15 @@ def test_ratio_to_reference_is_normalised_by_the_matmul_rate():
   assert r["ratio_cpu_time"] == pytest.approx(2.0, rel=1e-3)
   assert bench_common.ratio_to_reference("train", 1.0, 12, mm) == {}   # other batch: no ratio
   assert bench_common.ratio_to_reference("forward", 1.0, 1, None) == {}
+
+
+def test_paired_ratio_uses_each_calls_own_matmul_rate():
+  ref = bench_common.REFERENCE_CPU
+  t, g = ref["forward"]["seconds"], ref["matmul_gflops"]
+  r = bench_common.paired_ratio("forward", [2 * t, 4 * t, 3 * t], [g / 2, g / 4, g / 2], 1)
+  assert r["ratios_paired"] == pytest.approx([1.0, 1.0, 1.5], rel=1e-3)
+  assert r["ratio_paired"] == pytest.approx(1.0, rel=1e-3)       # the median
+  assert bench_common.paired_ratio("forward", [t], [g], 8) == {}
 
 
 def test_summarize_reports_the_median_of_the_timed_runs():

@@ -10,8 +10,9 @@ a second pass. Here each tap is sliced first and only the two shifted taps are p
 (`lax.pad` on a single-consumer slice), which XLA fuses with the add (and the BatchNorm and
 ReLU after it) into one loop. The result is the same sum, bit for bit.
 
-This times the lead's `CostVolumeRefine` at the CARLA size with the stock and the patched
-`Conv3x3x3.__call__`, alternating A/B rounds (the machine is shared: the minimum over rounds
+Adopted in the model (commit e53698d): `layers.Conv3x3x3` now sums the taps this way. This
+script keeps the old form as `PadThenSliceConv3x3x3` ("stock" below) and times the lead's
+`CostVolumeRefine` at the CARLA size with the old and the tap-sum `Conv3x3x3`, alternating A/B rounds (the machine is shared: the minimum over rounds
 is the figure to compare), and checks the outputs agree.
 """
 from __future__ import annotations
@@ -44,6 +45,25 @@ def tap_sum(y):
   below = jax.lax.pad(y[:, :-1, ..., 0, :], zero, cfg(1, 0))    # y0[d-1], zero at d = 0
   above = jax.lax.pad(y[:, 1:, ..., 2, :], zero, cfg(0, 1))     # y2[d+1], zero at d = D-1
   return below + y[:, :, ..., 1, :] + above
+
+
+class PadThenSliceConv3x3x3(nn.Module):
+  """The pre-e53698d `layers.Conv3x3x3`: pad the whole per-tap output, then slice and add."""
+  features: int
+  dtype: object = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    b, d, h, w, c = x.shape
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, 3, c, self.features),
+                        jnp.float32)
+    k2 = jnp.transpose(kernel, (1, 2, 3, 0, 4)).reshape(3, 3, c, 3 * self.features)
+    y = jax.lax.conv_general_dilated(
+        x.reshape(b * d, h, w, c).astype(self.dtype), k2.astype(self.dtype), (1, 1),
+        ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = y.reshape(b, d, h, w, 3, self.features)
+    y = jnp.pad(y, ((0, 0), (1, 1), (0, 0), (0, 0), (0, 0), (0, 0)))
+    return y[:, 0:d, ..., 0, :] + y[:, 1:d + 1, ..., 1, :] + y[:, 2:d + 2, ..., 2, :]
 
 
 class TapSumConv3x3x3(nn.Module):
@@ -96,7 +116,7 @@ def main():
   p.add_argument("--runs", type=int, default=2)
   a = p.parse_args()
   fns = {}
-  for name, cls in (("stock", STOCK), ("tap_sum", TapSumConv3x3x3)):
+  for name, cls in (("stock", PadThenSliceConv3x3x3), ("tap_sum", TapSumConv3x3x3)):
     layers.Conv3x3x3 = cls                 # ConvBN3D looks the class up at call time
     fn, v, vol = build(a.train, a.batch)
     jax.block_until_ready(fn(v, vol))      # trace + compile now, while the class is patched

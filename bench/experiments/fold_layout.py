@@ -12,7 +12,9 @@ then has its input channels permuted the same way ([3, 3, C*H, O] viewed as [3, 
 -> [3, 3, H, C, O]), a copy of contiguous O-float rows of a 5 MB weight. Same parameters, same
 result up to float32 summation order.
 
-This times `StereoBEVReduce` (fold + dres4_2d_top + x4 upsample + dres4_2d_top_2) at the
+Adopted in the model (commit d17b499): `StereoBEVReduce` now folds this way, so since then
+"stock" below is the same computation as the prototype (the numbers in docs/benchmarks.md
+were measured before). This times `StereoBEVReduce` (fold + dres4_2d_top + x4 upsample + dres4_2d_top_2) at the
 CARLA size, stock against the permuted fold, alternating rounds; the minimum over rounds is
 the figure to compare on a shared machine.
 """

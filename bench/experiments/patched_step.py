@@ -29,7 +29,9 @@ import speed  # noqa: E402
 from configs import carla  # noqa: E402
 from sbevnet_jax.models import layers  # noqa: E402
 
-PATCHES = {"tap_sum": ("Conv3x3x3", conv3d_taps.TapSumConv3x3x3)}
+# Since e53698d the model's Conv3x3x3 *is* the tap sum; "old_pad" patches the previous form back.
+PATCHES = {"tap_sum": ("Conv3x3x3", conv3d_taps.TapSumConv3x3x3),
+           "old_pad": ("Conv3x3x3", conv3d_taps.PadThenSliceConv3x3x3)}
 
 
 def run(what: str, batch: int, runs: int, patched: bool, patch: str) -> dict:
