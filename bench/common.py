@@ -157,7 +157,8 @@ def matmul_gflops(n: int = 2048, *, runs: int = 10, dtype=jnp.float32) -> dict:
 
 class PairedMatmul:
   """Times a few float32 2048^3 matmuls right after each timed call (`between=`), so each
-  call has its own yardstick taken under the same load; `rates` are GFLOP/s per call."""
+  call has its own yardstick taken under the same load; `rates` are GFLOP/s per call. One
+  untimed matmul first: the first one after a large call runs cold (caches, idle threads)."""
 
   def __init__(self, n: int = 2048, reps: int = 3):
     k1, k2 = jax.random.split(jax.random.key(1))
@@ -166,7 +167,7 @@ class PairedMatmul:
     block(self.f(self.a, self.b))
 
   def __call__(self) -> None:
-    t = time_calls(lambda: self.f(self.a, self.b), warmup=0, runs=self.reps)
+    t = time_calls(lambda: self.f(self.a, self.b), warmup=1, runs=self.reps)
     self.rates.append(2 * self.n ** 3 / statistics.median(t) / 1e9)
 
 
