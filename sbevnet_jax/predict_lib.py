@@ -35,7 +35,7 @@ from typing import Any, Sequence
 import jax
 import ml_collections
 import numpy as np
-from PIL import Image, ImageDraw, ImageFont
+from PIL import Image, ImageDraw
 
 from sbevnet_jax import geometry, sampling, viz
 from sbevnet_jax.data import authors_format
@@ -594,32 +594,14 @@ def left_picture(setup: Setup, left_u8: np.ndarray, scale: float) -> np.ndarray:
   return np.asarray(img)
 
 
-def _font(size: int):
-  try:
-    return ImageFont.load_default(size=size)
-  except TypeError:                                     # Pillow < 10.1
-    return ImageFont.load_default()
-
-
-def titled(picture: np.ndarray, title: str, height: int) -> np.ndarray:
-  """Resizes a picture to `height` rows (nearest) under a white title strip."""
-  img = Image.fromarray(np.asarray(picture, np.uint8))
-  w = max(1, round(img.width * height / img.height))
-  img = img.resize((w, height), Image.NEAREST)
-  out = Image.new("RGB", (w, height + 18), (255, 255, 255))
-  out.paste(img, (0, 18))
-  ImageDraw.Draw(out).text((2, 2), title, fill=(0, 0, 0), font=_font(12))
-  return np.asarray(out)
-
-
 def panel(setup: Setup, left_u8: np.ndarray, ipm_rgb: np.ndarray, label: np.ndarray,
           class_ids, palette=None, *, height: int = 160, title: str = "") -> np.ndarray:
   """Left image (BEV grid border in yellow), IPM view, BEV layout (field of view outlined,
   dimmed outside), legend. uint8 RGB."""
-  parts = [titled(left_picture(setup, left_u8, height / left_u8.shape[0]), title or "left image",
+  parts = [viz.titled(left_picture(setup, left_u8, height / left_u8.shape[0]), title or "left image",
                   height),
-           titled(viz.top_view(viz.denormalize(ipm_rgb)), "IPM view", height),
-           titled(layout_picture(label, setup.fov, palette), "BEV layout (field of view)", height),
+           viz.titled(viz.top_view(viz.denormalize(ipm_rgb)), "IPM view", height),
+           viz.titled(layout_picture(label, setup.fov, palette), "BEV layout (field of view)", height),
            viz.legend(class_ids, palette, height=height + 18)]
   return viz.hstack(parts)
 

@@ -149,7 +149,7 @@ def legend(class_ids: Mapping[str, int], palette: np.ndarray | None = None, *,
   return np.asarray(img)
 
 
-def _titled(picture: np.ndarray, title: str, height: int) -> np.ndarray:
+def titled(picture: np.ndarray, title: str, height: int) -> np.ndarray:
   """Resizes (nearest) a picture to `height` rows and puts a title strip above it."""
   img = Image.fromarray(np.asarray(picture, np.uint8))
   w = max(1, round(img.width * height / img.height))
@@ -188,12 +188,12 @@ def panel(left: np.ndarray, ipm_rgb: np.ndarray | None, label: np.ndarray, pred:
   mask = np.asarray(mask, bool)
   gt = colorize(label, palette)
   gt = np.where(top_view(mask)[..., None], gt, (gt * 0.25).astype(np.uint8))
-  parts = [_titled(denormalize(left), title or "left image", height)]
+  parts = [titled(denormalize(left), title or "left image", height)]
   if ipm_rgb is not None:
-    parts.append(_titled(top_view(denormalize(ipm_rgb)), "IPM image", height))
-  parts += [_titled(gt, "ground truth (mask)", height),
-            _titled(colorize(pred, palette), "prediction", height),
-            _titled(error_map(label, pred, mask), "errors in mask", height),
+    parts.append(titled(top_view(denormalize(ipm_rgb)), "IPM image", height))
+  parts += [titled(gt, "ground truth (mask)", height),
+            titled(colorize(pred, palette), "prediction", height),
+            titled(error_map(label, pred, mask), "errors in mask", height),
             legend(class_ids, palette, height=height + 18)]
   return hstack(parts)
 
