@@ -256,11 +256,6 @@ def ground_homography(cam: Camera, grid: BEVGrid, height: float = 1.5, plane=Non
   return m / m[2, 2]
 
 
-def plane_from_pitch(height: float, pitch_rad: float):
-  """Ground plane (a, b, c) in the axes of a camera pitched down by `pitch_rad` at `height`."""
-  return (float(np.tan(pitch_rad)), 0.0, -float(height) / float(np.cos(pitch_rad)))
-
-
 def ipm_m_vector(m: np.ndarray, image_h: int, image_w: int) -> np.ndarray:
   """The authors' 11-value `top_ipm_m`: [M row-major, image height, image width] float32."""
   m = np.asarray(m, np.float64)
@@ -307,16 +302,6 @@ def ipm_table(ipm_m, n: int, src_h: int, src_w: int, xnp=np):
   rows = py * (src_h / (src_h - 1)) - 0.5
   idx, w = bilinear_table(rows.reshape(-1), cols.reshape(-1), src_h, src_w, xnp)
   return idx.reshape(lead + (n * n, 4)), w.reshape(lead + (n * n, 4))
-
-
-@functools.lru_cache(maxsize=64)
-def _ipm_table_cached(key: bytes, n: int, src_h: int, src_w: int):
-  return ipm_table(np.frombuffer(key, np.float64), n, src_h, src_w)
-
-
-def ipm_table_cached(ipm_m, n: int, src_h: int, src_w: int):
-  """`ipm_table` for one 11-vector, cached on its value (numpy, float64 maths)."""
-  return _ipm_table_cached(np.asarray(ipm_m, np.float64).reshape(11).tobytes(), n, src_h, src_w)
 
 
 def fov_mask(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
