@@ -145,6 +145,42 @@ def test_cost_volume_levels_shift_right_features():
     np.testing.assert_array_equal(vol[0, d, :, :d], 0)
 
 
+@pytest.mark.parametrize("n_levels,w", [(4, 9), (6, 5)])   # W < D: shifts past the edge
+def test_volume_conv_equals_conv3d_of_built_cost_volume_values_and_gradients(n_levels, w):
+  k = jax.random.split(jax.random.key(11), 4)
+  fl = jax.random.normal(k[0], (2, 5, w, 3))
+  fr = jax.random.normal(k[1], (2, 5, w, 3))
+  kernel = jax.random.normal(k[2], (3, 3, 3, 6, 4))
+  probe = jax.random.normal(k[3], (2, n_levels, 5, w, 4))
+
+  def ref(fl, fr, kernel):
+    vol = cost_volume.build_cost_volume(fl, fr, n_levels)
+    return jax.lax.conv_general_dilated(vol, kernel, (1, 1, 1), [(1, 1)] * 3,
+                                        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
+                                        precision="highest")
+
+  def ours(fl, fr, kernel):
+    with jax.default_matmul_precision("highest"):
+      return cost_volume.volume_conv3x3x3(fl, fr, kernel, n_levels)
+
+  np.testing.assert_allclose(ours(fl, fr, kernel), ref(fl, fr, kernel), atol=1e-4)
+  loss = lambda f: lambda *a: jnp.sum(f(*a) * probe)
+  g_ours = jax.grad(loss(ours), argnums=(0, 1, 2))(fl, fr, kernel)
+  g_ref = jax.grad(loss(ref), argnums=(0, 1, 2))(fl, fr, kernel)
+  for a, b in zip(g_ours, g_ref):
+    np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-4)
+
+
+def test_volume_conv_module_has_the_conv3x3x3_parameter():
+  fl = jnp.ones((1, 4, 6, 3))
+  mod = cost_volume.VolumeConv3x3x3(5, 3)
+  v = models.module_init(mod, 0, fl, fl)
+  assert v["params"]["kernel"].shape == (3, 3, 3, 6, 5)
+  vol = cost_volume.build_cost_volume(fl * 2, fl, 3)
+  np.testing.assert_allclose(mod.apply(v, fl * 2, fl), layers.Conv3x3x3(5).apply(v, vol),
+                             atol=1e-5)
+
+
 def test_conv_transpose_matches_torch_formula():
   x = jax.random.normal(jax.random.key(7), (1, 2, 3, 4))
   mod = layers.ConvTranspose2x2(5)

@@ -12,8 +12,10 @@ ReLU after it) into one loop. The result is the same sum, bit for bit.
 
 Adopted in the model (commit e53698d): `layers.Conv3x3x3` now sums the taps this way. This
 script keeps the old form as `PadThenSliceConv3x3x3` ("stock" below) and times the lead's
-`CostVolumeRefine` at the CARLA size with the old and the tap-sum `Conv3x3x3`, alternating A/B rounds (the machine is shared: the minimum over rounds
-is the figure to compare), and checks the outputs agree.
+refinement stack (ten `ConvBN3D` on a [B, 16, 72, 128, 64] volume, as `CostVolumeRefine` was
+before its first convolution learned to read the feature maps directly) at the CARLA size with
+the old and the tap-sum `Conv3x3x3`, alternating A/B rounds (the machine is shared: the minimum
+over rounds is the figure to compare), and checks the outputs agree.
 """
 from __future__ import annotations
 
@@ -33,7 +35,6 @@ import numpy as np  # noqa: E402
 from flax import linen as nn  # noqa: E402
 
 from sbevnet_jax.models import layers  # noqa: E402
-from sbevnet_jax.models.cost_volume import CostVolumeRefine  # noqa: E402
 
 STOCK = layers.Conv3x3x3
 
@@ -83,8 +84,24 @@ class TapSumConv3x3x3(nn.Module):
     return tap_sum(y.reshape(b, d, h, w, 3, self.features))
 
 
+class RefineOnVolume(nn.Module):
+  """dres0 (two ConvBN3D) + four residual blocks, all ten convolutions on a volume input."""
+  channels: int = 32
+  n_blocks: int = 4
+
+  @nn.compact
+  def __call__(self, vol, *, train: bool):
+    c = self.channels
+    x = nn.relu(layers.ConvBN3D(c, name="dres0.0")(vol, train=train))
+    x = nn.relu(layers.ConvBN3D(c, name="dres0.2")(x, train=train))
+    for i in range(1, self.n_blocks + 1):
+      y = nn.relu(layers.ConvBN3D(c, name=f"dres{i}.0")(x, train=train))
+      x = layers.ConvBN3D(c, name=f"dres{i}.2")(y, train=train) + x
+    return x
+
+
 def build(train: bool, batch: int):
-  mod = CostVolumeRefine(32, 4)
+  mod = RefineOnVolume(32, 4)
   vol = jax.random.normal(jax.random.key(0), (batch, 16, 72, 128, 64), jnp.float32)
   variables = mod.init(jax.random.key(1), vol[:1, :2, :8, :8], train=False)
   if not train:

@@ -28,7 +28,7 @@ import common as bc  # noqa: E402
 from configs import carla  # noqa: E402
 from sbevnet_jax import models  # noqa: E402
 from sbevnet_jax.models.bev import StereoBEVReduce  # noqa: E402
-from sbevnet_jax.models.cost_volume import CostVolumeRefine, build_cost_volume  # noqa: E402
+from sbevnet_jax.models.cost_volume import CostVolumeRefine  # noqa: E402
 from sbevnet_jax.models.features import FeatureExtractor  # noqa: E402
 from sbevnet_jax.models.unet import BEVSegHead  # noqa: E402
 
@@ -37,7 +37,7 @@ def stage_fns(spec):
   s, dt = spec, jnp.float32
   fe = FeatureExtractor(s.backbone_widths, s.backbone_blocks, s.spp_pools, s.spp_channels,
                         s.lastconv_channels, s.feat_channels, dt)
-  refine = CostVolumeRefine(s.refine_channels, s.refine_blocks, dt)
+  refine = CostVolumeRefine(s.refine_channels, s.refine_blocks, s.max_disp // 4, dt)
   reduce = StereoBEVReduce(s.bev_channels, s.reduce_mode, dt)
   head = BEVSegHead(s.n_classes, s.unet_widths, s.head_res_blocks, dt)
   sub = lambda v, k: {c: v[c][k] for c in v if k in v[c]}
@@ -45,9 +45,8 @@ def stage_fns(spec):
       "feature_extraction (x2 images)": lambda v, x: (
           fe.apply(sub(v, "feature_extraction"), x["left"], train=False),
           fe.apply(sub(v, "feature_extraction"), x["right"], train=False)),
-      "cost volume build": lambda v, x: build_cost_volume(x["feat"], x["feat"], s.max_disp // 4),
-      "cost_vol_refine (10 3-D convs)": lambda v, x: refine.apply(sub(v, "cost_vol_refine"),
-                                                                  x["vol"], train=False),
+      "cost_vol_refine (volume conv + 9 3-D convs)": lambda v, x: refine.apply(
+          sub(v, "cost_vol_refine"), x["feat"], x["feat_r"], train=False),
       "ster_bev_feats (fold, 4 convs, x4)": lambda v, x: reduce.apply(
           sub(v, "ster_bev_feats"), x["refined"], train=False)[0],
       "bev_seg_head (U-Net, res blocks)": lambda v, x: head.apply(sub(v, "bev_seg_head"),
@@ -62,7 +61,7 @@ def inputs(spec):
   r = lambda shape: jax.random.normal(next(k), shape, jnp.float32)
   img = (1, spec.image_h, spec.image_w, 3)
   return {"left": r(img), "right": r(img), "feat": r((1, h4, w4, spec.feat_channels)),
-          "vol": r((1, d4, h4, w4, 2 * spec.feat_channels)),
+          "feat_r": r((1, h4, w4, spec.feat_channels)),
           "refined": r((1, d4, h4, w4, spec.refine_channels)),
           "concat": r((1, n, n, spec.bev_channels + 3 + spec.feat_channels))}
 

@@ -140,7 +140,7 @@ class SBEVNet(nn.Module):
           s.backbone_widths, s.backbone_blocks, s.spp_pools, s.spp_channels,
           s.lastconv_channels, s.feat_channels, dt)
     if s.uses_stereo:
-      self.cost_vol_refine = CostVolumeRefine(s.refine_channels, s.refine_blocks, dt)
+      self.cost_vol_refine = CostVolumeRefine(s.refine_channels, s.refine_blocks, s.max_disp // 4, dt)
       self.ster_bev_feats = StereoBEVReduce(s.bev_channels, s.reduce_mode, dt)
     self.bev_seg_head = BEVSegHead(s.n_classes, s.unet_widths, s.head_res_blocks, dt)
     if s.variant == "cmd":
@@ -157,9 +157,10 @@ class SBEVNet(nn.Module):
     if s.uses_stereo:
       feat_right = self.feature_extraction(batch["right"], train=train)
       aux["feat_right"] = feat_right
-      vol = build_cost_volume(feat_left, feat_right, s.max_disp // 4)
-      aux["cost_volume"] = vol
-      refined = self.cost_vol_refine(vol, train=train)
+      # The refinement reads the volume's first convolution straight from the two feature
+      # maps; the volume itself is an aux output only (jit drops it unless it is returned).
+      aux["cost_volume"] = build_cost_volume(feat_left, feat_right, s.max_disp // 4)
+      refined = self.cost_vol_refine(feat_left, feat_right, train=train)
       aux["cost_refined"] = refined
       prewarp, extra = self.ster_bev_feats(refined, train=train)
       aux.update(extra, bev_stereo_prewarp=prewarp)
