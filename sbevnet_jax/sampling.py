@@ -54,3 +54,79 @@ def resize_bilinear(x, out_h: int, out_w: int, *, align_corners: bool):
   x = x[:, r0] + (x[:, r1] - x[:, r0]) * jnp.asarray(fr, x.dtype)[None, :, None, None]
   c0, c1, fc = _lerp_taps(w, out_w, align_corners)
   return x[:, :, c0] + (x[:, :, c1] - x[:, :, c0]) * jnp.asarray(fc, x.dtype)[None, None, :, None]
+
+
+# --- computing only what a table reads (numpy, static) ------------------------------------
+#
+# A shared table reads few of its source pixels (the stereo table reads ~12% of the
+# [W, max_disp] map at the CARLA config), so the layers that produce that map can run at those
+# pixels alone when nothing else needs the rest (inference: BatchNorm is then a per-pixel
+# affine map). `compact_table` lists the pixels a table reads, `conv3x3_neighbours` gives a
+# 3x3 convolution's input positions for a list of output pixels.
+
+
+def compact_table(idx: np.ndarray, w: np.ndarray, n_src: int):
+  """A shared table restricted to the source pixels it reads.
+
+  Returns (pixels, idx2): `pixels` the sorted flat source indices some tap with a nonzero
+  weight reads, and `idx2` [P, 4] the table's taps as positions in `pixels` (zero-weight taps
+  point at position 0), so `apply_table(src_flat[:, pixels], idx2, w)` equals
+  `apply_table(src, idx, w)` for finite sources.
+  """
+  idx, w = np.asarray(idx), np.asarray(w)
+  if idx.ndim != 2 or idx.shape != w.shape or idx.shape[1] != 4:
+    raise ValueError(f"compact_table needs one shared table idx/w [P, 4]; got {idx.shape}, "
+                     f"{w.shape}")
+  if idx.size and (idx.min() < 0 or idx.max() >= n_src):
+    raise ValueError(f"table indices span [{idx.min()}, {idx.max()}], outside a source of "
+                     f"{n_src} pixels")
+  pixels = np.unique(idx[w != 0]).astype(np.int32)
+  pos = np.zeros(n_src, np.int32)
+  pos[pixels] = np.arange(pixels.size, dtype=np.int32)
+  return pixels, np.where(w != 0, pos[idx], 0).astype(np.int32)
+
+
+def dilate3x3(pixels: np.ndarray, rows: int, cols: int) -> np.ndarray:
+  """Sorted flat indices of `pixels` and their 8-neighbours inside a rows x cols image."""
+  keep = np.zeros((rows + 2, cols + 2), bool)
+  r, c = np.divmod(np.asarray(pixels), cols)
+  for dr in (0, 1, 2):
+    for dc in (0, 1, 2):
+      keep[r + dr, c + dc] = True
+  return np.flatnonzero(keep[1:-1, 1:-1].reshape(-1)).astype(np.int32)
+
+
+def conv3x3_neighbours(out_pixels: np.ndarray, in_pixels: np.ndarray, rows: int, cols: int):
+  """[N, 9] int32: for each output pixel, the positions in `in_pixels` of its 3x3 inputs
+  (order kh, kw as an HWIO kernel), or len(in_pixels) (a zero row) outside the image.
+
+  Every in-image neighbour of an output pixel must be listed in `in_pixels` (sorted).
+  """
+  in_pixels = np.asarray(in_pixels)
+  r, c = np.divmod(np.asarray(out_pixels), cols)
+  out = np.empty((r.size, 9), np.int32)
+  for t, (dr, dc) in enumerate((dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)):
+    rr, cc = r + dr, c + dc
+    inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+    flat = np.where(inside, rr * cols + cc, 0)
+    pos = np.searchsorted(in_pixels, flat)
+    found = inside & (pos < in_pixels.size)
+    found[found] = in_pixels[pos[found]] == flat[found]
+    if np.any(inside & ~found):
+      raise ValueError("conv3x3_neighbours: an output pixel's neighbour is not in in_pixels")
+    out[:, t] = np.where(inside, pos, in_pixels.size)
+  return out
+
+
+def conv3x3_at(x, kernel, nbr):
+  """A 3x3 convolution (HWIO kernel [3, 3, C, O], no bias) at listed pixels only.
+
+  x: [B, S, C] values at the input pixels `nbr` indexes (a zero row is appended for the
+  out-of-image taps); nbr: [N, 9] from `conv3x3_neighbours`. Returns [B, N, O]. One gather
+  of the 3x3 patches and one matrix product.
+  """
+  b, _, c = x.shape
+  o = kernel.shape[-1]
+  flat = jnp.concatenate([x, jnp.zeros((b, 1, c), x.dtype)], axis=1)
+  patches = flat[:, jnp.asarray(nbr)].reshape(b, nbr.shape[0], 9 * c)
+  return patches @ kernel.reshape(9 * c, o).astype(x.dtype)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from configs import common
-from sbevnet_jax import models
-from sbevnet_jax.models import cost_volume, layers
+from sbevnet_jax import geometry, models
+from sbevnet_jax.models import bev, cost_volume, layers
 
 
 def tiny_config(variant="full", n=20, w=64, h=32, max_disp=16, fixed_cam=True):
@@ -112,6 +112,25 @@ def test_per_sample_cameras_equal_fixed_camera_when_identical(full_model):
   out_changed = fwd(m2, b)
   np.testing.assert_allclose(out_changed[0], out_fixed[0], atol=1e-5 * scale)
   assert np.abs(out_changed[1] - out_fixed[1]).max() > 0.1 * scale
+
+
+def test_inference_runs_the_stereo_bev_tail_only_where_the_table_reads(full_model):
+  c, m, v = full_model
+  s = m.spec
+  plan = bev.make_tail_plan(*geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp),
+                            s.image_w, s.max_disp)
+  assert plan.pixels_b.size < plan.nbr_a.shape[0] < s.image_w * s.max_disp
+  # non-trivial running statistics, so the sparse path's BatchNorm is exercised
+  rng = np.random.default_rng(1)
+  v = jax.tree.map(lambda x: x, v)
+  v["batch_stats"] = jax.tree.map(
+      lambda x: jnp.asarray(rng.uniform(0.5, 1.5, x.shape), jnp.float32), v["batch_stats"])
+  aux = jax.jit(lambda b: m.apply(v, b, train=False)[1])(random_batch(c))
+  table = geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp)
+  dense = bev.warp_to_bev(aux["bev_stereo_prewarp"], table, s.n)    # the full map's tail
+  scale = float(np.abs(dense).max())
+  assert scale > 0
+  np.testing.assert_allclose(aux["bev_stereo"], dense, atol=1e-5 * scale)
 
 
 def test_train_mode_updates_batch_stats(full_model):

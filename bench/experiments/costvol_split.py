@@ -16,6 +16,10 @@ fuses into one elementwise pass. The volume itself (9.4M floats) is never materi
 
 This checks the split against `build_cost_volume` + `layers.Conv3x3x3` (same kernel) and times
 both, forward or forward+backward (gradients for the kernel and both feature maps).
+
+Adopted in the model: `models.cost_volume.VolumeConv3x3x3` is this computation (dres0.0 of
+`CostVolumeRefine`). `VolumeInputRefine` below is the refinement as it was before (the volume
+built, then ten `ConvBN3D`), for the whole-model A/B in patched_step.py (`--patch volume_input`).
 """
 from __future__ import annotations
 
@@ -34,8 +38,29 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from flax import linen as nn  # noqa: E402
+
 from sbevnet_jax.models import layers  # noqa: E402
 from sbevnet_jax.models.cost_volume import build_cost_volume  # noqa: E402
+
+
+class VolumeInputRefine(nn.Module):
+  """`CostVolumeRefine` before the split: build the [B, D, H, W, 2C] volume, then 10 ConvBN3D."""
+  channels: int = 32
+  n_blocks: int = 4
+  n_levels: int = 48
+  dtype: object = jnp.float32
+
+  @nn.compact
+  def __call__(self, feat_left, feat_right, *, train: bool):
+    c, dt = self.channels, self.dtype
+    vol = build_cost_volume(feat_left, feat_right, self.n_levels).astype(dt)
+    x = nn.relu(layers.ConvBN3D(c, dt, name="dres0.0")(vol, train=train))
+    x = nn.relu(layers.ConvBN3D(c, dt, name="dres0.2")(x, train=train))
+    for i in range(1, self.n_blocks + 1):
+      y = nn.relu(layers.ConvBN3D(c, dt, name=f"dres{i}.0")(x, train=train))
+      x = layers.ConvBN3D(c, dt, name=f"dres{i}.2")(y, train=train) + x
+    return x
 
 
 def _row_conv(f, k_half):

@@ -3,8 +3,10 @@
   python bench/experiments/patched_step.py --what forward --batch 1 [--rounds 2 --runs 3]
   python bench/experiments/patched_step.py --what train --batch 1 --rounds 1 --runs 2
 
-Alternates the stock model with the patched one (`--patch tap_sum`: `conv3d_taps.py`'s
-`Conv3x3x3`), each timed with bench/speed.py's own `bench_forward` / `bench_train` (so the
+Alternates the stock model with the patched one (`--patch old_pad`: `conv3d_taps.py`'s
+pre-e53698d `Conv3x3x3`; `--patch volume_input`: the refinement that builds the cost volume
+and convolves it, from `costvol_split.py`; `--patch dense_tail`: inference computes the whole
+stereo-BEV map instead of the pixels the stereo table reads), each timed with bench/speed.py's own `bench_forward` / `bench_train` (so the
 same compiled functions the harness times), and reports the minimum median over rounds (the
 machine is shared) plus the CPU-time figures. With `--parity DIR` it also runs the parity
 fixture through the patched model and prints top_seg's max |diff|.
@@ -24,37 +26,45 @@ import sbevnet_jax  # noqa: E402,F401
 import jax  # noqa: E402
 
 import common as bc  # noqa: E402
+import contextlib  # noqa: E402
+
 import conv3d_taps  # noqa: E402
+import costvol_split  # noqa: E402
 import speed  # noqa: E402
 from configs import carla  # noqa: E402
 from sbevnet_jax.models import layers  # noqa: E402
+from sbevnet_jax.models import sbevnet as sbevnet_module  # noqa: E402
 
-# Since e53698d the model's Conv3x3x3 *is* the tap sum; "old_pad" patches the previous form back.
-PATCHES = {"tap_sum": ("Conv3x3x3", conv3d_taps.TapSumConv3x3x3),
-           "old_pad": ("Conv3x3x3", conv3d_taps.PadThenSliceConv3x3x3)}
+# (module, attribute, replacement). The model's Conv3x3x3 is the tap sum since e53698d and its
+# refinement reads the feature maps directly since 71f1cd0; these patch the previous forms back.
+PATCHES = {"tap_sum": (layers, "Conv3x3x3", conv3d_taps.TapSumConv3x3x3),
+           "old_pad": (layers, "Conv3x3x3", conv3d_taps.PadThenSliceConv3x3x3),
+           "volume_input": (sbevnet_module, "CostVolumeRefine", costvol_split.VolumeInputRefine),
+           # no TailPlan: inference computes the whole stereo-BEV map (as before 'sparse tail')
+           "dense_tail": (sbevnet_module, "_tail_plan", lambda *args: None)}
 
 
-def run(what: str, batch: int, runs: int, patched: bool, patch: str) -> dict:
-  name, cls = PATCHES[patch]
-  stock = getattr(layers, name)
-  setattr(layers, name, cls if patched else stock)
+@contextlib.contextmanager
+def patched(patch: str, on: bool = True):
+  module, name, cls = PATCHES[patch]
+  stock = getattr(module, name)
+  setattr(module, name, cls if on else stock)
   try:
+    yield
+  finally:
+    setattr(module, name, stock)
+
+
+def run(what: str, batch: int, runs: int, on: bool, patch: str) -> dict:
+  with patched(patch, on):
     fn = speed.bench_forward if what == "forward" else speed.bench_train
     return fn(carla.get_config(), batch, warmup=1, runs=runs)
-  finally:
-    setattr(layers, name, stock)
 
 
 def parity_with_patch(fixture: str, patch: str) -> float:
   from sbevnet_jax import parity
-  name, cls = PATCHES[patch]
-  stock = getattr(layers, name)
-  setattr(layers, name, cls)
-  try:
-    with jax.default_matmul_precision("highest"):
-      results, _, _ = parity.run(fixture, verbose=False)
-  finally:
-    setattr(layers, name, stock)
+  with patched(patch), jax.default_matmul_precision("highest"):
+    results, _, _ = parity.run(fixture, verbose=False)
   return results["top_seg"][0]
 
 
@@ -70,8 +80,8 @@ def main():
   mm = bc.matmul_gflops()
   best = {}
   for r in range(a.rounds):
-    for label, patched in (("stock", False), (a.patch, True)):
-      rec = run(a.what, a.batch, a.runs, patched, a.patch)
+    for label, on in (("stock", False), (a.patch, True)):
+      rec = run(a.what, a.batch, a.runs, on, a.patch)
       old = best.get(label)
       if old is None or rec["median_s"] < old["median_s"]:
         best[label] = rec

@@ -18,6 +18,7 @@ R_ipm_feat), the latter run only in training (and at init), returned as aux `log
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Mapping, Sequence
 
 import jax
@@ -27,7 +28,7 @@ from flax import linen as nn
 from flax import traverse_util
 
 from sbevnet_jax import geometry
-from sbevnet_jax.models.bev import StereoBEVReduce, warp_to_bev
+from sbevnet_jax.models.bev import StereoBEVReduce, make_tail_plan, warp_to_bev
 from sbevnet_jax.models.cost_volume import CostVolumeRefine, build_cost_volume
 from sbevnet_jax.models.features import FeatureExtractor
 from sbevnet_jax.models.unet import BEVSegHead
@@ -162,9 +163,17 @@ class SBEVNet(nn.Module):
       aux["cost_volume"] = build_cost_volume(feat_left, feat_right, s.max_disp // 4)
       refined = self.cost_vol_refine(feat_left, feat_right, train=train)
       aux["cost_refined"] = refined
-      prewarp, extra = self.ster_bev_feats(refined, train=train)
+      # With a fixed camera the stereo table is static: in inference the last two stereo-BEV
+      # convolutions then run only at the map pixels it reads (`read`, exact); the full
+      # prewarp map stays an aux output (dropped by jit unless returned).
+      plan = _tail_plan(s.camera, s.grid, s.image_w, s.max_disp) if s.fixed_cam else None
+      prewarp, read, extra = self.ster_bev_feats(refined, train=train, plan=plan)
       aux.update(extra, bev_stereo_prewarp=prewarp)
-      aux["bev_stereo"] = warp_to_bev(prewarp, self._stereo_table(batch), s.n)
+      if read is not None:
+        src, table = read, (jnp.asarray(plan.idx), jnp.asarray(plan.w))
+      else:
+        src, table = prewarp, self._stereo_table(batch)
+      aux["bev_stereo"] = warp_to_bev(src, table, s.n)
       head_in.append(aux["bev_stereo"])
     if s.uses_rgb_ipm:
       head_in.append(batch["ipm_rgb"].astype(_DTYPES[s.dtype]))
@@ -190,6 +199,12 @@ class SBEVNet(nn.Module):
     g = geometry.stereo_grid_xnp(batch["cam"].astype(jnp.float32), s.grid, s.image_w,
                                  s.max_disp, jnp)
     return geometry.stereo_table_from_grid(g, s.image_w, s.max_disp, xnp=jnp)
+
+
+@functools.lru_cache(maxsize=16)
+def _tail_plan(camera, grid, image_w: int, max_disp: int):
+  idx, w = geometry.stereo_table(camera, grid, image_w, max_disp)
+  return make_tail_plan(idx, w, image_w, max_disp)
 
 
 def batch_shapes(spec: ModelSpec, batch_size: int) -> dict:

@@ -1,0 +1,63 @@
+"""Sampling tables restricted to the pixels they read, and 3x3 convolutions at listed pixels."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sbevnet_jax import sampling
+
+
+def _random_table(rng, p, n_src, zero_frac=0.3):
+  idx = rng.integers(0, n_src, (p, 4)).astype(np.int32)
+  w = rng.uniform(0, 1, (p, 4)).astype(np.float32)
+  w[rng.uniform(size=(p, 4)) < zero_frac] = 0
+  return idx, w
+
+
+def test_compact_table_reads_the_same_values():
+  rng = np.random.default_rng(0)
+  rows, cols, k = 7, 9, 5
+  idx, w = _random_table(rng, 30, rows * cols)
+  src = rng.standard_normal((2, rows, cols, k)).astype(np.float32)
+  pixels, idx2 = sampling.compact_table(idx, w, rows * cols)
+  assert np.all(np.diff(pixels) > 0)
+  assert set(pixels) == set(idx[w != 0])                        # exactly the pixels read
+  compact = src.reshape(2, -1, k)[:, pixels]
+  np.testing.assert_allclose(sampling.apply_table(compact, idx2, w),
+                             sampling.apply_table(src, idx, w), rtol=1e-6)
+
+
+def test_compact_table_rejects_out_of_range_indices():
+  with pytest.raises(ValueError, match="outside a source of 10 pixels"):
+    sampling.compact_table(np.full((2, 4), 10, np.int32), np.ones((2, 4), np.float32), 10)
+
+
+def test_dilate3x3_closed_form():
+  rows, cols = 5, 6
+  got = sampling.dilate3x3(np.array([0, 2 * cols + 3]), rows, cols)   # a corner, an inner pixel
+  want = {0, 1, cols, cols + 1}
+  want |= {r * cols + c for r in (1, 2, 3) for c in (2, 3, 4)}
+  assert list(got) == sorted(want)
+
+
+@pytest.mark.parametrize("rows,cols", [(6, 5), (3, 8)])
+def test_conv3x3_at_listed_pixels_equals_the_dense_convolution(rows, cols):
+  rng = np.random.default_rng(2)
+  x = rng.standard_normal((2, rows, cols, 3)).astype(np.float32)
+  kernel = rng.standard_normal((3, 3, 3, 4)).astype(np.float32)
+  dense = jax.lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)),
+                                       dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                       precision="highest").reshape(2, -1, 4)
+  out_pixels = np.array([0, cols - 1, cols + 1, rows * cols - 1], np.int32)   # corners + inner
+  # inputs given as the dilated set only, in its compact order
+  in_pixels = sampling.dilate3x3(out_pixels, rows, cols)
+  nbr = sampling.conv3x3_neighbours(out_pixels, in_pixels, rows, cols)
+  assert nbr.shape == (4, 9) and nbr[0, 0] == in_pixels.size   # corner: zero row
+  with jax.default_matmul_precision("highest"):
+    got = sampling.conv3x3_at(jnp.asarray(x.reshape(2, -1, 3)[:, in_pixels]), kernel, nbr)
+  np.testing.assert_allclose(got, dense[:, out_pixels], atol=1e-5)
+
+
+def test_conv3x3_neighbours_refuses_missing_inputs():
+  with pytest.raises(ValueError, match="not in in_pixels"):
+    sampling.conv3x3_neighbours(np.array([7]), np.array([7]), 4, 4)
