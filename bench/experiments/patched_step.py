@@ -6,8 +6,9 @@
 Alternates the stock model with the patched one (`--patch old_pad`: `conv3d_taps.py`'s
 pre-e53698d `Conv3x3x3`; `--patch volume_input`: the refinement that builds the cost volume
 and convolves it, from `costvol_split.py`; `--patch dense_tail`: inference computes the whole
-stereo-BEV map instead of the pixels the stereo table reads), each timed with bench/speed.py's own `bench_forward` / `bench_train` (so the
-same compiled functions the harness times), and reports the minimum median over rounds (the
+stereo-BEV map instead of the pixels the stereo table reads; several joined by commas, e.g.
+`--patch volume_input,dense_tail` = the model as of 404c93f), each timed with bench/speed.py's
+own `bench_forward` / `bench_train` (so the same compiled functions the harness times), and reports the minimum median over rounds (the
 machine is shared) plus the CPU-time figures. With `--parity DIR` it also runs the parity
 fixture through the patched model and prints top_seg's max |diff|.
 """
@@ -46,13 +47,18 @@ PATCHES = {"tap_sum": (layers, "Conv3x3x3", conv3d_taps.TapSumConv3x3x3),
 
 @contextlib.contextmanager
 def patched(patch: str, on: bool = True):
-  module, name, cls = PATCHES[patch]
-  stock = getattr(module, name)
-  setattr(module, name, cls if on else stock)
+  """Applies one patch, or several joined by commas (e.g. `volume_input,dense_tail`)."""
+  saved = []
+  for one in patch.split(","):
+    module, name, cls = PATCHES[one]
+    saved.append((module, name, getattr(module, name)))
+    if on:
+      setattr(module, name, cls)
   try:
     yield
   finally:
-    setattr(module, name, stock)
+    for module, name, stock in reversed(saved):
+      setattr(module, name, stock)
 
 
 def run(what: str, batch: int, runs: int, on: bool, patch: str) -> dict:
@@ -74,9 +80,13 @@ def main():
   p.add_argument("--batch", type=int, default=1)
   p.add_argument("--rounds", type=int, default=2)
   p.add_argument("--runs", type=int, default=3)
-  p.add_argument("--patch", choices=tuple(PATCHES), default="tap_sum")
+  p.add_argument("--patch", default="tap_sum",
+                 help=f"one of {tuple(PATCHES)}, or several joined by commas")
   p.add_argument("--parity", default="")
   a = p.parse_args()
+  unknown = [x for x in a.patch.split(",") if x not in PATCHES]
+  if unknown:
+    p.error(f"unknown --patch {unknown}; known: {tuple(PATCHES)}")
   mm = bc.matmul_gflops()
   best = {}
   for r in range(a.rounds):

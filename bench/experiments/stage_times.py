@@ -27,6 +27,7 @@ import jax.numpy as jnp  # noqa: E402
 import common as bc  # noqa: E402
 from configs import carla  # noqa: E402
 from sbevnet_jax import models  # noqa: E402
+from sbevnet_jax.models import sbevnet as sbevnet_module  # noqa: E402
 from sbevnet_jax.models.bev import StereoBEVReduce  # noqa: E402
 from sbevnet_jax.models.cost_volume import CostVolumeRefine  # noqa: E402
 from sbevnet_jax.models.features import FeatureExtractor  # noqa: E402
@@ -41,14 +42,16 @@ def stage_fns(spec):
   reduce = StereoBEVReduce(s.bev_channels, s.reduce_mode, dt)
   head = BEVSegHead(s.n_classes, s.unet_widths, s.head_res_blocks, dt)
   sub = lambda v, k: {c: v[c][k] for c in v if k in v[c]}
+  plan = sbevnet_module._tail_plan(s.camera, s.grid, s.image_w, s.max_disp)
   return {
       "feature_extraction (x2 images)": lambda v, x: (
           fe.apply(sub(v, "feature_extraction"), x["left"], train=False),
           fe.apply(sub(v, "feature_extraction"), x["right"], train=False)),
       "cost_vol_refine (volume conv + 9 3-D convs)": lambda v, x: refine.apply(
           sub(v, "cost_vol_refine"), x["feat"], x["feat_r"], train=False),
+      # as in inference: the last two convs at the pixels the stereo table reads (TailPlan)
       "ster_bev_feats (fold, 4 convs, x4)": lambda v, x: reduce.apply(
-          sub(v, "ster_bev_feats"), x["refined"], train=False)[0],
+          sub(v, "ster_bev_feats"), x["refined"], train=False, plan=plan)[1],
       "bev_seg_head (U-Net, res blocks)": lambda v, x: head.apply(sub(v, "bev_seg_head"),
                                                                   x["concat"], train=False)[0],
   }

@@ -7,6 +7,11 @@ Data flow (channels-last; B batch, H x W image, N = n_hmap):
   cost_vol_refine (3-D convs, residual)                    --> [B, D, H/4, W/4, 32]
   ster_bev_feats: fold rows into channels, 2-D convs, x4   --> [B, W, max_disp, 256]
   stereo table gather                                      --> R_stereo   [B, N, N, 256]
+
+  (Computed, not materialised: cost_vol_refine's first conv reads F_L and F_R directly, so
+  the volume exists only as the aux `cost_volume`; in inference with a fixed camera the last
+  two ster_bev_feats convs run only at the map pixels the stereo table reads. Both are exact;
+  see cost_volume.VolumeConv3x3x3 and bev.TailPlan.)
   IPM table gather of F_L (table from ipm_m)               --> R_ipm_feat [B, N, N, C]
   head input (variant): [R_stereo ; ipm_rgb ; R_ipm_feat]  --> bev_seg_head --> [B, N, N, K]
 
