@@ -28,6 +28,7 @@ import jax  # noqa: E402
 
 import common as bc  # noqa: E402
 import contextlib  # noqa: E402
+import json  # noqa: E402
 
 import conv3d_taps  # noqa: E402
 import costvol_split  # noqa: E402
@@ -83,6 +84,7 @@ def main():
   p.add_argument("--patch", default="tap_sum",
                  help=f"one of {tuple(PATCHES)}, or several joined by commas")
   p.add_argument("--parity", default="")
+  p.add_argument("--json", default="", help="write both records and the ratio here")
   a = p.parse_args()
   unknown = [x for x in a.patch.split(",") if x not in PATCHES]
   if unknown:
@@ -101,8 +103,16 @@ def main():
   print(f"{a.what} batch {a.batch}: stock {s['median_s']:.3f} s -> {a.patch} {f['median_s']:.3f} s "
         f"({f['median_s'] / s['median_s']:.3f}x wall, "
         f"{f['cpu_median_s'] / s['cpu_median_s']:.3f}x CPU time); matmul {mm['gflops']} GFLOP/s")
+  out = {"what": a.what, "batch": a.batch, "patch": a.patch, "rounds": a.rounds, "runs": a.runs,
+         "stock": s, "patched": f, "ratio_wall": round(f["median_s"] / s["median_s"], 4),
+         "ratio_cpu": round(f["cpu_median_s"] / s["cpu_median_s"], 4),
+         "matmul_f32_2048": mm, "load_avg": bc.load_avg()} | bc.device_info()
   if a.parity:
-    print(f"parity top_seg max |diff| with {a.patch}: {parity_with_patch(a.parity, a.patch):.3e}")
+    out["parity_top_seg_patched"] = parity_with_patch(a.parity, a.patch)
+    print(f"parity top_seg max |diff| with {a.patch}: {out['parity_top_seg_patched']:.3e}")
+  if a.json:
+    with open(a.json, "w") as fh:
+      json.dump(out, fh, indent=1, default=str)
 
 
 if __name__ == "__main__":

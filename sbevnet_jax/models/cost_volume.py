@@ -49,11 +49,16 @@ def build_cost_volume(feat_left, feat_right, n_levels: int):
 
 
 def _row_taps(f, k_half, dtype):
-  """[B, H, W, C] x [3 kd, 3 kh, 3 kw, C, O] -> [B, H, W, 3 kd, 3 kw, O]."""
+  """[B, H, W, C] x [3 kd, 3 kh, 3 kw, C, O] -> [B, H, W, 3 kd, 3 kw, O] in float32.
+
+  Computed in `dtype`, returned in float32 so that the 18-term sums below accumulate in
+  float32 under bf16 too (a 3-D convolution accumulates all its terms before rounding).
+  """
   kd, kh, kw, c, o = k_half.shape
   k = jnp.transpose(k_half, (1, 3, 0, 2, 4)).reshape(kh, 1, c, kd * kw * o)
   y = jax.lax.conv_general_dilated(f.astype(dtype), k.astype(dtype), (1, 1), ((1, 1), (0, 0)),
-                                   dimension_numbers=("NHWC", "HWIO", "NHWC"))
+                                   dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                   preferred_element_type=jnp.float32)
   b, h, w, _ = y.shape
   return y.reshape(b, h, w, kd, kw, o)
 
@@ -133,7 +138,7 @@ def volume_conv3x3x3(feat_left, feat_right, kernel, n_levels: int, dtype=jnp.flo
     raise ValueError(f"kernel {kernel.shape} does not take 2 x {c} feature channels")
   pl = _row_taps(feat_left, kernel[:, :, :, :c], dtype)
   pr = _row_taps(feat_right, kernel[:, :, :, c:], dtype)
-  return _assemble(pl, pr, n_levels)
+  return _assemble(pl, pr, n_levels).astype(dtype)
 
 
 class VolumeConv3x3x3(nn.Module):
