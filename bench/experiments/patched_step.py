@@ -29,6 +29,8 @@ import jax  # noqa: E402
 import common as bc  # noqa: E402
 import contextlib  # noqa: E402
 import json  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
 
 import conv3d_taps  # noqa: E402
 import costvol_split  # noqa: E402
@@ -68,6 +70,41 @@ def run(what: str, batch: int, runs: int, on: bool, patch: str) -> dict:
     return fn(carla.get_config(), batch, warmup=1, runs=runs)
 
 
+def compiled_forward(batch: int, on: bool, patch: str):
+  """The compiled inference function of the stock or patched model, ready to call."""
+  from sbevnet_jax import inference, models
+  with patched(patch, on):                  # tracing happens here, under the patch
+    config = carla.get_config()
+    model = models.build_model(config)
+    variables = jax.device_put(models.init_variables(model, 0, config))
+    inputs = bc.random_batch(model.spec, batch)
+    x = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
+    compiled, _ = bc.compile_timed(inference.make_predict_fn(config), variables, x)
+  return lambda: compiled(variables, x)
+
+
+def interleaved(batch: int, pairs: int, patch: str) -> dict:
+  """Alternates single calls (stock, patched, patched, stock, ...) and returns the per-pair
+  time ratios patched / stock. The host's speed drifts over tens of seconds, so comparing
+  neighbouring calls cancels it where comparing rounds of several calls does not."""
+  fns = {"stock": compiled_forward(batch, False, patch), "patched": compiled_forward(batch, True, patch)}
+  for f in fns.values():
+    bc.block(f())                           # warm-up
+  times = {"stock": [], "patched": []}
+  for i in range(pairs):
+    order = ("stock", "patched") if i % 2 == 0 else ("patched", "stock")
+    for name in order:
+      t0 = time.perf_counter()
+      bc.block(fns[name]())
+      times[name].append(time.perf_counter() - t0)
+  ratios = sorted(p / s for p, s in zip(times["patched"], times["stock"]))
+  q = lambda f: ratios[min(len(ratios) - 1, int(f * len(ratios)))]
+  return {"pairs": pairs, "times_stock": [round(t, 4) for t in times["stock"]],
+          "times_patched": [round(t, 4) for t in times["patched"]],
+          "ratio_median": round(statistics.median(ratios), 4),
+          "ratio_q25": round(q(0.25), 4), "ratio_q75": round(q(0.75), 4)}
+
+
 def parity_with_patch(fixture: str, patch: str) -> float:
   from sbevnet_jax import parity
   with patched(patch), jax.default_matmul_precision("highest"):
@@ -85,11 +122,28 @@ def main():
                  help=f"one of {tuple(PATCHES)}, or several joined by commas")
   p.add_argument("--parity", default="")
   p.add_argument("--json", default="", help="write both records and the ratio here")
+  p.add_argument("--interleave", type=int, default=0,
+                 help="forward only: N pairs of single calls alternating stock and patched, "
+                 "per-pair ratios (instead of rounds)")
   a = p.parse_args()
   unknown = [x for x in a.patch.split(",") if x not in PATCHES]
   if unknown:
     p.error(f"unknown --patch {unknown}; known: {tuple(PATCHES)}")
   mm = bc.matmul_gflops()
+  if a.interleave:
+    if a.what != "forward":
+      p.error("--interleave times the forward only")
+    out = {"what": a.what, "batch": a.batch, "patch": a.patch,
+           **interleaved(a.batch, a.interleave, a.patch), "matmul_f32_2048": mm,
+           "load_avg": bc.load_avg()} | bc.device_info()
+    print(f"forward batch {a.batch}, {a.interleave} interleaved pairs: {a.patch} / stock = "
+          f"{out['ratio_median']:.3f} (quartiles {out['ratio_q25']:.3f}-{out['ratio_q75']:.3f}); "
+          f"stock median {statistics.median(out['times_stock']):.3f} s, patched "
+          f"{statistics.median(out['times_patched']):.3f} s")
+    if a.json:
+      with open(a.json, "w") as fh:
+        json.dump(out, fh, indent=1, default=str)
+    return
   best = {}
   for r in range(a.rounds):
     for label, on in (("stock", False), (a.patch, True)):
