@@ -119,17 +119,17 @@ def tiny_model(c: ml_collections.ConfigDict) -> None:
   c.model.cmd_k = 4
 
 
-def make_smoke(c: ml_collections.ConfigDict) -> None:
+def make_smoke(c: ml_collections.ConfigDict, scale: float = 0.25) -> None:
   """Shrinks a config so a whole train/eval run finishes in about a minute on a CPU: tiny
-  widths, images at 1/4 size, and a dozen synthetic samples rendered in this config's
-  geometry (so `configs/carla.py:smoke` runs without the authors' data)."""
+  widths, images at `scale` (1/4) of their size, and a dozen synthetic samples rendered in
+  this config's geometry (so `configs/carla.py:smoke` runs without the authors' data)."""
   tiny_model(c)
   c.name = f"{c.name}_smoke"
   c.data.dataset_json = f"data/{c.name}/dataset.json"
   c.data.generate_if_missing = True
   c.data.synthetic = ml_collections.ConfigDict(dict(num_train=12, num_test=3, seed=0,
                                                     supersample=1))
-  s = 0.25
+  s = scale
   g = c.geometry
   g.image_w, g.image_h = int(g.image_w * s) // 4 * 4, int(g.image_h * s) // 4 * 4
   g.f, g.cx, g.cy = g.f * s, g.cx * s, g.cy * s

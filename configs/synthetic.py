@@ -73,20 +73,7 @@ def get_config(arg=None) -> ml_collections.ConfigDict:
 
 
 def smoke(c: ml_collections.ConfigDict) -> None:
-  """Tiny model, 12 tiny samples in their own folder, one epoch of 4 steps."""
-  common.tiny_model(c)
-  c.name = "synthetic_smoke"
-  c.data.dataset_json = "data/synthetic_smoke/dataset.json"
-  c.data.synthetic = ml_collections.ConfigDict(dict(num_train=12, num_test=3, seed=0,
-                                                    supersample=1))
-  g = c.geometry
-  g.image_w, g.image_h = 96, 56
-  g.f = 179.2531 * 96 / 512
-  g.cx, g.cy = 48.0, 28.0
-  g.max_disp = 16
-  g.n_hmap = 32
-  c.optim.num_epochs = 1
+  """Tiny model, 12 tiny samples (96x56) in their own folder, one epoch of 4 steps."""
+  common.make_smoke(c, scale=0.5)
   c.train.log_every = 1
-  c.train.checkpoint_every = 2
-  c.train.check_degenerate = False
   c.train.log_images = 1

@@ -27,7 +27,6 @@ import dataclasses
 import functools
 import json
 import os
-import shutil
 import time
 from typing import Any, Callable, Iterator, Mapping, Sequence
 

@@ -81,3 +81,45 @@ def fake_config(**train):
   for k, v in train.items():
     c.train[k] = v
   return c
+
+
+# --- a tiny real model saved as run dirs, and a tiny synthetic test split (entry-point tests)
+
+
+def tiny_run_config():
+  """The real architecture at tiny widths, 64x32 images, a 16x16 BEV grid."""
+  c = common.base_config()
+  common.tiny_model(c)
+  c.name = "tiny"
+  g = c.geometry
+  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
+  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
+  c.eval.distance_bins_m = (10.0, 20.0, 30.0)
+  return c
+
+
+def tiny_runs(root, c, seeds=(0,)):
+  """Renders a 3-sample test split into root/data (sets c.data.dataset_json) and saves one
+  initialised model as root/runs/ckpt_<seed> for each seed (the same weights in each).
+  Returns (variables, run dirs). Call under `fast_compile()`."""
+  from sbevnet_jax import checkpoints, models
+  from sbevnet_jax.data import synthetic
+  c.data.dataset_json = synthetic.generate(str(root / "data"), num_train=0, num_test=3,
+                                           geometry=c.geometry, workers=0, progress=False,
+                                           supersample=1)
+  variables = models.init_variables(models.build_model(c), jax.random.key(0), c)
+  dirs = [checkpoints.save_for_inference(str(root / "runs" / f"ckpt_{s}"), c, variables)
+          for s in seeds]
+  return variables, dirs
+
+
+class fast_compile:
+  """Context manager: `jax_disable_most_optimizations` on (compile speed only), restored after."""
+
+  def __enter__(self):
+    self.old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    return self
+
+  def __exit__(self, *exc):
+    jax.config.update("jax_disable_most_optimizations", self.old)

@@ -2,45 +2,28 @@
 import json
 import os
 
-import jax
 import numpy as np
 import pytest
 from PIL import Image
 
 import evaluate
-from configs import common
 from sbevnet_jax import checkpoints, eval_lib, models, viz
-from sbevnet_jax.data import authors_format, synthetic
+import fakes
 
 
 def tiny_config():
-  c = common.base_config()
-  common.tiny_model(c)
-  c.name = "tiny"
-  g = c.geometry
-  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
+  c = fakes.tiny_run_config()
   c.eval.batch_size = 2
-  c.eval.distance_bins_m = (10.0, 20.0, 30.0)
   return c
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-  old = jax.config.read("jax_disable_most_optimizations")
-  jax.config.update("jax_disable_most_optimizations", True)   # compile speed only
-  root = tmp_path_factory.mktemp("eval")
-  c = tiny_config()
-  c.data.dataset_json = synthetic.generate(str(root / "data"), num_train=0, num_test=3,
-                                           geometry=c.geometry, workers=0, progress=False,
-                                           supersample=1)
-  model = models.build_model(c)
-  variables = models.init_variables(model, jax.random.key(0), c)
-  dirs = [str(root / "runs" / f"ckpt_{s}") for s in (0, 1)]
-  for d in dirs:                                   # two copies of one model
-    checkpoints.save_for_inference(d, c, variables)
-  yield c, model, variables, dirs, root
-  jax.config.update("jax_disable_most_optimizations", old)
+  with fakes.fast_compile():
+    root = tmp_path_factory.mktemp("eval")
+    c = tiny_config()
+    variables, dirs = fakes.tiny_runs(root, c, seeds=(0, 1))   # two copies of one model
+    yield c, models.build_model(c), variables, dirs, root
 
 
 def test_normalise_argv():

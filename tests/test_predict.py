@@ -5,41 +5,22 @@ import os
 import shutil
 
 import cv2
-import jax
 import numpy as np
 import pytest
 from PIL import Image
 
 import predict
-from configs import common
-from sbevnet_jax import checkpoints, eval_lib, geometry, inference, models, predict_lib, viz
-from sbevnet_jax.data import synthetic
-
-
-def tiny_config():
-  c = common.base_config()
-  common.tiny_model(c)
-  c.name = "tiny"
-  g = c.geometry
-  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
-  c.eval.distance_bins_m = (10.0, 20.0, 30.0)
-  return c
+from sbevnet_jax import eval_lib, geometry, inference, predict_lib, viz
+import fakes
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-  old = jax.config.read("jax_disable_most_optimizations")
-  jax.config.update("jax_disable_most_optimizations", True)   # compile speed only
-  root = tmp_path_factory.mktemp("predict")
-  c = tiny_config()
-  c.data.dataset_json = synthetic.generate(str(root / "data"), num_train=0, num_test=3,
-                                           geometry=c.geometry, workers=0, progress=False,
-                                           supersample=1)
-  variables = models.init_variables(models.build_model(c), jax.random.key(0), c)
-  run_dir = checkpoints.save_for_inference(str(root / "runs" / "ckpt_0"), c, variables)
-  yield c, variables, run_dir, root, str(root / "data" / "test")
-  jax.config.update("jax_disable_most_optimizations", old)
+  with fakes.fast_compile():
+    root = tmp_path_factory.mktemp("predict")
+    c = fakes.tiny_run_config()
+    variables, (run_dir,) = fakes.tiny_runs(root, c)
+    yield c, variables, run_dir, root, str(root / "data" / "test")
 
 
 def run_cli(*args):

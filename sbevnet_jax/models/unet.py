@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from sbevnet_jax.models.layers import (ConvBN, ConvTranspose2x2, ResBlock2D, batch_norm, conv2d,
+from sbevnet_jax.models.layers import (ConvTranspose2x2, ResBlock2D, batch_norm, conv2d,
                                        max_pool_2x2, pad_replicate_to)
 
 
