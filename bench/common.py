@@ -96,6 +96,26 @@ def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int, desc: str | Non
   return times
 
 
+def best_of_rounds(fns: dict[str, Callable[[], Any]], *, rounds: int, runs: int,
+                   unit: str = "s") -> tuple[dict, dict]:
+  """Alternating A/B(/C...) timing for the prototypes in bench/experiments/: `rounds` rounds,
+  each calling every (already compiled) fn `runs` times in turn. Returns the minimum wall and
+  CPU seconds per name; prints the running minima after each round (in `unit`, s or ms)."""
+  best = {n: float("inf") for n in fns}
+  best_cpu = dict(best)
+  scale = 1e3 if unit == "ms" else 1.0
+  for r in range(rounds):
+    for name, fn in fns.items():
+      cpu = []
+      wall = time_calls(fn, warmup=0, runs=runs, cpu_out=cpu)
+      best[name] = min(best[name], min(wall))
+      best_cpu[name] = min(best_cpu[name], min(cpu))
+    print(f"round {r}: " + ", ".join(f"{n} {t * scale:.4g} {unit} (cpu {best_cpu[n] * scale:.4g})"
+                                     for n, t in best.items()),
+          f"(load {os.getloadavg()[0]:.1f})", flush=True)
+  return best, best_cpu
+
+
 def summarize(times: Sequence[float], cpu: Sequence[float] = ()) -> dict:
   out = {"median_s": round(statistics.median(times), 5), "min_s": round(min(times), 5),
          "max_s": round(max(times), 5), "runs": len(times),

@@ -78,16 +78,23 @@ def default_batch(config, what: str) -> int:
   return 1 if what == "forward" else int(config.optim.batch_size)
 
 
-def bench_forward(config, batch_size: int, *, warmup: int, runs: int) -> dict:
-  """The jit-compiled inference function (`make_predict_fn`) on a random batch."""
+def compile_forward(config, batch_size: int):
+  """The jit-compiled inference function (`make_predict_fn`) on a random batch:
+  (call() -> log-probabilities, compiled, compile seconds)."""
   from sbevnet_jax import inference, models
   model = models.build_model(config)
   variables = jax.device_put(models.init_variables(model, 0, config))
   inputs = bc.random_batch(model.spec, batch_size)
   batch = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
   compiled, compile_s = bc.compile_timed(inference.make_predict_fn(config), variables, batch)
+  return (lambda: compiled(variables, batch)), compiled, compile_s
+
+
+def bench_forward(config, batch_size: int, *, warmup: int, runs: int) -> dict:
+  """The jit-compiled inference function (`make_predict_fn`) on a random batch."""
+  call, compiled, compile_s = compile_forward(config, batch_size)
   cpu, paired = [], _paired()
-  times = bc.time_calls(lambda: compiled(variables, batch), warmup=warmup, runs=runs,
+  times = bc.time_calls(call, warmup=warmup, runs=runs,
                         desc=f"forward b{batch_size}", cpu_out=cpu, between=paired)
   rec = _timing_record(compiled, compile_s, times, cpu)
   rec["_paired_rates"] = paired.rates if paired else []

@@ -7,6 +7,7 @@ import pytest
 from configs import common
 from sbevnet_jax import geometry, models
 from sbevnet_jax.models import bev, cost_volume, layers
+from sbevnet_jax.models import sbevnet as sbevnet_module
 
 
 def tiny_config(variant="full", n=20, w=64, h=32, max_disp=16, fixed_cam=True):
@@ -131,6 +132,28 @@ def test_inference_runs_the_stereo_bev_tail_only_where_the_table_reads(full_mode
   scale = float(np.abs(dense).max())
   assert scale > 0
   np.testing.assert_allclose(aux["bev_stereo"], dense, atol=1e-5 * scale)
+
+
+def test_inference_takes_the_sparse_tail(full_model, monkeypatch):
+  """The log-probabilities-only forward computes fewer FLOPs than with the dense tail (so the
+  sparse path is the one used, and jit drops the unused full map)."""
+  c, m, v = full_model
+  b = random_batch(c)
+
+  def flops():
+    ca = jax.jit(lambda b: m.apply(v, b, train=False)[0]).lower(b).compile().cost_analysis()
+    return float((ca[0] if isinstance(ca, (list, tuple)) else ca)["flops"])
+
+  sparse = flops()
+  monkeypatch.setattr(sbevnet_module, "_tail_plan", lambda *args: None)
+  dense = flops()
+  s = m.spec
+  plan = bev.make_tail_plan(*geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp),
+                            s.image_w, s.max_disp)
+  # the two tail convs' saving: (map pixels - pixels computed) x 9 x C x C x 2 FLOPs each
+  ch = s.bev_channels
+  saved = (2 * s.image_w * s.max_disp - plan.nbr_a.shape[0] - plan.pixels_b.size) * 9 * ch * ch * 2
+  assert dense - sparse > 0.5 * saved
 
 
 def test_train_mode_updates_batch_stats(full_model):

@@ -22,10 +22,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, ROOT)
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
 import sbevnet_jax  # noqa: E402,F401
 
@@ -34,18 +33,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import linen as nn  # noqa: E402
 
+import common as bc  # noqa: E402
+
 from sbevnet_jax.models import layers  # noqa: E402
 
 STOCK = layers.Conv3x3x3
-
-
-def tap_sum(y):
-  """[B, D, H, W, 3, C] per-tap outputs -> [B, D, H, W, C]: out[d] = y0[d-1] + y1[d] + y2[d+1]."""
-  zero = jnp.zeros((), y.dtype)
-  cfg = lambda lo, hi: [(0, 0, 0), (lo, hi, 0)] + [(0, 0, 0)] * (y.ndim - 3)
-  below = jax.lax.pad(y[:, :-1, ..., 0, :], zero, cfg(1, 0))    # y0[d-1], zero at d = 0
-  above = jax.lax.pad(y[:, 1:, ..., 2, :], zero, cfg(0, 1))     # y2[d+1], zero at d = D-1
-  return below + y[:, :, ..., 1, :] + above
 
 
 class PadThenSliceConv3x3x3(nn.Module):
@@ -67,21 +59,8 @@ class PadThenSliceConv3x3x3(nn.Module):
     return y[:, 0:d, ..., 0, :] + y[:, 1:d + 1, ..., 1, :] + y[:, 2:d + 2, ..., 2, :]
 
 
-class TapSumConv3x3x3(nn.Module):
-  """`layers.Conv3x3x3` with `tap_sum` instead of pad-then-slice (same parameter)."""
-  features: int
-  dtype: object = jnp.float32
-
-  @nn.compact
-  def __call__(self, x):
-    b, d, h, w, c = x.shape
-    kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, 3, c, self.features),
-                        jnp.float32)
-    k2 = jnp.transpose(kernel, (1, 2, 3, 0, 4)).reshape(3, 3, c, 3 * self.features)
-    y = jax.lax.conv_general_dilated(
-        x.reshape(b * d, h, w, c).astype(self.dtype), k2.astype(self.dtype), (1, 1),
-        ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    return tap_sum(y.reshape(b, d, h, w, 3, self.features))
+# The tap-sum form is the model's own since e53698d.
+TapSumConv3x3x3 = layers.Conv3x3x3
 
 
 class RefineOnVolume(nn.Module):
@@ -115,16 +94,6 @@ def build(train: bool, batch: int):
   return (lambda v, x: g(v["params"], x)), variables, vol
 
 
-def timed(fn, variables, vol, runs: int) -> tuple[float, object]:
-  out = jax.block_until_ready(fn(variables, vol))            # compile
-  best = float("inf")
-  for _ in range(runs):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(variables, vol))
-    best = min(best, time.perf_counter() - t0)
-  return best, out
-
-
 def main():
   p = argparse.ArgumentParser()
   p.add_argument("--batch", type=int, default=1)
@@ -139,14 +108,10 @@ def main():
     jax.block_until_ready(fn(v, vol))      # trace + compile now, while the class is patched
     fns[name] = (fn, v, vol)
   layers.Conv3x3x3 = STOCK
-  best = {k: float("inf") for k in fns}
-  outs = {}
-  for r in range(a.rounds):
-    for name, (fn, v, vol) in fns.items():
-      t, outs[name] = timed(fn, v, vol, a.runs)
-      best[name] = min(best[name], t)
-    print(f"round {r}: " + ", ".join(f"{k} {v:.3f} s" for k, v in best.items()),
-          f"(load {os.getloadavg()[0]:.1f})", flush=True)
+  outs = {name: jax.block_until_ready(fn(v, vol)) for name, (fn, v, vol) in fns.items()}
+  best, _ = bc.best_of_rounds({name: (lambda fn=fn, v=v, vol=vol: fn(v, vol))
+                               for name, (fn, v, vol) in fns.items()},
+                              rounds=a.rounds, runs=a.runs)
   diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
              for x, y in zip(jax.tree.leaves(outs["stock"]), jax.tree.leaves(outs["tap_sum"])))
   print(f"{'train' if a.train else 'forward'} batch {a.batch}: stock {best['stock']:.3f} s, "

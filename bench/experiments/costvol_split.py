@@ -1,6 +1,6 @@
 """Prototype: the first refinement convolution without building the cost volume.
 
-  python bench/experiments/costvol_split.py [--train] [--rounds 2]
+  python bench/experiments/costvol_split.py [--train] [--autodiff] [--rounds 2]
 
 Level l of the concatenation volume is [F_L(u), F_R(u - l)] at columns u >= l and zero
 elsewhere, so the first 3x3x3 convolution (2C -> O, padding 1) splits exactly into the kernel's
@@ -27,10 +27,9 @@ import argparse
 import functools
 import os
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, ROOT)
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
 import sbevnet_jax  # noqa: E402,F401
 
@@ -38,9 +37,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+import common as bc  # noqa: E402
+
 from flax import linen as nn  # noqa: E402
 
-from sbevnet_jax.models import layers  # noqa: E402
+from sbevnet_jax.models import cost_volume, layers  # noqa: E402
 from sbevnet_jax.models.cost_volume import build_cost_volume  # noqa: E402
 
 
@@ -63,89 +64,18 @@ class VolumeInputRefine(nn.Module):
     return x
 
 
-def _row_conv(f, k_half):
-  """[B, H, W, C] x [3 (kd), 3 (kh), 3 (kw), C, O] -> [B, H, W, 3, 3, O] (kd, kw taps)."""
-  kd, kh, kw, c, o = k_half.shape
-  k = jnp.transpose(k_half, (1, 3, 0, 2, 4)).reshape(kh, 1, c, kd * kw * o)
-  y = jax.lax.conv_general_dilated(f, k, (1, 1), ((1, 1), (0, 0)),
-                                   dimension_numbers=("NHWC", "HWIO", "NHWC"))
-  b, h, w, _ = y.shape
-  return y.reshape(b, h, w, kd, kw, o)
-
-
-def _shift_w(p, s: int):
-  """q[..., u, :] = p[..., u - s, :] (zeros where u - s is outside [0, W)); p is [B, H, W, O]."""
-  w = p.shape[2]
-  if s >= w or -s >= w:
-    return jnp.zeros_like(p)
-  if s >= 0:
-    return jnp.pad(p[:, :, :w - s], ((0, 0), (0, 0), (s, 0), (0, 0)))
-  return jnp.pad(p[:, :, -s:], ((0, 0), (0, 0), (0, -s), (0, 0)))
-
-
-def _taps(n_levels: int, w: int):
-  """Static (d, kd, kw, shift_left, shift_right, l) for every term of the masked tap sum."""
-  for d in range(n_levels):
-    for kd in range(3):
-      l = d + kd - 1
-      if 0 <= l < n_levels:
-        for kw in range(3):
-          yield d, kd, kw, 1 - kw, l - kw + 1, l
-
-
-def _masks(w: int, kw: int, l: int):
-  cols = jnp.arange(w)[None, None, :, None]
-  v = cols + kw - 1                                             # the volume column read
-  return v >= l, (v >= l) & (v < w)
-
-
-def _assemble_fwd_impl(pl, pr, n_levels: int):
-  """[B, H, W, 3, 3, O] per-tap row convolutions -> [B, D, H, W, O] masked, shifted sums."""
-  w = pl.shape[2]
-  levels = [0.0] * n_levels
-  for d, kd, kw, sl, sr, l in _taps(n_levels, w):
-    keep_l, keep_r = _masks(w, kw, l)
-    levels[d] = (levels[d] + jnp.where(keep_l, _shift_w(pl[:, :, :, kd, kw], sl), 0)
-                 + jnp.where(keep_r, _shift_w(pr[:, :, :, kd, kw], sr), 0))
-  return jnp.stack(levels, axis=1)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _assemble(pl, pr, n_levels):
-  return _assemble_fwd_impl(pl, pr, n_levels)
-
-
-def _assemble_fwd(pl, pr, n_levels):
-  return _assemble_fwd_impl(pl, pr, n_levels), pl.shape
-
-
-def _assemble_bwd(n_levels, shape, g):
-  """The adjoint: the same masked shifts run backwards (shift by -s), summed per tap."""
-  w = shape[2]
-  dl = [[0.0] * 3 for _ in range(3)]
-  dr = [[0.0] * 3 for _ in range(3)]
-  for d, kd, kw, sl, sr, l in _taps(n_levels, w):
-    keep_l, keep_r = _masks(w, kw, l)
-    gd = g[:, d]
-    dl[kd][kw] = dl[kd][kw] + _shift_w(jnp.where(keep_l, gd, 0), -sl)
-    dr[kd][kw] = dr[kd][kw] + _shift_w(jnp.where(keep_r, gd, 0), -sr)
-  zero = jnp.zeros(shape[:3] + shape[5:], g.dtype)
-  stack = lambda t: jnp.stack([jnp.stack([t[a][b] if not isinstance(t[a][b], float) else zero
-                                          for b in range(3)], 3) for a in range(3)], 3)
-  return stack(dl), stack(dr)
-
-
-_assemble.defvjp(_assemble_fwd, _assemble_bwd)
-
-
 def first_conv_split(feat_l, feat_r, kernel, n_levels: int, custom_grad: bool = True):
-  """== Conv3x3x3(kernel)(build_cost_volume(feat_l, feat_r, n_levels)); [B, D, H, W, O]."""
-  c = feat_l.shape[-1]
-  pl = _row_conv(feat_l, kernel[:, :, :, :c])                   # (B, H, W, kd, kw, O)
-  pr = _row_conv(feat_r, kernel[:, :, :, c:])
+  """== Conv3x3x3(kernel)(build_cost_volume(feat_l, feat_r, n_levels)); [B, D, H, W, O].
+
+  The model's `cost_volume.volume_conv3x3x3`; with `custom_grad=False` the same sums without
+  the hand-written adjoint (autodiff differentiates the unrolled sum), for the comparison.
+  """
   if custom_grad:
-    return _assemble(pl, pr, n_levels)
-  return _assemble_fwd_impl(pl, pr, n_levels)
+    return cost_volume.volume_conv3x3x3(feat_l, feat_r, kernel, n_levels)
+  c = feat_l.shape[-1]
+  pl = cost_volume._row_taps(feat_l, kernel[:, :, :, :c], feat_l.dtype)
+  pr = cost_volume._row_taps(feat_r, kernel[:, :, :, c:], feat_l.dtype)
+  return cost_volume._assemble_impl(pl, pr, n_levels)
 
 
 def stock_first_conv(feat_l, feat_r, kernel, n_levels: int):
@@ -159,6 +89,8 @@ def main():
   p.add_argument("--rounds", type=int, default=2)
   p.add_argument("--runs", type=int, default=2)
   p.add_argument("--small", action="store_true", help="tiny shapes (a quick exactness check)")
+  p.add_argument("--autodiff", action="store_true",
+                 help="split without the hand-written adjoint (autodiff's backward)")
   a = p.parse_args()
   b, h, w, c, o, dl = (1, 8, 24, 4, 5, 6) if a.small else (1, 72, 128, 32, 32, 16)
   k = iter(jax.random.split(jax.random.key(0), 3))
@@ -166,7 +98,8 @@ def main():
   fr = jax.random.normal(next(k), (b, h, w, c))
   kern = jax.random.normal(next(k), (3, 3, 3, 2 * c, o)) / np.sqrt(27 * 2 * c)
   fns = {}
-  for name, f in (("stock", stock_first_conv), ("split", first_conv_split)):
+  split = functools.partial(first_conv_split, custom_grad=not a.autodiff)
+  for name, f in (("stock", stock_first_conv), ("split", split)):
     if a.train:
       loss = lambda fl, fr, kern, f=f: jnp.sum(jnp.sin(f(fl, fr, kern, dl)))
       fns[name] = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
@@ -176,15 +109,8 @@ def main():
   diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
              for x, y in zip(jax.tree.leaves(outs["stock"]), jax.tree.leaves(outs["split"])))
   scale = max(float(np.max(np.abs(np.asarray(x)))) for x in jax.tree.leaves(outs["stock"]))
-  best = {n: float("inf") for n in fns}
-  for r in range(a.rounds):
-    for n, f in fns.items():
-      for _ in range(a.runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(fl, fr, kern))
-        best[n] = min(best[n], time.perf_counter() - t0)
-    print(f"round {r}: " + ", ".join(f"{n} {t:.4f} s" for n, t in best.items()),
-          f"(load {os.getloadavg()[0]:.1f})", flush=True)
+  best, _ = bc.best_of_rounds({n: (lambda f=f: f(fl, fr, kern)) for n, f in fns.items()},
+                             rounds=a.rounds, runs=a.runs)
   print(f"{'forward+backward' if a.train else 'forward'} first refinement conv "
         f"[{b},{dl},{h},{w},{2 * c}] -> {o}: stock (volume + conv) {best['stock']:.4f} s, split "
         f"{best['split']:.4f} s ({best['split'] / best['stock']:.2f}x); max |diff| {diff:.2e} "

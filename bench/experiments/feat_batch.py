@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
@@ -30,6 +29,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+import common as bc  # noqa: E402
 from configs import carla  # noqa: E402
 from sbevnet_jax import models  # noqa: E402
 from sbevnet_jax.models.features import FeatureExtractor  # noqa: E402
@@ -62,17 +62,8 @@ def main():
   outs = {n: jax.block_until_ready(f(fv, left, right)) for n, f in fns.items()}
   diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
              for x, y in zip(outs["two_calls"], outs["one_batch"]))
-  best = {n: float("inf") for n in fns}
-  best_cpu = {n: float("inf") for n in fns}
-  for r in range(a.rounds):
-    for n, f in fns.items():
-      for _ in range(a.runs):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(f(fv, left, right))
-        best[n] = min(best[n], time.perf_counter() - t0)
-        best_cpu[n] = min(best_cpu[n], time.process_time() - c0)
-    print(f"round {r}: " + ", ".join(f"{n} {best[n]:.3f} s (cpu {best_cpu[n]:.3f})"
-                                     for n in fns), f"(load {os.getloadavg()[0]:.1f})", flush=True)
+  best, best_cpu = bc.best_of_rounds({n: (lambda f=f: f(fv, left, right)) for n, f in fns.items()},
+                                     rounds=a.rounds, runs=a.runs)
   print(f"feature extraction, left + right, CARLA size: two calls {best['two_calls']:.3f} s, "
         f"one batch-2 call {best['one_batch']:.3f} s ({best['one_batch'] / best['two_calls']:.2f}x "
         f"wall, {best_cpu['one_batch'] / best_cpu['two_calls']:.2f}x CPU); max |diff| {diff:.2e}")

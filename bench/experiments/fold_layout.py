@@ -23,10 +23,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, ROOT)
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
 import sbevnet_jax  # noqa: E402,F401
 
@@ -34,6 +33,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import linen as nn  # noqa: E402
+
+import common as bc  # noqa: E402
 
 from sbevnet_jax import sampling  # noqa: E402
 from sbevnet_jax.models import layers  # noqa: E402
@@ -91,17 +92,11 @@ def main():
   v = stock.init(jax.random.key(1), vol, train=False)
   v = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.key(2), x.shape), v)
   fast_v = v                               # same variable tree
-  best = {"stock": float("inf"), "fast_fold": float("inf")}
-  outs = {}
-  for r in range(a.rounds):
-    for name, fn, var in (("stock", stock_fn, v), ("fast_fold", fast_fn, fast_v)):
-      outs[name] = jax.block_until_ready(fn(var, vol))
-      for _ in range(a.runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(var, vol))
-        best[name] = min(best[name], time.perf_counter() - t0)
-    print(f"round {r}: " + ", ".join(f"{k} {t:.3f} s" for k, t in best.items()),
-          f"(load {os.getloadavg()[0]:.1f})", flush=True)
+  runs = {"stock": (stock_fn, v), "fast_fold": (fast_fn, fast_v)}
+  outs = {name: jax.block_until_ready(fn(var, vol)) for name, (fn, var) in runs.items()}
+  best, _ = bc.best_of_rounds({name: (lambda fn=fn, var=var: fn(var, vol))
+                               for name, (fn, var) in runs.items()},
+                              rounds=a.rounds, runs=a.runs)
   ref = jax.tree.leaves(outs["stock"])[0] if not a.train else outs["stock"][0]
   got = jax.tree.leaves(outs["fast_fold"])[0] if not a.train else outs["fast_fold"][0]
   scale = float(np.max(np.abs(np.asarray(ref))))

@@ -72,15 +72,8 @@ def run(what: str, batch: int, runs: int, on: bool, patch: str) -> dict:
 
 def compiled_forward(batch: int, on: bool, patch: str):
   """The compiled inference function of the stock or patched model, ready to call."""
-  from sbevnet_jax import inference, models
   with patched(patch, on):                  # tracing happens here, under the patch
-    config = carla.get_config()
-    model = models.build_model(config)
-    variables = jax.device_put(models.init_variables(model, 0, config))
-    inputs = bc.random_batch(model.spec, batch)
-    x = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
-    compiled, _ = bc.compile_timed(inference.make_predict_fn(config), variables, x)
-  return lambda: compiled(variables, x)
+    return speed.compile_forward(carla.get_config(), batch)[0]
 
 
 def interleaved(batch: int, pairs: int, patch: str) -> dict:

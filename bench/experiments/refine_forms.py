@@ -18,16 +18,17 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, ROOT)
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
 import sbevnet_jax  # noqa: E402,F401
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+import common as bc  # noqa: E402
 
 from sbevnet_jax.models import layers  # noqa: E402
 
@@ -81,15 +82,8 @@ def main():
                                      precision="highest")
   for n, f in fns.items():
     print(f"{n}: max |diff| to conv3d {float(jnp.max(jnp.abs(f(x, k) - ref))):.1e}")
-  best = {n: float("inf") for n in fns}
-  for r in range(a.rounds):
-    for n, f in fns.items():
-      for _ in range(a.runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(x, k))
-        best[n] = min(best[n], time.perf_counter() - t0)
-    print(f"round {r}: " + ", ".join(f"{n} {t * 1e3:.1f} ms" for n, t in best.items()),
-          f"(load {os.getloadavg()[0]:.1f})", flush=True)
+  best, _ = bc.best_of_rounds({n: (lambda f=f: f(x, k)) for n, f in fns.items()},
+                             rounds=a.rounds, runs=a.runs, unit="ms")
   gflop = 2 * B * D * H * W * 27 * C * O / 1e9
   print("one refinement conv, CARLA size: " + ", ".join(
       f"{n} {t * 1e3:.1f} ms ({gflop / t:.0f} GFLOP/s)" for n, t in best.items()))
