@@ -9,7 +9,7 @@ Data:   put the authors' CARLA data so that `datasets/carla/dataset.json` exists
 """
 import ml_collections
 
-from configs import common
+from sbevnet_jax import config_lib as common
 
 
 def get_config(arg=None) -> ml_collections.ConfigDict:

@@ -7,7 +7,7 @@ Data:   the authors' KITTI data at `datasets/kitti/dataset.json`; per-sample cam
 """
 import ml_collections
 
-from configs import common
+from sbevnet_jax import config_lib as common
 
 
 def get_config(arg=None) -> ml_collections.ConfigDict:

@@ -14,7 +14,7 @@ Result: 3 epochs (600 steps of batch 3): test mIoU 0.49 (road 0.71, sidewalk 0.4
 """
 import ml_collections
 
-from configs import common
+from sbevnet_jax import config_lib as common
 
 
 def small_model(c: ml_collections.ConfigDict) -> None:

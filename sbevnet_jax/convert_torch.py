@@ -11,11 +11,12 @@ refused with the first offenders listed.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 
 import numpy as np
+
+from sbevnet_jax import config_lib
 
 
 def load_state_dict(path: str) -> dict:
@@ -42,17 +43,6 @@ def _to_numpy(obj):
   return obj
 
 
-def load_config(spec: str):
-  """`configs/x.py[:arg]` -> ConfigDict (the same syntax as --config)."""
-  path, _, arg = spec.partition(":")
-  mod_spec = importlib.util.spec_from_file_location("_sbevnet_config", path)
-  if mod_spec is None or not os.path.exists(path):
-    raise FileNotFoundError(f"{path}: config file not found")
-  module = importlib.util.module_from_spec(mod_spec)
-  mod_spec.loader.exec_module(module)
-  return module.get_config(arg or None)
-
-
 def convert(state: dict, config, out_dir: str) -> dict:
   from sbevnet_jax import checkpoints, models
   from sbevnet_jax.models import torch_port
@@ -69,8 +59,7 @@ def main(argv=None) -> int:
   p.add_argument("out_dir", help="run directory to write (config.json + checkpoints/)")
   p.add_argument("--config", default="configs/carla.py", help="model config, e.g. configs/kitti.py")
   args = p.parse_args(argv)
-  sys.path.insert(0, os.getcwd())
-  config = load_config(args.config)
+  config = config_lib.load_config(args.config)
   try:
     state = load_state_dict(args.weights)
     convert(state, config, args.out_dir)

@@ -27,6 +27,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from sbevnet_jax import config_lib  # noqa: E402
+
 # (our aux key, fixture key, transpose from channels-last to PyTorch layout)
 _NCHW = (0, 3, 1, 2)
 STAGES = (
@@ -86,9 +88,8 @@ def rebuild_weights(recipe: dict, verify: bool = True) -> dict:
 
 def config_from_fixture(meta: dict):
   """Our config for the fixture's `network_args` (reference widths)."""
-  from configs import common
   a = meta["network_args"]
-  c = common.base_config()
+  c = config_lib.base_config()
   c.name = f"parity_{meta.get('config_name', 'fixture')}"
   g = c.geometry
   for key in ("image_w", "image_h", "max_disp", "n_hmap", "xmin", "xmax", "ymin", "ymax",

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from configs import common
+from sbevnet_jax import config_lib as common
 
 CLASSES = (1, 7, 8)  # building, road, sidewalk (CARLA ids)
 

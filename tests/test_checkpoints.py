@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import common
+from sbevnet_jax import config_lib as common
 from sbevnet_jax import checkpoints
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from flax import linen as nn
 
-from configs import common
+from sbevnet_jax import config_lib as common
 from sbevnet_jax import eval_lib, geometry
 
 N, C = 4, 25

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import common
+from sbevnet_jax import config_lib as common
 from sbevnet_jax import geometry, models
 from sbevnet_jax.models import bev, cost_volume, layers
 from sbevnet_jax.models import sbevnet as sbevnet_module

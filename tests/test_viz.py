@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from configs import common
+from sbevnet_jax import config_lib as common
 from sbevnet_jax import viz
 
 

@@ -16,7 +16,6 @@ split, the index, the key and the file).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import sys
@@ -24,24 +23,13 @@ from collections import Counter
 
 import numpy as np
 
+from sbevnet_jax import config_lib
 from sbevnet_jax.data import authors_format as af
-
-
-def _load_config(spec: str):
-  path, _, arg = spec.partition(":")
-  mod_spec = importlib.util.spec_from_file_location("_check_config", path)
-  if mod_spec is None:
-    raise SystemExit(f"--config: cannot load {path}")
-  mod = importlib.util.module_from_spec(mod_spec)
-  root = os.path.dirname(os.path.dirname(os.path.abspath(path)))
-  sys.path.insert(0, root)   # configs import `configs.common`
-  mod_spec.loader.exec_module(mod)
-  return mod.get_config(arg or None)
 
 
 def _spec(args, split: str) -> af.ReaderSpec:
   if args.config:
-    spec = af.ReaderSpec.from_config(_load_config(args.config))
+    spec = af.ReaderSpec.from_config(config_lib.load_config(args.config))
   else:
     spec = af.spec_from_files(args.dataset_json, split, args.n_classes, camera=args.camera)
   if args.size:

@@ -1,9 +1,17 @@
-"""Shared config skeleton for sbevnet-jax.
+"""Configs: the shared skeleton (`base_config`) and `load_config`, the one way to read one.
 
-Every config file defines `get_config(arg=None)`; `arg` is the text after the colon in
-`--config=configs/NAME.py:ARG` (e.g. `smoke`). Sections: data, geometry, model, optim, loss,
-train, eval. Field meanings are documented inline; every file overrides a few of them.
+Every config file under `configs/` defines `get_config(arg=None)` on top of `base_config()`;
+`arg` is the text after the colon in `--config=configs/NAME.py:ARG` (e.g. `smoke`). Sections:
+data, geometry, model, optim, loss, train, eval. Field meanings are documented inline; every
+file overrides a few of them. The skeleton lives in the package (not in `configs/`) so that an
+installed package can load any config file by path without `configs/` on `sys.path`.
 """
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
 import ml_collections
 
 # The authors' CARLA label ids (sbevnet/evaluate.py) and KITTI ones; the paper's five classes.
@@ -62,7 +70,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.bev_channels = 256       # stereo BEV feature width
   c.model.unet_widths = (64, 128, 256, 512, 512)
   c.model.head_res_blocks = 3
-  c.model.cmd_k = 32               # cmd: L1 on the first K channels; -1 = all feature channels
+  c.model.cmd_k = 16               # cmd: L1 on the first K channels; -1 = all feature channels
+  c.model.reduce_mode = "concat"   # stereo-BEV height reduction: concat (the reference) | sum
+  c.model.exact_geometry = False   # True: sampling follows the documented geometry exactly
+                                   # (no reference slips; breaks parity, see README)
 
   # Optim
   c.optim = ml_collections.ConfigDict()
@@ -79,6 +90,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.cmd_ce_stereo_weight = 1.0
   c.loss.cmd_l1_weight = 1.0
   c.loss.cmd_stop_grad_ipm = False  # True: the L1 pulls only the stereo features
+  c.loss.disparity_weight = 0.0    # > 0: smooth-L1 disparity loss on a small head over the
+                                   # refined volume (needs `disparity` in the data); 0 = paper
 
   # Train
   c.train = ml_collections.ConfigDict()
@@ -138,3 +151,36 @@ def make_smoke(c: ml_collections.ConfigDict, scale: float = 0.25) -> None:
   c.optim.num_epochs = 1
   c.train.checkpoint_every = 2
   c.train.check_degenerate = False
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+class ConfigError(ValueError):
+  """A config that cannot be loaded; the message names the file and what is wrong."""
+
+
+def _load_file(path: str, arg: str | None) -> ml_collections.ConfigDict:
+  if not os.path.isfile(path):
+    raise ConfigError(f"config file {path!r} does not exist (e.g. configs/synthetic.py)")
+  name = "sbevnet_config_" + os.path.splitext(os.path.basename(path))[0]
+  spec = importlib.util.spec_from_file_location(name, path)
+  module = importlib.util.module_from_spec(spec)
+  try:
+    spec.loader.exec_module(module)
+  except Exception as e:
+    raise ConfigError(f"config file {path!r} failed to load: {type(e).__name__}: {e}") from e
+  if not hasattr(module, "get_config"):
+    raise ConfigError(f"config file {path!r} defines no get_config(arg=None)")
+  return module.get_config(arg) if arg else module.get_config()
+
+
+def load_config(spec: str) -> ml_collections.ConfigDict:
+  """A config from `path/to/config.py[:ARG]` (as `--config=`), or from a run directory or a
+  `config.json` (the resolved config a run saved)."""
+  if os.path.isdir(spec) or spec.endswith(".json"):
+    from sbevnet_jax import checkpoints   # checkpoints imports this module
+    run_dir = spec if os.path.isdir(spec) else os.path.dirname(spec) or "."
+    return checkpoints.load_config(run_dir)
+  path, _, arg = spec.partition(":")
+  return _load_file(path, arg or None)
