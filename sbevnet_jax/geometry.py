@@ -234,20 +234,36 @@ def stereo_grid_xnp(cams, grid: BEVGrid, image_w: int, max_disp: int, xnp):
 # --------------------------------------------------------------------------- IPM
 
 
-def ground_homography(cam: Camera, grid: BEVGrid, height: float = 1.5, plane=None) -> np.ndarray:
+def ground_homography(cam: Camera, grid: BEVGrid, height: float = 1.5, plane=None,
+                      pitch_deg: float = 0.0, fy: float | None = None) -> np.ndarray:
   """The authors' IPM homography M: image point (u, v) -> warp pixel (q, r) = (n-1-Y, X).
 
   Args:
     height: camera height above a flat ground (m); used when `plane` is None.
     plane: optional (a, b, c): ground z = a x + b y + c in camera-centred vehicle axes (x
       forward from the camera, y right, z up); flat ground is (0, 0, -height).
+    pitch_deg: the camera tilted down by this angle (degrees, + = down) about its lateral
+      axis; the BEV cells stay on the ground of the (level) vehicle frame. 0 (the default):
+      the level camera of the module docstring, the matrix the datasets and the model use.
+    fy: vertical focal length (px) of an image resized with another vertical factor than
+      its horizontal one; None: f (square pixels).
   Returns: float64 (3, 3), normalised so that M[2, 2] = 1.
   """
   a, b, c = (0.0, 0.0, -float(height)) if plane is None else map(float, plane)
-  # ground point (x, y) relative to the camera -> homogeneous image point (u x, v x, x)
+  fy = cam.f if fy is None else float(fy)
+  # ground point (x, y) relative to the camera -> homogeneous image point (u x, v x, x) of
+  # the level camera
   g2i = np.array([[cam.cx, cam.f, 0.0],
-                  [cam.cy - cam.f * a, -cam.f * b, -cam.f * c],
+                  [cam.cy - fy * a, -fy * b, -fy * c],
                   [1.0, 0.0, 0.0]])
+  if pitch_deg:
+    # A pitched camera sees the level camera's image through K R K^-1, R the rotation about
+    # the camera's x (right) axis: depth' = depth cos t + down sin t, down' = down cos t -
+    # depth sin t (camera axes right, down, forward).
+    t = np.radians(float(pitch_deg))
+    k = np.array([[cam.f, 0.0, cam.cx], [0.0, fy, cam.cy], [0.0, 0.0, 1.0]])
+    r = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(t), -np.sin(t)], [0.0, np.sin(t), np.cos(t)]])
+    g2i = k @ r @ np.linalg.inv(k) @ g2i
   # warp pixel (q, r) -> ground point: x = b0 + r dx, y = a0 - q dy
   b0 = grid.xmin - grid.ext_x
   a0 = grid.ymin - grid.ext_y + grid.dy * (grid.n - 1)
