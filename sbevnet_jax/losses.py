@@ -1,8 +1,10 @@
-"""Training losses: visibility-masked pixel-wise cross-entropy and the CMD feature L1.
+"""Training losses: visibility-masked pixel-wise cross-entropy, the CMD feature L1 and the
+smooth-L1 disparity loss.
 
 Shapes: BEV arrays are [B, N, N, ...] in network order ([Y, X]); `log_probs` are
 log-softmax outputs [B, N, N, C]; `labels` int [B, N, N] raw dataset ids; `mask` bool [B, N, N]
-visibility (True = the cell is in the camera's view and is supervised).
+visibility (True = the cell is in the camera's view and is supervised). Disparity maps are
+float [B, H, W] in full-resolution pixels of the left image, 0 = unknown.
 """
 from __future__ import annotations
 
@@ -51,19 +53,79 @@ def first_k_l1(ipm_feats: jax.Array, stereo_feats: jax.Array, k: int,
   return jnp.mean(jnp.abs(teacher - stereo_feats[..., :k]))
 
 
+def smooth_l1(x: jax.Array) -> jax.Array:
+  """Elementwise Huber loss with threshold 1 (torch `smooth_l1_loss`, beta 1, as PSMNet):
+  0.5 x^2 for |x| < 1, |x| - 0.5 beyond."""
+  ax = jnp.abs(x)
+  return jnp.where(ax < 1.0, 0.5 * x * x, ax - 0.5)
+
+
+def known_disparity(target: jax.Array, max_disp: int) -> jax.Array:
+  """bool [B, H, W]: pixels whose true disparity is known and in the head's range,
+  0 < d < max_disp (0 = unknown, e.g. the sky; the head cannot output d >= max_disp)."""
+  return (target > 0) & (target < max_disp)
+
+
+def disparity_loss(pred: jax.Array, target: jax.Array,
+                   max_disp: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Mean smooth-L1 and mean end-point error |pred - target| over the known pixels.
+
+  Args:
+    pred, target: float [B, H, W] disparities (px); target 0 = unknown.
+    max_disp: targets >= max_disp are ignored too (`known_disparity`).
+  Returns:
+    (smooth_l1, epe, n_known): float32 scalars; both means are 0 when no pixel is known.
+  """
+  known = known_disparity(target, max_disp)
+  err = pred.astype(jnp.float32) - target.astype(jnp.float32)
+  n = jnp.sum(known.astype(jnp.float32))
+  denom = jnp.maximum(n, 1.0)
+  l1 = jnp.sum(jnp.where(known, smooth_l1(err), 0.0)) / denom
+  epe = jnp.sum(jnp.where(known, jnp.abs(err), 0.0)) / denom
+  return l1, epe, n
+
+
+def _disparity_parts(aux: Mapping[str, jax.Array], batch: Mapping[str, Any], config: Any,
+                     weight_field: str, weight: float) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """(smooth-L1, {'disp_l1', 'disp_epe'}) of aux['disparity'] against batch['disparity'];
+  refuses (at trace time) a batch without `disparity` or a model without the head."""
+  if "disparity" not in batch:
+    raise ValueError(
+        f"batch has no 'disparity' but config.{weight_field}={weight} "
+        f"(variant {config.model.variant!r}) "
+        "trains a disparity head on it: use a dataset whose dataset.json lists 'disparity' "
+        f"(config.data.dataset_json={config.data.get('dataset_json', '')!r}), or set "
+        f"config.{weight_field}=0")
+  if "disparity" not in aux:
+    raise KeyError(f"config.{weight_field} > 0 needs aux['disparity'] from the model (its "
+                   f"disparity head); got {sorted(aux)}")
+  l1, epe, _ = disparity_loss(aux["disparity"], batch["disparity"],
+                              int(config.geometry.max_disp))
+  return l1, {"disp_l1": l1, "disp_epe": epe}
+
+
 def sbevnet_loss(log_probs: jax.Array, aux: Mapping[str, jax.Array], batch: Mapping[str, Any],
                  config: Any) -> tuple[jax.Array, dict[str, jax.Array]]:
   """The training loss of `config.model.variant` and its named parts (for logging).
 
   All variants: masked CE of `log_probs`. Variant `cmd` (SBEVNet-CMD):
   w_stereo * CE(stereo head) + w_ipm * CE(IPM head) + w_l1 * L1(first K feature channels),
-  the weights from `config.loss` (the paper: all 1).
+  the weights from `config.loss` (the paper: all 1). With `loss.disparity_weight > 0`, every
+  variant with a cost volume (all but `ipm_unet`, which has none and ignores the weight) adds
+  disparity_weight * smooth-L1(aux['disparity'], batch['disparity']) over the known pixels
+  (parts `disp_l1`, `disp_epe`); a batch without `disparity` is refused at trace time.
   """
   labels, mask = batch["label"], batch["mask"]
   ce, n_visible = masked_cross_entropy(log_probs, labels, mask)
   parts = {"ce": ce, "visible_frac": n_visible / mask.size}
+  extra = 0.0
+  w_disp = float(config.loss.get("disparity_weight", 0.0))
+  if w_disp > 0 and config.model.variant != "ipm_unet":
+    l1_disp, disp_parts = _disparity_parts(aux, batch, config, "loss.disparity_weight", w_disp)
+    extra = w_disp * l1_disp
+    parts.update(disp_parts)
   if config.model.variant != "cmd":
-    return ce, parts
+    return ce + extra, parts
   for key in ("log_probs_ipm", "bev_ipm_feats", "bev_stereo"):
     if key not in aux:
       raise KeyError(f"variant 'cmd' needs aux[{key!r}] from the model; got {sorted(aux)}")
@@ -72,6 +134,6 @@ def sbevnet_loss(log_probs: jax.Array, aux: Mapping[str, jax.Array], batch: Mapp
   l1 = first_k_l1(aux["bev_ipm_feats"], aux["bev_stereo"], config.model.cmd_k,
                   stop_grad_ipm=bool(lw.get("cmd_stop_grad_ipm", False)))
   total = (lw.cmd_ce_stereo_weight * ce + lw.cmd_ce_ipm_weight * ce_ipm
-           + lw.cmd_l1_weight * l1)
+           + lw.cmd_l1_weight * l1 + extra)
   parts.update(ce_ipm=ce_ipm, cmd_l1=l1)
   return total, parts

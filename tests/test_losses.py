@@ -111,3 +111,67 @@ def test_cmd_without_ipm_head_names_the_missing_key():
   batch = {"label": jnp.zeros((1, 2, 2), jnp.int32), "mask": jnp.ones((1, 2, 2), bool)}
   with pytest.raises(KeyError, match="log_probs_ipm"):
     losses.sbevnet_loss(lp, {}, batch, c)
+
+
+def test_smooth_l1_and_epe_on_hand_made_maps():
+  np.testing.assert_allclose(losses.smooth_l1(jnp.array([0.0, 0.5, -0.5, 1.0, -3.0])),
+                             [0.0, 0.125, 0.125, 0.5, 2.5])
+  target = np.array([[[2.0, 4.0], [10.0, 0.0]]], np.float32)   # 0 = unknown
+  pred = np.array([[[2.5, 1.0], [10.0, 7.0]]], np.float32)     # errors 0.5, -3, 0, (7)
+  l1, epe, n = losses.disparity_loss(jnp.asarray(pred), jnp.asarray(target), max_disp=16)
+  np.testing.assert_allclose(l1, (0.125 + 2.5 + 0.0) / 3, rtol=1e-6)
+  np.testing.assert_allclose(epe, (0.5 + 3.0 + 0.0) / 3, rtol=1e-6)
+  assert float(n) == 3
+
+
+def test_unknown_and_out_of_range_disparities_contribute_nothing():
+  rng = np.random.default_rng(4)
+  target = rng.uniform(0.5, 15.0, size=(2, 6, 8)).astype(np.float32)
+  target[:, :2] = 0.0                                           # unknown
+  target[:, 2, :3] = 20.0                                       # beyond max_disp = 16
+  known = (target > 0) & (target < 16)
+  pred = rng.uniform(0, 16, size=target.shape).astype(np.float32)
+  other = np.where(known, pred, pred + 100.0)
+  a = losses.disparity_loss(jnp.asarray(pred), jnp.asarray(target), 16)
+  b = losses.disparity_loss(jnp.asarray(other), jnp.asarray(target), 16)
+  np.testing.assert_allclose(a[0], b[0], rtol=1e-6)
+  np.testing.assert_allclose(a[1], b[1], rtol=1e-6)
+  assert float(a[2]) == known.sum()
+  g = jax.grad(lambda p: losses.disparity_loss(p, jnp.asarray(target), 16)[0])(jnp.asarray(pred))
+  assert np.all(np.asarray(g)[~known] == 0) and np.any(np.asarray(g)[known] != 0)
+  # no known pixel: 0, not NaN
+  z = losses.disparity_loss(jnp.asarray(pred), jnp.zeros_like(jnp.asarray(target)), 16)
+  assert float(z[0]) == 0.0 and float(z[1]) == 0.0
+
+
+def test_disparity_weight_adds_the_weighted_smooth_l1_as_its_own_part():
+  rng = np.random.default_rng(5)
+  c = common.base_config()
+  c.geometry.max_disp = 16
+  lp = _log_probs(rng, (2, 4, 4, 5))
+  labels = rng.integers(0, 5, size=(2, 4, 4))
+  mask = rng.random((2, 4, 4)) < 0.7
+  target = rng.uniform(0, 20, size=(2, 8, 12)).astype(np.float32)
+  pred = rng.uniform(0, 16, size=(2, 8, 12)).astype(np.float32)
+  batch = {"label": jnp.asarray(labels), "mask": jnp.asarray(mask),
+           "disparity": jnp.asarray(target)}
+  aux = {"disparity": jnp.asarray(pred)}
+  ce, _ = losses.masked_cross_entropy(lp, jnp.asarray(labels), jnp.asarray(mask))
+  l1, epe, _ = losses.disparity_loss(aux["disparity"], batch["disparity"], 16)
+  c.loss.disparity_weight = 0.0
+  total0, parts0 = losses.sbevnet_loss(lp, aux, batch, c)
+  assert "disp_l1" not in parts0
+  np.testing.assert_allclose(total0, ce, rtol=1e-6)
+  c.loss.disparity_weight = 0.25
+  total, parts = losses.sbevnet_loss(lp, aux, batch, c)
+  np.testing.assert_allclose(total, ce + 0.25 * l1, rtol=1e-6)
+  np.testing.assert_allclose(parts["disp_l1"], l1, rtol=1e-6)
+  np.testing.assert_allclose(parts["disp_epe"], epe, rtol=1e-6)
+  with pytest.raises(ValueError, match=r"batch has no 'disparity'.*loss.disparity_weight=0.25"):
+    losses.sbevnet_loss(lp, aux, {"label": batch["label"], "mask": batch["mask"]}, c)
+  with pytest.raises(KeyError, match="aux\\['disparity'\\]"):
+    losses.sbevnet_loss(lp, {}, batch, c)
+  c.model.variant = "ipm_unet"                                  # no cost volume: ignored
+  total_ipm, parts_ipm = losses.sbevnet_loss(lp, {}, {"label": batch["label"],
+                                                      "mask": batch["mask"]}, c)
+  np.testing.assert_allclose(total_ipm, ce, rtol=1e-6)

@@ -35,6 +35,7 @@ from flax import traverse_util
 from sbevnet_jax import geometry
 from sbevnet_jax.models.bev import StereoBEVReduce, make_tail_plan, warp_to_bev
 from sbevnet_jax.models.cost_volume import CostVolumeRefine, build_cost_volume
+from sbevnet_jax.models.disparity import DisparityHead
 from sbevnet_jax.models.features import FeatureExtractor
 from sbevnet_jax.models.unet import BEVSegHead
 
@@ -67,6 +68,7 @@ class ModelSpec:
   head_res_blocks: int = 3
   cmd_k: int = 32
   dtype: str = "float32"
+  disparity_head: bool = False      # loss.disparity_weight > 0: `disparity_head` on the volume
 
   @property
   def uses_stereo(self) -> bool:
@@ -105,6 +107,8 @@ def spec_from_config(config) -> ModelSpec:
       bev_channels=int(m.bev_channels), reduce_mode=str(m.get("reduce_mode", "concat")),
       unet_widths=tuple(int(v) for v in m.unet_widths), head_res_blocks=int(m.head_res_blocks),
       cmd_k=int(m.cmd_k), dtype=str(m.dtype))
+  if float(config.get("loss", {}).get("disparity_weight", 0.0)) > 0 and spec.uses_stereo:
+    spec = dataclasses.replace(spec, disparity_head=True)
   validate_spec(spec)
   return spec
 
@@ -148,6 +152,8 @@ class SBEVNet(nn.Module):
     if s.uses_stereo:
       self.cost_vol_refine = CostVolumeRefine(s.refine_channels, s.refine_blocks, s.max_disp // 4, dt)
       self.ster_bev_feats = StereoBEVReduce(s.bev_channels, s.reduce_mode, dt)
+    if s.disparity_head:
+      self.disparity_head = DisparityHead(s.max_disp, s.refine_channels, dt)
     self.bev_seg_head = BEVSegHead(s.n_classes, s.unet_widths, s.head_res_blocks, dt)
     if s.variant == "cmd":
       self.ipm_seg_head = BEVSegHead(s.n_classes, s.unet_widths, s.head_res_blocks, dt)
@@ -168,6 +174,8 @@ class SBEVNet(nn.Module):
       aux["cost_volume"] = build_cost_volume(feat_left, feat_right, s.max_disp // 4)
       refined = self.cost_vol_refine(feat_left, feat_right, train=train)
       aux["cost_refined"] = refined
+      if s.disparity_head:
+        aux["disparity"], aux["disparity_cost"] = self.disparity_head(refined, train=train)
       # With a fixed camera the stereo table is static: in inference the last two stereo-BEV
       # convolutions then run only at the map pixels it reads (`read`, exact); the full
       # prewarp map stays an aux output (dropped by jit unless returned).
