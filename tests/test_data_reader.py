@@ -184,7 +184,33 @@ def test_reader_round_trips_writer(tiny, tmp_path):
     np.testing.assert_array_equal(got["ipm_m"], want["ipm_m"])
     np.testing.assert_array_equal(got["cam"], want["cam"])
     np.testing.assert_allclose(got["disparity"], want["disparity"], atol=1 / 512 + 1e-6)
-    assert set(got) == set(af.SAMPLE_KEYS) | {"disparity"}
+    np.testing.assert_array_equal(got["seg"], want["seg"])
+    assert got["seg"].dtype == np.int32 and got["seg"].shape == (48, 64)
+    assert set(got) == set(af.SAMPLE_KEYS) | {"disparity", "seg"}
+  assert src.has_seg
+
+
+def test_seg_resize_is_nearest_and_ids_are_checked(tiny, tmp_path):
+  src = af.AuthorsDataset(tiny, "train", af.ReaderSpec(32, 24, 16))
+  full = af.AuthorsDataset(tiny, "train", af.ReaderSpec(64, 48, 16))[0]["seg"]
+  half = src[0]["seg"]
+  assert half.shape == (24, 32) and set(np.unique(half)) <= set(np.unique(full))
+  np.testing.assert_array_equal(half, cv2.resize(full.astype(np.uint8), (32, 24),
+                                                 interpolation=cv2.INTER_NEAREST))
+  # ids at or above n_classes are refused, naming the key and the file
+  bad = af.AuthorsDataset(tiny, "train", af.ReaderSpec(64, 48, 16, n_classes=int(full.max())))
+  with pytest.raises(af.DatasetError, match=r"train\[0\] (top_seg|rgb_seg): .*n_classes"):
+    bad[0]
+  # a dataset that does not list rgb_seg decodes without `seg`
+  with open(tiny) as fh:
+    index = json.load(fh)
+  for split in index.values():
+    del split["rgb_seg"]
+  no_seg = os.path.join(os.path.dirname(tiny), "no_seg.json")
+  with open(no_seg, "w") as fh:
+    json.dump(index, fh)
+  other = af.AuthorsDataset(no_seg, "train", af.ReaderSpec(64, 48, 16))
+  assert not other.has_seg and "seg" not in other[0]
 
 
 def test_disparity_resize_scales_values(tiny):

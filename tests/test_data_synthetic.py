@@ -127,6 +127,43 @@ def test_car_at_known_position_in_top_seg_and_image(tmp_path):
   assert s["mask"][want].any()
 
 
+def test_semantic_image_labels_what_each_pixel_sees(tmp_path):
+  scene = sc.empty_scene(_straight_road(), light=_light())
+  x0, y0, length, width = 15.0, 2.3, 4.4, 1.8
+  sc.add_car(scene, x0, y0, 0.0, length, width, color=(0.9, 0.0, 0.0))
+  sc.add_building(scene, 20.0, -12.0, 0.0, 6.0, 4.0, 8.0)        # y -14..-10, left of the road
+  s = _sample(scene)
+  seg, disp = s["seg"], s["disparity"]
+  v = _view()
+  assert seg.shape == (v.image_h, v.image_w) and seg.dtype == np.uint8
+  # the sky (no hit, disparity 0) is 0
+  assert np.all(seg[disp == 0] == 0) and (disp == 0).sum() > 100
+  # ground pixels: the class of the ground point their ray reaches (closed form for z = 0)
+  rows, cols = np.mgrid[0:v.image_h, 0:v.image_w]
+  vc, uc = rows + 0.5, cols + 0.5
+  below = vc > v.cam.cy + 0.5
+  depth = np.where(below, v.cam.f * v.height / np.maximum(vc - v.cam.cy, 1e-9), np.inf)
+  on_ground = below & np.isclose(v.cam.f * v.cam.tx / depth, disp, rtol=1e-6)
+  gx = v.ext_x + depth
+  gy = v.ext_y + (uc - v.cam.cx) * depth / v.cam.f
+  want, _ = sc.ground_class(scene.roads, gx[on_ground], gy[on_ground])
+  np.testing.assert_array_equal(seg[on_ground], want)
+  assert {sc.ROAD, sc.SIDEWALK, sc.OTHER} <= set(np.unique(want))
+  # the car's red pixels are car, the building's face is building
+  red = (s["left"][..., 0].astype(int) - s["left"][..., 1]) > 60
+  assert red.sum() > 20 and np.mean(seg[red] == sc.CAR) > 0.95
+  u_b = v.cam.cx + v.cam.f * (-12.0 - v.ext_y) / (18.0 - v.ext_x)   # the near face's centre
+  row_b = int(v.cam.cy + v.cam.f * (v.height - 4.0) / (18.0 - v.ext_x))
+  assert seg[row_b, int(u_b)] == sc.BUILDING
+  # every label in the image is one of the scene's
+  assert set(np.unique(seg)) <= {0, sc.ROAD, sc.SIDEWALK, sc.CAR, sc.BUILDING}
+  # the file round-trips through the reader as int32 `seg`
+  writer.write_sample(str(tmp_path), "train", 0, s)
+  got = af.decode_seg(str(tmp_path / writer.rel_path("train", "rgb_seg", 0)), v.image_w,
+                      v.image_h)
+  np.testing.assert_array_equal(got, seg.astype(np.int32))
+
+
 def test_cells_behind_a_building_are_masked():
   scene = sc.empty_scene(_straight_road(), light=_light())
   sc.add_building(scene, 12.0, -0.1, 0.0, 4.0, 6.0, 10.0)    # x 10..14, y -3.1..2.9

@@ -12,6 +12,7 @@ Layout (see docs/data.md for every convention): `dataset.json` holds the splits 
   top_ipm_m            .npy, 11 floats: 3x3 homography row-major, image height, image width
   confs                (optional) .npy [f, cx, cy, tx], per-sample camera
   disparity            (optional, ours) left disparity PNG, uint16 = disparity * 256, 0 unknown
+  rgb_seg              (optional, ours) left-image semantic PNG, uint8 label ids (BEV ids)
 
 A decoded sample is a dict of numpy arrays (the batch contract; BEV arrays in the network
 order [Y, X]: rows lateral from ymin, columns depth from xmin):
@@ -23,6 +24,7 @@ order [Y, X]: rows lateral from ymin, columns depth from xmin):
   ipm_m        float32 (11,)
   cam          float32 (4,)       [f, cx, cy, tx]: `confs` when present, else the config camera
   disparity    float32 [H, W]     only when the split lists `disparity`; 0 = unknown
+  seg          int32 [H, W]       only when the split lists `rgb_seg`: left-image label ids
   index        int32 ()           sample index in the split
 
 Errors are `DatasetError`s that name the split, the index, the key and the file.
@@ -45,7 +47,7 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 SPLITS = ("train", "test")
 REQUIRED_KEYS = ("rgb_left", "rgb_right", "top_seg", "mask", "top_ipm")
-OPTIONAL_KEYS = ("top_ipm_m", "confs", "disparity")
+OPTIONAL_KEYS = ("top_ipm_m", "confs", "disparity", "rgb_seg")
 SAMPLE_KEYS = ("left", "right", "label", "mask", "ipm_rgb", "ipm_m", "cam", "index")
 
 
@@ -190,6 +192,25 @@ def decode_disparity(path: str, image_w: int, image_h: int) -> np.ndarray:
   return d
 
 
+def decode_seg(path: str, image_w: int, image_h: int) -> np.ndarray:
+  """Left-image semantic labels: int32 [image_h, image_w] label ids (single-channel PNG; a
+  3-channel file carries the id in channel index 2 as OpenCV reads it, like `top_seg`).
+
+  A file of another size with the same aspect ratio is resized with nearest neighbour."""
+  a = _imread_unchanged(path)
+  if a.ndim == 3:
+    if a.shape[2] < 3:
+      raise ValueError(f"segmentation image has {a.shape[2]} channels; expected 1, 3 or 4")
+    a = a[:, :, 2]
+  h, w = a.shape
+  if (w, h) != (image_w, image_h):
+    if w / h != image_w / image_h:
+      raise ValueError(f"segmentation is {w}x{h} (WxH), aspect ratio differs from "
+                       f"{image_w}x{image_h}")
+    a = cv2.resize(a, (image_w, image_h), interpolation=cv2.INTER_NEAREST)
+  return a.astype(np.int32)
+
+
 # --------------------------------------------------------------------------- the dataset
 
 
@@ -271,6 +292,7 @@ class AuthorsDataset:
     self.spec = spec
     self.lists = lists
     self.has_disparity = "disparity" in lists
+    self.has_seg = "rgb_seg" in lists
     self._fallback_ipm_m = None
     if "top_ipm_m" not in lists:
       m = geometry.ground_homography(spec.camera, spec.grid, spec.camera_height)
@@ -328,6 +350,12 @@ class AuthorsDataset:
       out["cam"] = s.camera.as_array()
     if self.has_disparity:
       out["disparity"] = self._decode("disparity", index, decode_disparity, s.image_w, s.image_h)
+    if self.has_seg:
+      seg = self._decode("rgb_seg", index, decode_seg, s.image_w, s.image_h)
+      if seg.max() >= s.n_classes:
+        self._fail(index, "rgb_seg", f"label ids span {seg.min()}..{seg.max()}, outside "
+                   f"[0, {s.n_classes}) (n_classes)")
+      out["seg"] = seg
     out["index"] = np.int32(index)
     return out
 

@@ -93,8 +93,13 @@ def shade(scene: sc.Scene, o, d, hits: rc.Hits) -> np.ndarray:
   return np.clip(col, 0, 1, out=col)
 
 
-def render_view(scene: sc.Scene, view: View, right: bool, supersample: int = 2):
-  """One camera's image (float [H, W, 3] in [0, 1]) and pixel-centre depth t ([H, W], inf sky)."""
+def render_view(scene: sc.Scene, view: View, right: bool, supersample: int = 2,
+                with_prim: bool = False):
+  """One camera's image (float [H, W, 3] in [0, 1]) and pixel-centre depth t ([H, W], inf sky).
+
+  With `with_prim`, also the primitive each pixel-centre ray hits (int [H, W]: an index into
+  scene.prims, raycast.GROUND or raycast.SKY), for `semantic_image`; no extra ray is cast.
+  """
   o = view.origin(right)
   f = (view.cam.f, view.cam.cx, view.cam.cy)
   d, uv = pixel_rays(view, supersample)
@@ -107,11 +112,33 @@ def render_view(scene: sc.Scene, view: View, right: bool, supersample: int = 2):
   dc, uvc = pixel_rays(view, 1)
   if s % 2 == 1:   # the middle sub-sample is the pixel centre
     t = hits.t.reshape(hs, ws)[s // 2::s, s // 2::s]
+    prim = hits.prim.reshape(hs, ws)[s // 2::s, s // 2::s]
   else:
-    t = rc.cast(scene.prims, o, dc.reshape(-1, 3), cam=f, grid=(view.image_h, view.image_w, 1),
-                detail=False).t
-    t = t.reshape(view.image_h, view.image_w)
-  return img, t
+    centre = rc.cast(scene.prims, o, dc.reshape(-1, 3), cam=f,
+                     grid=(view.image_h, view.image_w, 1), detail=False)
+    t = centre.t.reshape(view.image_h, view.image_w)
+    prim = centre.prim.reshape(view.image_h, view.image_w)
+  return (img, t, prim) if with_prim else (img, t)
+
+
+def semantic_image(scene: sc.Scene, view: View, t: np.ndarray, prim: np.ndarray) -> np.ndarray:
+  """Per-pixel label ids of the left image (uint8 [H, W], the BEV label ids).
+
+  A pixel-centre ray that hits an object takes the object's label (a tree's trunk and crown:
+  vegetation; a car's body and cabin: car; ...), one that hits the ground takes the ground's
+  class at the hit point (road / sidewalk / other, as the BEV labels), the sky is 0.
+  """
+  out = np.zeros(prim.shape, np.uint8)
+  obj_label = np.array([scene.objects[p.obj].label for p in scene.prims] + [0], np.uint8)
+  hit_obj = prim >= 0
+  out[hit_obj] = obj_label[prim[hit_obj]]
+  ground = prim == rc.GROUND
+  if ground.any():
+    d, _ = pixel_rays(view, 1)
+    o = view.origin(False)
+    pts = o[None, :2] + d[ground][:, :2] * t[ground][:, None]
+    out[ground], _ = sc.ground_class(scene.roads, pts[:, 0], pts[:, 1])
+  return out
 
 
 def disparity_from_depth(t: np.ndarray, view: View) -> np.ndarray:

@@ -13,6 +13,8 @@ Output tree (paths in dataset.json are relative to its folder):
   DIR/<split>/top_ipm_m/000000.npy      11 float32: M row-major, image height, image width
   DIR/<split>/confs/000000.npy          float32 [f, cx, cy, tx]
   DIR/<split>/disparity/000000.png      uint16 left disparity * 256 (0: sky / unknown)
+  DIR/<split>/rgb_seg/000000.png        uint8 label id of each left-image pixel (the BEV ids;
+                                        0: sky, other ground)
 
 `dataset.json` is written last, so its presence means the dataset is complete.
 """
@@ -32,7 +34,8 @@ from sbevnet_jax import geometry
 from sbevnet_jax.data.synthetic import render
 from sbevnet_jax.data.synthetic import scene as sc
 
-KEYS = ("rgb_left", "rgb_right", "top_seg", "mask", "top_ipm", "top_ipm_m", "confs", "disparity")
+KEYS = ("rgb_left", "rgb_right", "top_seg", "mask", "top_ipm", "top_ipm_m", "confs", "disparity",
+        "rgb_seg")
 _EXT = {"top_ipm_m": ".npy", "confs": ".npy"}
 
 # CARLA's camera and BEV (the authors' README command), at 512 x 288.
@@ -120,19 +123,20 @@ def town_of(split: str, index: int) -> sc.TownStyle:
 def render_sample(scene: sc.Scene, view: render.View, grid: geometry.BEVGrid, opts: Options,
                   noise_rng: np.random.Generator) -> dict:
   """Everything one sample stores, in network order (BEV [Y, X]), before file encoding."""
-  imgs, depth = [], None
+  imgs, depth, seg = [], None, None
   for right in (False, True):
-    img, t = render.render_view(scene, view, right, opts.supersample)
+    img, t, prim = render.render_view(scene, view, right, opts.supersample, with_prim=True)
     img = img * 255.0
     if opts.noise_std > 0:
       img = img + noise_rng.normal(0, opts.noise_std, img.shape)
     imgs.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
     if not right:
-      depth = t
+      depth, seg = t, render.semantic_image(scene, view, t, prim)
   label, owner = render.bev_labels(scene, grid)
   mask = render.visibility_mask(scene, view, grid, owner, opts.object_depth_m)
   m = geometry.ground_homography(view.cam, grid, view.height)
   return dict(left=imgs[0], right=imgs[1], disparity=render.disparity_from_depth(depth, view),
+              seg=seg,
               label=label, mask=mask, ipm_file=render.ipm_picture(imgs[0], m, grid.n),
               ipm_m=geometry.ipm_m_vector(m, view.image_h, view.image_w),
               cam=view.cam.as_array(), owner=owner)
@@ -165,6 +169,7 @@ def write_sample(out_dir: str, split: str, index: int, s: Mapping) -> None:
   ok &= cv2.imwrite(p("top_ipm"), s["ipm_file"][:, :, ::-1], png)
   disp = np.clip(np.rint(s["disparity"] * 256.0), 0, 65535).astype(np.uint16)
   ok &= cv2.imwrite(p("disparity"), disp, png)
+  ok &= cv2.imwrite(p("rgb_seg"), np.asarray(s["seg"], np.uint8), png)
   if not ok:
     raise OSError(f"could not write sample {split}[{index}] under {out_dir}")
   np.save(p("top_ipm_m"), np.asarray(s["ipm_m"], np.float32))
