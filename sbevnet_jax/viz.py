@@ -1,4 +1,11 @@
-"""Pictures of BEV layouts: a fixed palette, top-view colourising, legends and panels.
+"""Every picture the project draws: one palette, one top view, legends, BEV pictures, panels.
+
+Evaluation panels (`panel`: eval_lib, training's logged images), prediction pictures
+(`predict_panel`, `layout_with_legend`: predict.py), the dataset check's panels
+(`data/check.py`) and the distance curves are drawn here, from the same pieces: `colorize`
+and `top_view` for the orientation, `PALETTE` / `palette_for` for the colours, `bev_picture`
+for the metre scale and the ego vehicle, `dim_outside` for the visibility mask or field of
+view, `legend` for the class names (every id that appears, named or not).
 
 Orientation. Network BEV arrays are [Y, X] (rows lateral, row 0 = ymin = far left; columns
 depth, column 0 = xmin = nearest; see `geometry.py`). Every picture made here is a *top view*:
@@ -7,7 +14,7 @@ column Y (`top_view`). The authors' stored PNGs are the plain transpose, file[X,
 (`to_authors_png`).
 
 Palette. `PALETTE` is uint8 [256, 3], indexed by raw label id, laid out for the CARLA ids that
-the CARLA and synthetic configs use (`CARLA_CLASS_IDS`, as `configs/common.py` CARLA_CLASSES):
+the CARLA and synthetic configs use (`CARLA_CLASS_IDS` = `config_lib.CARLA_CLASSES`):
 
   id 0  unlabelled   black        (0, 0, 0)
   id 7  road         grey         (128, 128, 128)
@@ -23,10 +30,14 @@ as `palette=`.
 """
 from __future__ import annotations
 
+import math
 from typing import Mapping, Sequence
 
 import numpy as np
+from matplotlib.figure import Figure
 from PIL import Image, ImageDraw, ImageFont
+
+from sbevnet_jax import config_lib, geometry
 
 NAMED_COLOURS = {
     "road": (128, 128, 128),
@@ -71,8 +82,7 @@ def palette_for(class_ids: Mapping[str, int]) -> np.ndarray:
   return pal
 
 
-# The CARLA ids (same as configs/common.py CARLA_CLASSES; the library does not import configs/).
-CARLA_CLASS_IDS = {"road": 7, "sidewalk": 8, "car": 10, "building": 1, "vegetation": 9}
+CARLA_CLASS_IDS = dict(config_lib.CARLA_CLASSES)
 PALETTE = palette_for(CARLA_CLASS_IDS)
 
 
@@ -125,6 +135,15 @@ def error_map(label: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndarr
   return top_view(out)
 
 
+# ----------------------------------------------------------------------------- drawing helpers
+
+TITLE_H = 18                         # title strip above each panel tile (px)
+DIM = 0.45                           # brightness of cells outside the mask / field of view
+OUTLINE_COLOUR = (255, 220, 0)       # mask / field-of-view border, BEV grid border in images
+OUTSIDE_GRID_COLOUR = (205, 205, 205)  # between the camera and the grid's near edge
+EGO_COLOUR = (255, 255, 255)
+
+
 def _font(size: int):
   try:
     return ImageFont.load_default(size=size)
@@ -132,30 +151,154 @@ def _font(size: int):
     return ImageFont.load_default()
 
 
-def legend(class_ids: Mapping[str, int], palette: np.ndarray | None = None, *,
+def outline(mask: np.ndarray) -> np.ndarray:
+  """bool: the cells of `mask` that touch a cell outside it (4-neighbourhood, border counts)."""
+  m = np.pad(np.asarray(mask, bool), 1, constant_values=False)
+  inner = m[1:-1, 1:-1] & m[:-2, 1:-1] & m[2:, 1:-1] & m[1:-1, :-2] & m[1:-1, 2:]
+  return np.asarray(mask, bool) & ~inner
+
+
+def _resize_nearest(picture: np.ndarray, h: int, w: int) -> np.ndarray:
+  return np.asarray(Image.fromarray(np.asarray(picture, np.uint8)).resize((w, h), Image.NEAREST))
+
+
+def dim_outside(top: np.ndarray, mask_top: np.ndarray) -> np.ndarray:
+  """A top-view picture [h, w, 3] with the pixels outside `mask_top` (bool [h, w], same size)
+  dimmed to DIM and the mask's border drawn in OUTLINE_COLOUR (1 px)."""
+  mask_top = np.asarray(mask_top, bool)
+  out = np.where(mask_top[..., None], top, (top * DIM).astype(np.uint8))
+  out[outline(mask_top)] = OUTLINE_COLOUR
+  return out
+
+
+def nice_step(span: float, max_ticks: int) -> float:
+  """The smallest of 1, 2, 5 x 10^k metres that puts at most `max_ticks` ticks on `span`."""
+  for exp in range(-2, 6):
+    for base in (1, 2, 5):
+      step = base * 10.0 ** exp
+      if span / step <= max_ticks:
+        return step
+  return 10.0 ** 6
+
+
+def _ticks(lo: float, hi: float, step: float) -> list[float]:
+  first = math.ceil(lo / step - 1e-9) * step
+  return [round(first + i * step, 6) for i in range(int((hi - first) / step + 1e-9) + 1)]
+
+
+def _tick_label(v: float) -> str:
+  return f"{v:g}" if abs(v) >= 1e-9 else "0"
+
+
+def bev_picture(top: np.ndarray, grid: geometry.BEVGrid | None, *, height: int = 192,
+                mask: np.ndarray | None = None) -> np.ndarray:
+  """A top-view BEV picture at `height` rows, with a metre scale and the ego vehicle.
+
+  Args:
+    top: uint8 [n, n, 3] top view (`colorize`, `error_map`, `top_view(...)`: far at the top,
+      left on the left).
+    grid: the BEV grid the picture covers; None draws the cells alone (no scale, no ego).
+    mask: optional bool [n, n] in the network order [Y, X]: cells outside it are dimmed and
+      its border outlined (`dim_outside`), as for the visibility mask or the field of view.
+  Returns: uint8 [height, w, 3]: the grid (nearest upscaling), depth ticks (m) on the left,
+    lateral ticks (m) below, and below the grid's near edge a grey band down to the camera
+    with the ego vehicle as a white triangle whose tip is at the camera position
+    (camera_ext_x, camera_ext_y), pointing forward. The band is capped at 30% of the grid
+    (then the triangle sits at the band's bottom).
+  """
+  top = np.asarray(top, np.uint8)
+  n_rows, n_cols = top.shape[:2]
+  if grid is None:
+    g = height
+    pic = _resize_nearest(top, g, round(g * n_cols / n_rows))
+    if mask is not None:
+      pic = dim_outside(pic, _resize_nearest(top_view(np.asarray(mask, np.uint8)), *pic.shape[:2]) > 0)
+    return pic
+  font = _font(10)
+  left_m, right_m, bottom_m = 24, 8, 14
+  depth_span = grid.xmax - grid.xmin
+  band_m = max(0.0, grid.xmin - grid.ext_x)
+  # grid side g, band b: g + b + bottom_m = height, b = g * band_m / span + the marker (so the
+  # triangle's tip is at the camera and its body below it), at most 0.3 g
+  g = height - bottom_m
+  for _ in range(3):
+    marker = max(7, g // 18)
+    band = int(min(round(g * band_m / depth_span) + marker + 2, 0.3 * g))
+    g = max(8, height - bottom_m - band)
+  canvas = Image.new("RGB", (left_m + g + right_m, height), (255, 255, 255))
+  pic = _resize_nearest(top, g, g)
+  if mask is not None:
+    pic = dim_outside(pic, _resize_nearest(top_view(np.asarray(mask, np.uint8)), g, g) > 0)
+  canvas.paste(Image.fromarray(pic), (left_m, 0))
+  draw = ImageDraw.Draw(canvas)
+  draw.rectangle([left_m, g, left_m + g - 1, g + band - 1], fill=OUTSIDE_GRID_COLOUR)
+  draw.rectangle([left_m - 1, -1, left_m + g, g], outline=(90, 90, 90))
+  x_px = lambda y: left_m + g * (y - grid.ymin) / (grid.ymax - grid.ymin)   # lateral -> column
+  y_px = lambda x: g * (grid.xmax - x) / depth_span                           # depth -> row
+  max_ticks = max(2, g // 26)
+  step = nice_step(depth_span, max_ticks)
+  lowest = grid.xmax - depth_span * (g + band) / g                            # band's bottom
+  for x in _ticks(lowest, grid.xmax, step):
+    r = y_px(x)
+    draw.line([(left_m - 4, r), (left_m - 1, r)], fill=(0, 0, 0))
+    text = _tick_label(x)
+    tw = draw.textlength(text, font=font)
+    draw.text((left_m - 5 - tw, min(max(0, r - 6), height - bottom_m - 11)), text,
+              fill=(0, 0, 0), font=font)
+  step = nice_step(grid.ymax - grid.ymin, max_ticks)
+  base = g + band
+  for y in _ticks(grid.ymin, grid.ymax, step):
+    c = x_px(y)
+    draw.line([(c, base), (c, base + 3)], fill=(0, 0, 0))
+    text = _tick_label(y)
+    tw = draw.textlength(text, font=font)
+    draw.text((min(max(left_m, c - tw / 2), canvas.width - tw - 1), base + 2), text,
+              fill=(0, 0, 0), font=font)
+  draw.text((2, height - 12), "m", fill=(0, 0, 0), font=font)
+  tip_x, tip_y = x_px(grid.ext_y), min(y_px(grid.ext_x), g + band - marker - 1)
+  draw.polygon([(tip_x, tip_y), (tip_x - marker / 2, tip_y + marker),
+                (tip_x + marker / 2, tip_y + marker)], fill=EGO_COLOUR, outline=(0, 0, 0))
+  return np.asarray(canvas)
+
+
+def legend_entries(class_ids: Mapping[str, int], ids=()) -> list[tuple[str, int]]:
+  """(name, id) rows of a legend: 'unlabelled' (0), every named class (`class_ids`, name ->
+  id), and every other id in `ids` (e.g. the ids in the picture) as 'id N'; sorted by id."""
+  names = {0: "unlabelled"} | {int(v): str(k) for k, v in class_ids.items()}
+  every = set(names) | {int(i) for i in np.unique(np.asarray(ids, np.int64))}
+  return [(names.get(i, f"id {i}"), i) for i in sorted(every)]
+
+
+def legend(class_ids: Mapping[str, int], palette: np.ndarray | None = None, *, ids=(),
            height: int | None = None, swatch: int = 14) -> np.ndarray:
-  """RGB uint8 picture listing each class name (name -> id) with its swatch, one per row."""
+  """RGB uint8 picture listing each class with its swatch (`legend_entries`: the named
+  classes and every id of `ids`), one per row; a second column when `height` is too small."""
   pal = PALETTE if palette is None else np.asarray(palette, np.uint8)
-  entries = [("unlabelled", 0)] + sorted(class_ids.items(), key=lambda kv: kv[1])
-  row_h = swatch + 6
-  h = max(height or 0, row_h * len(entries) + 6)
-  img = Image.new("RGB", (150, h), (255, 255, 255))
+  entries = legend_entries(class_ids, ids)
+  row_h, col_w = swatch + 6, 132
+  per_col = len(entries) if height is None else max(1, (height - 6) // row_h)
+  n_cols = -(-len(entries) // per_col)
+  h = max(height or 0, row_h * min(per_col, len(entries)) + 6)
+  img = Image.new("RGB", (col_w * n_cols, h), (255, 255, 255))
   draw, font = ImageDraw.Draw(img), _font(swatch - 2)
   for i, (name, cid) in enumerate(entries):
-    y = 4 + i * row_h
-    draw.rectangle([4, y, 4 + swatch, y + swatch], fill=tuple(int(v) for v in pal[int(cid)]),
-                   outline=(0, 0, 0))
-    draw.text((10 + swatch, y), f"{name} ({cid})", fill=(0, 0, 0), font=font)
+    x, y = 4 + col_w * (i // per_col), 4 + (i % per_col) * row_h
+    draw.rectangle([x, y, x + swatch, y + swatch],
+                   fill=tuple(int(v) for v in pal[min(int(cid), len(pal) - 1)]), outline=(0, 0, 0))
+    draw.text((x + 6 + swatch, y), name if name == f"id {cid}" else f"{name} ({cid})",
+              fill=(0, 0, 0), font=font)
   return np.asarray(img)
 
 
 def titled(picture: np.ndarray, title: str, height: int) -> np.ndarray:
-  """Resizes (nearest) a picture to `height` rows and puts a title strip above it."""
+  """Resizes (nearest) a picture to `height` rows (unless it has them) and puts a title strip
+  of TITLE_H rows above it."""
   img = Image.fromarray(np.asarray(picture, np.uint8))
   w = max(1, round(img.width * height / img.height))
-  img = img.resize((w, height), Image.NEAREST)
-  out = Image.new("RGB", (w, height + 18), (255, 255, 255))
-  out.paste(img, (0, 18))
+  if img.size != (w, height):
+    img = img.resize((w, height), Image.NEAREST)
+  out = Image.new("RGB", (w, height + TITLE_H), (255, 255, 255))
+  out.paste(img, (0, TITLE_H))
   ImageDraw.Draw(out).text((2, 2), title, fill=(0, 0, 0), font=_font(12))
   return np.asarray(out)
 
@@ -172,35 +315,109 @@ def hstack(pictures: Sequence[np.ndarray], gap: int = 4) -> np.ndarray:
   return out
 
 
+def vstack(pictures: Sequence[np.ndarray], gap: int = 4) -> np.ndarray:
+  """Pictures one above the other (uint8 RGB), left-aligned on a white background."""
+  return np.swapaxes(hstack([np.swapaxes(p, 0, 1) for p in pictures], gap), 0, 1)
+
+
+def same_size(pictures: Sequence[np.ndarray]) -> list[np.ndarray]:
+  """Pads pictures (white, bottom and right) to the largest height and width."""
+  h = max(p.shape[0] for p in pictures)
+  w = max(p.shape[1] for p in pictures)
+  out = []
+  for p in pictures:
+    canvas = np.full((h, w, 3), 255, np.uint8)
+    canvas[:p.shape[0], :p.shape[1]] = p
+    out.append(canvas)
+  return out
+
+
+def image_with_lines(image_u8: np.ndarray, lines, height: int) -> np.ndarray:
+  """An RGB image resized (bilinear) to `height` rows with polylines [[(u, v), ...], ...]
+  (pixels of the given image) drawn on it in OUTLINE_COLOUR."""
+  img = Image.fromarray(np.asarray(image_u8, np.uint8))
+  s = height / img.height
+  img = img.resize((max(1, round(img.width * s)), height), Image.BILINEAR)
+  draw = ImageDraw.Draw(img)
+  for line in lines:
+    draw.line([(u * s, v * s) for u, v in line], fill=OUTLINE_COLOUR, width=2)
+  return np.asarray(img)
+
+
+# ----------------------------------------------------------------------------- the pictures
+
+
 def panel(left: np.ndarray, ipm_rgb: np.ndarray | None, label: np.ndarray, pred: np.ndarray,
           mask: np.ndarray, class_ids: Mapping[str, int], palette: np.ndarray | None = None, *,
-          height: int = 192, title: str = "") -> np.ndarray:
-  """One sample side by side: left image, IPM image, ground truth, prediction, errors, legend.
+          grid: geometry.BEVGrid | None = None, height: int = 192, title: str = "") -> np.ndarray:
+  """One evaluated sample side by side: left image, IPM image, ground truth, prediction,
+  errors, legend.
 
   Args:
     left: float32 [H, W, 3] ImageNet-normalised left image.
     ipm_rgb: float32 [N, N, 3] ImageNet-normalised IPM image in network order, or None.
     label, pred: int [N, N] ids in network order [Y, X]; mask: bool [N, N] visibility.
-    class_ids: name -> id for the legend.
-  Returns: RGB uint8 picture; the BEV pictures are top views, ground truth shown only inside
-    the mask (outside it is dimmed).
+    class_ids: name -> id for the legend (which also lists every other id of label and pred).
+    grid: the BEV grid, for the metre scale and the ego vehicle (`bev_picture`).
+  Returns: RGB uint8 picture; the BEV pictures are top views, ground truth and prediction
+    dimmed outside the mask with its border outlined (as predict.py's layout picture).
   """
   mask = np.asarray(mask, bool)
-  gt = colorize(label, palette)
-  gt = np.where(top_view(mask)[..., None], gt, (gt * 0.25).astype(np.uint8))
   parts = [titled(denormalize(left), title or "left image", height)]
   if ipm_rgb is not None:
-    parts.append(titled(top_view(denormalize(ipm_rgb)), "IPM image", height))
-  parts += [titled(gt, "ground truth (mask)", height),
-            titled(colorize(pred, palette), "prediction", height),
-            titled(error_map(label, pred, mask), "errors in mask", height),
-            legend(class_ids, palette, height=height + 18)]
+    parts.append(titled(bev_picture(top_view(denormalize(ipm_rgb)), grid, height=height),
+                        "IPM image", height))
+  parts += [titled(bev_picture(colorize(label, palette), grid, height=height, mask=mask),
+                   "ground truth (mask)", height),
+            titled(bev_picture(colorize(pred, palette), grid, height=height, mask=mask),
+                   "prediction", height),
+            titled(bev_picture(error_map(label, pred, mask), grid, height=height),
+                   "errors in mask", height),
+            legend(class_ids, palette, ids=np.concatenate([np.ravel(label), np.ravel(pred)]),
+                   height=height + TITLE_H)]
   return hstack(parts)
+
+
+def predict_panel(left_u8: np.ndarray, grid_lines, ipm_rgb: np.ndarray | None,
+                  label: np.ndarray, fov: np.ndarray, class_ids: Mapping[str, int],
+                  palette: np.ndarray | None = None, *, grid: geometry.BEVGrid | None = None,
+                  height: int = 192, title: str = "") -> np.ndarray:
+  """One predicted frame: left image (BEV grid border `grid_lines` in yellow), IPM view (when
+  the variant read one), BEV layout (dimmed outside the field of view `fov`, bool [N, N]
+  [Y, X], its border outlined), legend. uint8 RGB."""
+  parts = [titled(image_with_lines(left_u8, grid_lines, height), title or "left image", height)]
+  if ipm_rgb is not None:
+    parts.append(titled(bev_picture(top_view(denormalize(ipm_rgb)), grid, height=height),
+                        "IPM view", height))
+  parts += [titled(bev_picture(colorize(label, palette), grid, height=height, mask=fov),
+                   "BEV layout (field of view)", height),
+            legend(class_ids, palette, ids=label, height=height + TITLE_H)]
+  return hstack(parts)
+
+
+def layout_with_legend(label: np.ndarray, fov: np.ndarray, class_ids: Mapping[str, int],
+                       palette: np.ndarray | None = None, *,
+                       grid: geometry.BEVGrid | None = None, height: int = 320) -> np.ndarray:
+  """The colourised layout (top view, field of view outlined and dimmed outside, metre scale,
+  ego vehicle) next to its legend. uint8 RGB."""
+  pic = bev_picture(colorize(label, palette), grid, height=height, mask=fov)
+  return hstack([pic, legend(class_ids, palette, ids=label, height=pic.shape[0])])
 
 
 def save_png(path, picture: np.ndarray) -> None:
   """Writes a uint8 picture ([H, W] grey/ids or [H, W, 3] RGB) as PNG."""
   Image.fromarray(np.asarray(picture, np.uint8)).save(str(path))
+
+
+def save_gif(path: str, pictures: Sequence[np.ndarray], fps: float = 4.0) -> str:
+  """Animated GIF of RGB pictures (padded to one size, adaptive palette, looping)."""
+  if not pictures:
+    raise ValueError("save_gif: no pictures")
+  frames = [Image.fromarray(p).quantize(colors=128, method=Image.MEDIANCUT)
+            for p in same_size(pictures)]
+  frames[0].save(path, save_all=True, append_images=frames[1:], loop=0, optimize=True,
+                 duration=max(20, round(1000 / fps)))
+  return path
 
 
 def plot_distance_curves(curves: Mapping[str, Mapping], path, *, title: str = "") -> None:
@@ -209,11 +426,8 @@ def plot_distance_curves(curves: Mapping[str, Mapping], path, *, title: str = ""
   Args:
     curves: model name -> `eval_lib.distance_curves(...)` output ({'d', 'within', 'beyond'}).
   """
-  import matplotlib
-  matplotlib.use("Agg")
-  from matplotlib import pyplot as plt
-
-  fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+  fig = Figure(figsize=(10, 4))
+  axes = fig.subplots(1, 2, sharey=True)
   for ax, side, label in ((axes[0], "within", "cells at most d from the camera"),
                           (axes[1], "beyond", "cells more than d from the camera")):
     for name, c in curves.items():
@@ -229,4 +443,3 @@ def plot_distance_curves(curves: Mapping[str, Mapping], path, *, title: str = ""
     fig.suptitle(title)
   fig.tight_layout()
   fig.savefig(str(path), dpi=100)
-  plt.close(fig)

@@ -1,4 +1,4 @@
-"""make_predict_fn: one compile, the model's output, clear errors."""
+"""make_predict_fn: one compile, the model's output, clear errors, no IPM for cmd."""
 import jax
 import numpy as np
 import pytest
@@ -29,3 +29,15 @@ def test_predict_fn_rejects_wrong_sizes_before_compiling():
   b["right"] = np.zeros((2, 36, 64, 3), np.float32)
   with pytest.raises(ValueError, match=r"batch\['right'\]"):
     predict(v, b)
+
+
+def test_cmd_and_stereo_predict_without_any_ipm_input():
+  """SBEVNet-CMD at inference is its stereo head: the IPM inputs are not read."""
+  for variant in ("cmd", "stereo"):
+    c = tiny_config(variant)
+    v = models.init_variables(models.build_model(c), 0, c)
+    b = random_batch(c, seed=1)
+    predict = sbevnet_jax.make_predict_fn(c)
+    with_ipm = predict(v, b)
+    without = predict(v, {k: b[k] for k in ("left", "right", "cam")})
+    np.testing.assert_array_equal(np.asarray(with_ipm), np.asarray(without))

@@ -1,17 +1,20 @@
-"""predict.py and the numpy API end to end: a tiny real model saved as a run dir, three frames
-of a tiny synthetic test split on disk."""
+"""predict.py (predict_cli) and the numpy API (predictor) end to end: a tiny real model saved
+as a run dir, three frames of a tiny synthetic test split on disk."""
+import copy
 import dataclasses
 import os
 import shutil
 
 import cv2
+import jax
 import numpy as np
 import pytest
 from PIL import Image
 
-import predict
-from sbevnet_jax import eval_lib, geometry, inference, predict_lib, viz
 import fakes
+import predict
+import sbevnet_jax
+from sbevnet_jax import checkpoints, cli, eval_lib, geometry, models, predict_cli, predictor, viz
 
 
 @pytest.fixture(scope="module")
@@ -24,11 +27,10 @@ def setup(tmp_path_factory):
 
 
 def run_cli(*args):
-  """`python predict.py ARGS` in-process (its own FlagValues, parsed and reset here; absl's
-  global flags are left alone, evaluate.py's tests use them)."""
-  rest = predict.parse_own_flags(["predict.py", *args])
+  """`python predict.py ARGS` in-process (its own FlagValues, parsed and reset here)."""
+  rest = cli.parse_flags(predict.FLAGS, ["predict.py", *args], predict.__doc__)
   try:
-    predict.main(rest)
+    return predict.main(rest)
   finally:
     predict.FLAGS.unparse_flags()
 
@@ -61,19 +63,20 @@ def test_predict_gives_the_same_prediction_as_evaluate(setup, capsys):
   layout = np.asarray(Image.open(os.path.join(out, "000000_layout.png")))
   panel = np.asarray(Image.open(os.path.join(out, "000000_panel.png")))
   assert layout.shape[1] > layout.shape[0] and panel.shape[1] > 3 * panel.shape[0]
-  # the layout's top view shows the ids in the palette (outside the field of view dimmed)
-  s = layout.shape[0] // 16
-  fov = viz.top_view(predict_lib.make_setup(c, None, 64, 32).fov)
-  want = viz.colorize(ours)
-  r, q = np.argwhere(fov)[len(np.argwhere(fov)) // 2]
-  assert tuple(layout[r * s + s // 2, q * s + s // 2]) == tuple(want[r, q])
+  # the layout picture is the written ids' top view with the field of view, scale and legend
+  setup = predictor.make_setup(c, None, 64, 32)
+  ids = predictor.class_ids_of(c)
+  want = viz.layout_with_legend(ours, setup.fov, ids, viz.palette_for(ids), grid=setup.grid,
+                                height=predict_cli.LAYOUT_HEIGHT)
+  np.testing.assert_array_equal(layout, want)
+  assert layout.shape[0] == predict_cli.LAYOUT_HEIGHT
 
 
 def test_folder_of_three_frames_writes_three_panels_and_one_gif(setup, capsys):
   _, _, run_dir, root, split = setup
   out = str(root / "pred_seq")
   run_cli("--checkpoint", run_dir, "--left-dir", os.path.join(split, "rgb_left"),
-          "--right-dir", os.path.join(split, "rgb_right"), "--out", out, "--ipm", "compute")
+          "--right_dir", os.path.join(split, "rgb_right"), "--out", out, "--ipm", "compute")
   printed = capsys.readouterr().out
   assert "3 frames in" in printed and "frames/s after the first frame" in printed
   assert "'computed': 3" in printed
@@ -89,14 +92,14 @@ def test_folder_of_three_frames_writes_three_panels_and_one_gif(setup, capsys):
 
 def test_numpy_api_reuses_one_compiled_function_per_camera(setup):
   c, variables, _, _, split = setup
-  predictor = inference.Predictor(c, variables)
-  left = [predict_lib.load_rgb(frame(split, i)[0]) for i in range(3)]
-  right = [predict_lib.load_rgb(frame(split, i)[1]) for i in range(3)]
+  pred_fn = predictor.Predictor(c, variables)
+  left = [predict_cli.load_rgb(frame(split, i)[0]) for i in range(3)]
+  right = [predict_cli.load_rgb(frame(split, i)[1]) for i in range(3)]
   cam = geometry.Camera.from_config(c.geometry)
   cam = dataclasses.replace(cam, f=cam.f * 1.0625)          # a camera no other test uses
-  before = inference.TRACE_COUNTS["predict_frame"]
-  outs = [predictor(l, r, cam) for l, r in zip(left, right)]
-  assert inference.TRACE_COUNTS["predict_frame"] == before + 1        # 3 frames, one trace
+  before = predictor.TRACE_COUNTS["predict_frame"]
+  outs = [pred_fn(l, r, cam) for l, r in zip(left, right)]
+  assert predictor.TRACE_COUNTS["predict_frame"] == before + 1        # 3 frames, one trace
   o = outs[0]
   assert o.probs.shape == (16, 16, 25) and o.probs.dtype == np.float32
   np.testing.assert_allclose(o.probs.sum(-1), 1.0, rtol=1e-5)
@@ -107,12 +110,12 @@ def test_numpy_api_reuses_one_compiled_function_per_camera(setup):
   # the same camera given for 2x images: resized to the network size, same table, no retrace
   big = [np.repeat(np.repeat(a, 2, 0), 2, 1) for a in (left[0], right[0])]
   cam2 = geometry.Camera(cam.f * 2, cam.cx * 2, cam.cy * 2, cam.tx)
-  o2 = inference.predict_frame(c, variables, *big, cam2)
+  o2 = predictor.predict_frame(c, variables, *big, cam2)
   assert o2.setup.camera == o.setup.camera and o2.setup.resize.scale == (0.5, 0.5)
-  assert inference.TRACE_COUNTS["predict_frame"] == before + 1
+  assert predictor.TRACE_COUNTS["predict_frame"] == before + 1
   # a new camera is a new stereo table: one more trace, and a warning that says by how much
-  far = inference.predict_frame(c, variables, left[0], right[0], dataclasses.replace(cam, tx=0.3))
-  assert inference.TRACE_COUNTS["predict_frame"] == before + 2
+  far = predictor.predict_frame(c, variables, left[0], right[0], dataclasses.replace(cam, tx=0.3))
+  assert predictor.TRACE_COUNTS["predict_frame"] == before + 2
   assert any("baseline 0.300 m vs 0.200 m (+50.0%" in w for w in far.setup.warnings)
 
 
@@ -168,3 +171,60 @@ def test_a_pair_of_two_sizes_is_an_error_naming_the_files(setup, tmp_path):
                      r"right image is 32x16"):
     run_cli("--checkpoint", run_dir, "--left", frame(split, 0)[0], "--right", right,
             "--out", str(tmp_path / "out"))
+
+
+def test_cmd_predicts_from_the_stereo_branch_without_any_ipm(setup, capsys):
+  """SBEVNet-CMD at inference: no IPM is computed or read; the probabilities are the stereo
+  head's, as make_predict_fn gives them on a batch that holds every input."""
+  c, _, _, root, split = setup
+  cmd = copy.deepcopy(c)
+  cmd.model.variant = "cmd"
+  with fakes.fast_compile():
+    v = models.init_variables(models.build_model(cmd), jax.random.key(1), cmd)
+    run_dir = checkpoints.save_for_inference(str(root / "runs" / "cmd"), cmd, v)
+    left, right = (predict_cli.load_rgb(p) for p in frame(split, 0))
+    out = predictor.Predictor(cmd, v)(left, right)
+    assert out.ipm_rgb is None and "ipm_rgb" not in out.setup.input_keys
+    assert out.setup.ipm_table is None and out.setup.ipm_m is None
+    full_batch = models.dummy_batch(cmd, 1)
+    batch, _ = predictor.prepare_batch(out.setup, left, right)
+    full_batch.update(batch)
+    want = np.exp(np.asarray(sbevnet_jax.make_predict_fn(cmd)(v, full_batch))[0])
+    np.testing.assert_allclose(out.probs, want, rtol=1e-5, atol=1e-6)
+    run_cli("--checkpoint", run_dir, "--left", frame(split, 0)[0], "--right", frame(split, 0)[1],
+            "--out", str(root / "pred_cmd"))
+  assert "IPM {'none': 1}" in capsys.readouterr().out
+  with_ipm = Image.open(str(root / "pred_one" / "000000_panel.png")).size
+  without = Image.open(str(root / "pred_cmd" / "000000_panel.png")).size
+  assert without[0] < with_ipm[0] and without[1] == with_ipm[1]        # no IPM tile
+
+
+def test_precomputed_ipm_found_next_to_authors_layout(setup, tmp_path):
+  split = setup[4]
+  found = predict_cli.precomputed_ipm(os.path.join(split, "rgb_left", "000000.png"))
+  assert found is not None and found[0].shape == (16, 16, 3) and found[1].shape == (11,)
+  img = tmp_path / "000000.png"
+  Image.new("RGB", (64, 32)).save(img)
+  assert predict_cli.precomputed_ipm(str(img)) is None
+
+
+def test_pair_folders(tmp_path):
+  for side, names in (("l", ["b.png", "a.png", "notes.txt"]), ("r", ["y.png", "x.png"])):
+    (tmp_path / side).mkdir()
+    for n in names:
+      (tmp_path / side / n).write_bytes(b"")
+  pairs = predict_cli.pair_folders(str(tmp_path / "l"), str(tmp_path / "r"))
+  assert [(os.path.basename(a), os.path.basename(b)) for a, b in pairs] == [
+      ("a.png", "x.png"), ("b.png", "y.png")]
+  (tmp_path / "r" / "z.png").write_bytes(b"")
+  with pytest.raises(ValueError, match="has 2 images but --right_dir .* has 3"):
+    predict_cli.pair_folders(str(tmp_path / "l"), str(tmp_path / "r"))
+
+
+def test_load_rgb_names_the_file(tmp_path):
+  bad = tmp_path / "bad.png"
+  bad.write_bytes(b"not a png")
+  with pytest.raises(ValueError, match=r"bad\.png: unreadable image"):
+    predict_cli.load_rgb(str(bad))
+  with pytest.raises(FileNotFoundError, match=r"gone\.png: image not found"):
+    predict_cli.load_rgb(str(tmp_path / "gone.png"))

@@ -1,10 +1,13 @@
-"""viz: palette, top-view orientation, authors' PNG orientation, legend and panel."""
+"""viz: palette, top-view orientation, authors' PNG orientation, legends, BEV pictures (metre
+scale, ego vehicle, dimming), panels, GIF."""
 import numpy as np
 import pytest
 from PIL import Image
 
 from sbevnet_jax import config_lib as common
-from sbevnet_jax import viz
+from sbevnet_jax import geometry, viz
+
+GRID = geometry.BEVGrid(1, 39, -19, 19, 8, 0.9, -0.1)
 
 
 def test_palette_named_colours_at_carla_ids_and_distinct():
@@ -68,8 +71,101 @@ def test_error_map_and_panel():
   left = np.zeros((16, 32, 3), np.float32)          # normalised zero = the ImageNet mean
   np.testing.assert_array_equal(viz.denormalize(left)[0, 0], [124, 116, 104])
   pic = viz.panel(left, np.zeros((n, n, 3), np.float32), label, pred, mask, common.CARLA_CLASSES,
-                  height=48)
-  assert pic.dtype == np.uint8 and pic.ndim == 3 and pic.shape[0] >= 48 + 18
-  assert pic.shape[1] > 32 * 3 + 4 * 48             # left image + 4 square BEV pictures + legend
-  leg = viz.legend(common.CARLA_CLASSES)
-  assert leg.shape[0] >= 6 * 20                     # unlabelled + five classes, one row each
+                  grid=GRID, height=96)
+  assert pic.dtype == np.uint8 and pic.ndim == 3 and pic.shape[0] == 96 + viz.TITLE_H
+  bev = viz.bev_picture(viz.colorize(label), GRID, height=96)
+  assert pic.shape[1] > 32 * 96 // 16 + 4 * bev.shape[1]   # left image + 4 BEV pictures + legend
+
+
+def test_panel_dims_outside_the_mask_in_ground_truth_and_prediction():
+  n = 8
+  label = np.full((n, n), 7)
+  mask = np.zeros((n, n), bool)
+  mask[:, :4] = True                                # the near half (depth columns 0..3)
+  pic = viz.panel(np.zeros((16, 32, 3), np.float32), None, label, label, mask,
+                  common.CARLA_CLASSES, height=80)
+  road = np.array(viz.NAMED_COLOURS["road"])
+  dim = (road * viz.DIM).astype(np.uint8)
+  # without a grid each BEV tile is the top view at 80 x 80: tiles 2 and 3 (truth, prediction)
+  x0 = 80 * 32 // 16 + 4                            # after the left image and a gap
+  for tile in (x0, x0 + 84):
+    far, near = pic[viz.TITLE_H + 10, tile + 40], pic[viz.TITLE_H + 70, tile + 40]
+    assert tuple(far) == tuple(dim) and tuple(near) == tuple(road)
+
+
+def test_legend_lists_every_id_in_the_picture():
+  entries = viz.legend_entries(common.CARLA_CLASSES, ids=np.array([[7, 12], [3, 7]]))
+  assert entries == [("unlabelled", 0), ("building", 1), ("id 3", 3), ("road", 7),
+                     ("sidewalk", 8), ("vegetation", 9), ("car", 10), ("id 12", 12)]
+  one = viz.legend(common.CARLA_CLASSES)
+  assert one.shape[0] >= 6 * 20                      # unlabelled + five classes, one row each
+  more = viz.legend(common.CARLA_CLASSES, ids=np.arange(25))
+  assert more.shape[0] > one.shape[0]               # 25 rows
+  two_cols = viz.legend(common.CARLA_CLASSES, ids=np.arange(25), height=120)
+  assert two_cols.shape[0] == 120 and two_cols.shape[1] > one.shape[1]
+  # the swatch of id 12 has its palette colour
+  row = 4 + 12 * 20                                  # ids 0..24 are rows 0..24
+  assert tuple(more[row + 5, 9]) == tuple(viz.PALETTE[12])
+
+
+def test_bev_picture_scale_and_ego_vehicle():
+  """A cell lands where the metre scale says; the ego triangle's tip is at the camera."""
+  n = 10
+  grid = geometry.BEVGrid(5.0, 45.0, -20.0, 20.0, n, 0.0, 0.0)   # KITTI-like: camera 5 m back
+  label = np.full((n, n), 7)
+  label[7, 2] = 10                   # y in [8, 12) m, x in [13, 17) m
+  pic = viz.bev_picture(viz.colorize(label), grid, height=200)
+  assert pic.shape[0] == 200
+  car = np.array(viz.NAMED_COLOURS["car"])
+  rows, cols = np.nonzero((pic == car).all(-1))
+  # the grid is g x g pixels from column `left` on; its top row is x = 45 m
+  road = (pic == viz.NAMED_COLOURS["road"]).all(-1)
+  left = np.nonzero(road[5])[0].min()
+  g = int(road[:, left].sum())                       # rows 0..g-1, columns left..left+g-1
+  assert road[:g, left:left + g].mean() > 0.95 and not road[g:, left].any()
+  grey = np.array(viz.OUTSIDE_GRID_COLOUR)
+  band_rows = np.nonzero((pic[:, left:left + g] == grey).all(-1).any(1))[0]
+  assert band_rows.min() <= g + 1                    # the band starts right below the grid
+  to_m = lambda r, c: (45.0 - 40.0 * (r + 0.5) / g, -20.0 + 40.0 * (c - left + 0.5) / g)
+  x, y = to_m(rows.mean(), cols.mean())
+  assert abs(x - 15.0) < 1.0 and abs(y - 10.0) < 1.0
+  # the band reaches down to the camera at x = 0: 5 m of 40 m below the grid (+ the marker)
+  assert band_rows.max() - g + 1 >= round(g * 5 / 40)
+  # the ego triangle (white, black outline) sits at the lateral centre, inside the band
+  white = np.nonzero((pic[g:band_rows.max() + 1, left:left + g] == 255).all(-1))
+  assert abs(white[1].mean() - g / 2) < 2
+  tip_row = g + white[0].min()
+  assert abs(tip_row - g * (45.0 - 0.0) / 40.0) <= 2
+  # tick labels are drawn left of the grid and below the band (dark pixels there)
+  assert (pic[:g, :left - 2] < 100).any() and (pic[band_rows.max() + 2:] < 100).any()
+  # without a grid: the top view alone, scaled
+  plain = viz.bev_picture(viz.colorize(label), None, height=50)
+  assert plain.shape == (50, 50, 3)
+
+
+def test_dim_outside_and_outline():
+  m = np.zeros((5, 5), bool)
+  m[1:4, 1:4] = True
+  expected = m.copy()
+  expected[2, 2] = False
+  np.testing.assert_array_equal(viz.outline(m), expected)
+  pic = np.full((5, 5, 3), 200, np.uint8)
+  out = viz.dim_outside(pic, m)
+  assert tuple(out[0, 0]) == (90, 90, 90) and tuple(out[2, 2]) == (200, 200, 200)
+  assert tuple(out[1, 1]) == viz.OUTLINE_COLOUR
+
+
+def test_gif_pads_frames_to_one_size(tmp_path):
+  frames = [np.full((10, 20, 3), 40, np.uint8), np.full((14, 12, 3), 200, np.uint8)]
+  path = viz.save_gif(str(tmp_path / "a.gif"), frames, fps=2)
+  with Image.open(path) as gif:
+    assert gif.n_frames == 2 and gif.size == (20, 14)
+    assert gif.info["duration"] == 500
+  with pytest.raises(ValueError, match="no pictures"):
+    viz.save_gif(str(tmp_path / "b.gif"), [])
+
+
+def test_distance_curves_png(tmp_path):
+  curves = {"m0": {"d": [10, 20], "within": {"miou": [0.5, None]}, "beyond": {"miou": [0.3, 0.2]}}}
+  viz.plot_distance_curves(curves, tmp_path / "c.png", title="t")
+  assert Image.open(tmp_path / "c.png").size == (1000, 400)

@@ -1,0 +1,173 @@
+"""What every command-line tool of the project shares: argv spelling, --help, config flags.
+
+    FLAGS = flags.FlagValues()                     # each tool has its own flags
+    flags.DEFINE_string("out", "out/x", "output directory", flag_values=FLAGS)
+    CONFIG = cli.DEFINE_config("config", "configs/carla.py", "model config", flag_values=FLAGS)
+    ...
+    if __name__ == "__main__":
+      cli.run(main, FLAGS, __doc__)                # main(argv) -> exit status
+
+* `normalise_argv(argv, flag_values)`: flag names take dashes or underscores
+  (`--save-predictions` = `--save_predictions`), `--no-x` turns a boolean off, and a list flag
+  takes space-separated values (`--ensemble a b c` = `--ensemble=a,b,c`). Values are left alone.
+* `help_text(flag_values, doc)`: the tool's one-line description (the first line of `doc`),
+  the rest of `doc` (usage), then every flag with its help and its default.
+* `parse_flags(flag_values, argv, doc)`: prints that help and exits on --help / -h; parses the
+  tool's flags, then absl's own (--verbosity, ...) on what is left; returns the positional
+  arguments (argv[0] first). `run(main, flag_values, doc)` is `absl.app.run` with it.
+* `DEFINE_config(name, default, help, flag_values)`: a config flag read by
+  `config_lib.load_config` (`configs/x.py[:arg]` or a run directory), with ml_collections'
+  field overrides (`--config.seed=3`).
+"""
+from __future__ import annotations
+
+import functools
+import sys
+import textwrap
+from typing import Callable, Sequence
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from sbevnet_jax import config_lib
+
+HELP_ARGS = ("--help", "-h", "-?", "--helpshort", "--helpfull")
+
+
+def _flag(flag_values: flags.FlagValues | None, name: str):
+  return flag_values[name] if flag_values is not None and name in flag_values else None
+
+
+def normalise_argv(argv: Sequence[str], flag_values: flags.FlagValues | None = None) -> list[str]:
+  """Rewrites argv into absl's spelling (argv[0] is kept as is).
+
+  `--left-dir X` -> `--left_dir X`; `--no-save-probs` -> `--nosave_probs` for a boolean flag
+  of `flag_values`; `--ensemble a b c` -> `--ensemble=a,b,c` for a list flag of `flag_values`
+  (the values run up to the next argument that starts with '-'). Everything after a bare `--`
+  is left alone.
+  """
+  out, i = [argv[0]], 1
+  while i < len(argv):
+    arg = argv[i]
+    if arg == "--":
+      out.extend(argv[i:])
+      break
+    if not (arg.startswith("--") and len(arg) > 2):
+      out.append(arg)
+      i += 1
+      continue
+    name, eq, value = arg[2:].partition("=")
+    name = name.replace("-", "_")
+    if name.startswith("no_") and getattr(_flag(flag_values, name[3:]), "boolean", False):
+      name = "no" + name[3:]
+    flag = _flag(flag_values, name)
+    if not eq and flag is not None and isinstance(flag.parser, flags.BaseListParser):
+      j = i + 1
+      while j < len(argv) and not argv[j].startswith("-"):
+        j += 1
+      if j > i + 1:
+        out.append(f"--{name}=" + ",".join(argv[i + 1:j]))
+        i = j
+        continue
+    out.append("--" + name + eq + value)
+    i += 1
+  return out
+
+
+def _default_text(flag) -> str:
+  if flag.boolean:
+    return "true" if flag.default else "false"
+  if flag.default is None:
+    return "none"
+  if isinstance(flag.default, (list, tuple)):
+    return ",".join(str(v) for v in flag.default) or "empty"
+  return str(flag.default_as_str if flag.default_as_str is not None else flag.default).strip("'")
+
+
+def flag_lines(flag_values: flags.FlagValues) -> list[str]:
+  """One entry per flag of `flag_values` (sorted): `--name: help (default: X)`; a help text
+  that already states its default ('default' in it) or says 'required' gets none."""
+  lines = []
+  for name in sorted(flag_values):
+    flag = flag_values[name]
+    if name in ("flagfile", "undefok") or "." in name:     # absl's own, config overrides
+      continue
+    if name != flag.name:                                   # a short alias
+      continue
+    head = f"--[no]{name}" if flag.boolean else f"--{name}"
+    text = flag.help or ""                  # absl puts an enum's values at its start
+    if not any(w in text.lower() for w in ("default", "required")):
+      text += f" (default: {_default_text(flag)})"
+    if isinstance(flag.parser, flags.BaseListParser):
+      text += " [a list: comma- or space-separated]"
+    lines.append(textwrap.fill(f"{head}: {text}", width=96, initial_indent="  ",
+                               subsequent_indent="      "))
+  return lines
+
+
+def help_text(flag_values: flags.FlagValues, doc: str) -> str:
+  """The tool's --help: the first line of `doc` (what the tool does), the rest of `doc`, the
+  flags (`flag_lines`)."""
+  doc = (doc or "").strip("\n")
+  first, _, rest = doc.partition("\n")
+  parts = [first.strip()]
+  if rest.strip():
+    parts.append(textwrap.dedent(rest).strip("\n"))
+  parts.append("flags (dashes or underscores; --noNAME turns a boolean off):\n"
+               + "\n".join(flag_lines(flag_values)))
+  return "\n\n".join(parts) + "\n"
+
+
+def parse_flags(flag_values: flags.FlagValues, argv: Sequence[str], doc: str) -> list[str]:
+  """--help / -h: prints `help_text` and exits 0. Else parses the tool's flags (any order),
+  then absl's global flags on the rest; returns the positional arguments with argv[0] first.
+  A bad flag exits with status 1 and a message naming it."""
+  argv = normalise_argv(list(argv), flag_values)
+  if any(a in HELP_ARGS for a in argv[1:]):
+    print(help_text(flag_values, doc))
+    sys.exit(0)
+  try:
+    rest = flag_values(argv, known_only=True)
+    return flags.FLAGS(rest)
+  except flags.Error as e:
+    sys.exit(f"FATAL Flags parsing error: {e}\nPass --help to see the flags.")
+
+
+def run(main: Callable[[list[str]], int | None], flag_values: flags.FlagValues, doc: str,
+        argv: Sequence[str] | None = None):
+  """`absl.app.run(main)` with the tool's own flags (`parse_flags`); main's return value is
+  the exit status."""
+  app.run(main, argv=list(sys.argv if argv is None else argv),
+          flags_parser=functools.partial(parse_flags, flag_values, doc=doc))
+
+
+class _ConfigSpecParser(flags.ArgumentParser):
+  """Reads `--config` with `config_lib.load_config` (a file[:arg] or a run directory); put
+  in place of the file parser of ml_collections' config flag, whose overrides then apply."""
+
+  def __init__(self, lock_config: bool = True):
+    self.lock = lock_config
+
+  def parse(self, argument):
+    config = config_lib.load_config(argument)
+    if self.lock:
+      config.lock()
+    return config
+
+  def flag_type(self):
+    return "config object"
+
+
+def DEFINE_config(name: str, default: str | None, help_string: str,   # noqa: N802 (absl style)
+                  flag_values: flags.FlagValues = flags.FLAGS,
+                  lock_config: bool = True) -> flags.FlagHolder:
+  """A config flag: `--NAME=configs/x.py[:arg]` or `--NAME=RUN_DIR` (`config_lib.load_config`),
+  fields overridable as `--NAME.section.field=value` (ml_collections' config_flags).
+  `default` is loaded when the flag is not given (so make it a path that exists where the
+  tool runs, or None)."""
+  holder = config_flags.DEFINE_config_file(name, None, help_string, flag_values=flag_values,
+                                           lock_config=lock_config)
+  flag_values[name].parser = _ConfigSpecParser(lock_config)
+  if default is not None:
+    flag_values.set_default(name, default)
+  return holder
