@@ -1,43 +1,68 @@
-"""Validates an authors'-layout dataset and dumps decoded samples.
+"""Validates an authors'-layout dataset and dumps or draws decoded samples.
 
-  python -m sbevnet_jax.data.check DATASET_JSON [--split S] [--dump INDEX OUT.npz]
-                                   [--picture OUT.png INDEX [INDEX ...]]
-                                   [--config configs/x.py[:arg]] [--size WxH] [--n-classes K]
+usage:
+  python -m sbevnet_jax.data.check DATASET_JSON [--split S] [--config configs/x.py[:arg]]
+      [--size WxH] [--n_classes K] [--camera f,cx,cy,tx]
+      [--dump OUT.npz --dump_index I] [--picture OUT.png --picture_indices 0 1 2]
 
 Every sample of the split(s) is decoded exactly as the model receives it (files present and
 decodable, sizes consistent, label ids below the class count, masks not empty); then a
 summary is printed: counts, the class histogram inside the mask, image sizes, camera values.
 Sizes come from --config (its geometry and model.n_classes), else from the files themselves
-(the first left image's size, the first label's size) and --n-classes (default 25). `--dump`
-writes one decoded sample (BEV arrays in the network order [Y, X]) to an .npz.
-Exit status 0 when every sample is valid, 1 otherwise (each problem is printed, naming the
-split, the index, the key and the file).
+(the first left image's size, the first label's size) and --n_classes (default 25). `--dump`
+writes one decoded sample (BEV arrays in the network order [Y, X]) to an .npz; `--picture`
+draws samples with the project's palette and BEV pictures (`viz`), one row each. Exit status 0
+when every sample is valid, 1 otherwise (each problem is printed, naming the split, the index,
+the key and the file).
 """
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
-import os
 import sys
 from collections import Counter
 
+import cv2
 import numpy as np
+from absl import flags
 
-from sbevnet_jax import config_lib
+from sbevnet_jax import cli, config_lib, geometry, viz
 from sbevnet_jax.data import authors_format as af
 
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+flags.DEFINE_enum("split", None, list(af.SPLITS), "split to check (default: train and test)",
+                  **_F)
+flags.DEFINE_string("config", None, "config (configs/x.py[:arg] or a run directory) for the "
+                    "sizes, the class count, the class names and the BEV range of pictures "
+                    "(default: sizes from the files)", **_F)
+flags.DEFINE_string("size", None, "decoded image WxH (default: the config's, else the files')",
+                    **_F)
+flags.DEFINE_integer("n_classes", None, "label ids must be below this (default: the config's "
+                     "model.n_classes, else 25)", **_F)
+flags.DEFINE_string("camera", None, "f,cx,cy,tx when the dataset has no confs (default: the "
+                    "config's camera)", **_F)
+flags.DEFINE_string("dump", None, "write sample --dump_index of the split (default train) to "
+                    "this .npz", **_F)
+flags.DEFINE_integer("dump_index", 0, "the sample --dump writes", **_F)
+flags.DEFINE_string("picture", None, "write a picture of the samples --picture_indices of the "
+                    "split (default train) to this PNG", **_F)
+flags.DEFINE_list("picture_indices", ["0"], "samples --picture draws, one row each", **_F)
+flags.DEFINE_integer("picture_height", 192, "rows of each picture tile (px)", **_F)
 
-def _spec(args, split: str) -> af.ReaderSpec:
-  if args.config:
-    spec = af.ReaderSpec.from_config(config_lib.load_config(args.config))
+
+def _spec(dataset_json: str, split: str, config, size, n_classes, camera) -> af.ReaderSpec:
+  """The reader spec: the config's (or one from the files), with --size / --n_classes."""
+  if config is not None:
+    spec = af.ReaderSpec.from_config(config)
   else:
-    spec = af.spec_from_files(args.dataset_json, split, args.n_classes, camera=args.camera)
-  if args.size:
-    spec = af.ReaderSpec(args.size[0], args.size[1], spec.n_hmap, spec.n_classes, spec.camera,
-                         spec.grid, spec.camera_height, spec.fixed_cam)
-  if args.n_classes is not None:
-    spec = af.ReaderSpec(spec.image_w, spec.image_h, spec.n_hmap, args.n_classes, spec.camera,
-                         spec.grid, spec.camera_height, spec.fixed_cam)
+    spec = af.spec_from_files(dataset_json, split, n_classes, camera=camera)
+  if size:
+    spec = dataclasses.replace(spec, image_w=size[0], image_h=size[1])
+  if n_classes is not None:
+    spec = dataclasses.replace(spec, n_classes=n_classes)
+  if camera is not None and config is not None:
+    spec = dataclasses.replace(spec, camera=geometry.Camera(*camera))
   return spec
 
 
@@ -88,92 +113,92 @@ def dump(dataset_json: str, split: str, index: int, spec: af.ReaderSpec, path: s
   return {k: [list(v.shape), str(v.dtype)] for k, v in s.items()}
 
 
-# Label colours (RGB) for pictures: the CARLA ids of the five classes, grey for the rest.
-PALETTE = {0: (70, 70, 70), 1: (70, 70, 220), 7: (128, 64, 128), 8: (244, 35, 232),
-           9: (107, 142, 35), 10: (200, 0, 0)}
-
-
-def top_view(bev: np.ndarray) -> np.ndarray:
-  """[Y, X, ...] network order -> usual top-view picture (far at the top, left on the left)."""
-  return np.swapaxes(bev, 0, 1)[::-1]
-
-
-def picture(sample: dict, height: int | None = None) -> np.ndarray:
-  """A uint8 RGB panel: left, right, [disparity], BEV label, mask, label outside mask dimmed,
-  IPM; BEV pictures as top views scaled to the image height."""
-  import cv2
-  left, right = af.denormalize_rgb(sample["left"]), af.denormalize_rgb(sample["right"])
-  h = height or left.shape[0]
-  lab = np.full(sample["label"].shape + (3,), 255, np.uint8)
-  for k, col in PALETTE.items():
-    lab[sample["label"] == k] = col
-  dim = lab.copy()
-  dim[~sample["mask"]] //= 3
-  mask = np.repeat(sample["mask"][..., None].astype(np.uint8) * 255, 3, -1)
-  ipm = af.denormalize_rgb(sample["ipm_rgb"])
-  tiles = [left, right]
+def picture(sample: dict, class_ids, grid: geometry.BEVGrid | None, *,
+            height: int = 192) -> np.ndarray:
+  """A uint8 RGB row: left, right, [disparity], ground truth (dimmed outside the mask), mask,
+  IPM, legend; the BEV tiles are `viz.bev_picture`s (top views with a metre scale and the ego
+  vehicle when `grid` is given) in the palette of `class_ids`."""
+  palette = viz.palette_for(class_ids)
+  tiles = [viz.titled(viz.denormalize(sample["left"]), "left", height),
+           viz.titled(viz.denormalize(sample["right"]), "right", height)]
   if "disparity" in sample:
     d = sample["disparity"]
     d8 = np.clip(d / max(float(d.max()), 1e-6) * 255, 0, 255).astype(np.uint8)
-    tiles.append(cv2.applyColorMap(d8, cv2.COLORMAP_JET)[:, :, ::-1])
-  tiles = [cv2.resize(t, (round(t.shape[1] * h / t.shape[0]), h), interpolation=cv2.INTER_NEAREST)
-           for t in tiles]
-  tiles += [cv2.resize(top_view(b), (h, h), interpolation=cv2.INTER_NEAREST)
-            for b in (lab, mask, dim, ipm)]
-  sep = np.full((h, 2, 3), 255, np.uint8)
-  return np.concatenate(sum(([t, sep] for t in tiles), [])[:-1], 1)
+    tiles.append(viz.titled(cv2.applyColorMap(d8, cv2.COLORMAP_JET)[:, :, ::-1],
+                            "disparity (0..max)", height))
+  mask = np.asarray(sample["mask"], bool)
+  white = np.repeat(mask[..., None].astype(np.uint8) * 255, 3, -1)
+  tiles += [viz.titled(viz.bev_picture(viz.colorize(sample["label"], palette), grid,
+                                       height=height, mask=mask), "label (mask)", height),
+            viz.titled(viz.bev_picture(viz.top_view(white), grid, height=height), "mask", height),
+            viz.titled(viz.bev_picture(viz.top_view(viz.denormalize(sample["ipm_rgb"])), grid,
+                                       height=height), "IPM", height),
+            viz.legend(class_ids, palette, ids=sample["label"], height=height + viz.TITLE_H)]
+  return viz.hstack(tiles)
 
 
-def _size(text):
-  w, h = (int(v) for v in text.lower().split("x"))
+def _size(text: str) -> tuple[int, int]:
+  try:
+    w, h = (int(v) for v in text.lower().split("x"))
+  except ValueError:
+    raise ValueError(f"--size={text!r}: expected WxH, e.g. 192x112") from None
   return w, h
 
 
-def _camera(text):
+def _camera(text: str) -> list[float]:
   vals = [float(v) for v in text.split(",")]
   if len(vals) != 4:
-    raise argparse.ArgumentTypeError("camera is f,cx,cy,tx")
+    raise ValueError(f"--camera={text!r}: expected four numbers f,cx,cy,tx")
   return vals
 
 
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m sbevnet_jax.data.check",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("dataset_json")
-  p.add_argument("--split", choices=af.SPLITS, default=None, help="default: train and test")
-  p.add_argument("--dump", nargs=2, metavar=("INDEX", "OUT.npz"))
-  p.add_argument("--picture", nargs="+", metavar="ARG",
-                 help="OUT.png INDEX [INDEX ...]: a panel per sample (left, right, disparity, "
-                 "label, mask, masked label, IPM as top views), stacked")
-  p.add_argument("--config", default=None, help="config file[:arg] for sizes and class count")
-  p.add_argument("--size", type=_size, default=None, help="decoded image WxH")
-  p.add_argument("--n-classes", type=int, default=None)
-  p.add_argument("--camera", type=_camera, default=None,
-                 help="f,cx,cy,tx when the dataset has no confs")
-  a = p.parse_args(argv)
-  splits = [a.split] if a.split else list(af.SPLITS)
+def _picture_grid(config, dataset_json: str) -> tuple[dict, geometry.BEVGrid]:
+  """Class names and the BEV grid for pictures: the config's, else the base config's (the
+  CARLA/synthetic range), said so on stdout."""
+  if config is None:
+    config = config_lib.base_config()
+    print(f"{dataset_json}: no --config; pictures use the base config's BEV range x "
+          f"[{config.geometry.xmin:g}, {config.geometry.xmax:g}) y [{config.geometry.ymin:g}, "
+          f"{config.geometry.ymax:g}) m and its CARLA class names")
+  return dict(config.eval.class_ids), geometry.BEVGrid.from_config(config.geometry)
+
+
+def main(argv) -> int:
+  """`python -m sbevnet_jax.data.check DATASET_JSON [flags]`: 0 = every sample valid."""
+  if len(argv) != 2:
+    print(f"expected one DATASET_JSON argument, got {argv[1:]} (see --help)", file=sys.stderr)
+    return 2
+  dataset_json = argv[1]
+  try:
+    config = config_lib.load_config(FLAGS.config) if FLAGS.config else None
+    size = _size(FLAGS.size) if FLAGS.size else None
+    camera = _camera(FLAGS.camera) if FLAGS.camera else None
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  n_classes = FLAGS.n_classes if FLAGS.n_classes is not None or config else 25
+  spec = lambda split: _spec(dataset_json, split, config, size, n_classes, camera)
+  splits = [FLAGS.split] if FLAGS.split else list(af.SPLITS)
   n_err = 0
   try:
-    if a.n_classes is None and not a.config:
-      a.n_classes = 25
     for split in splits:
-      summary, errors = check_split(a.dataset_json, split, _spec(a, split))
+      summary, errors = check_split(dataset_json, split, spec(split))
       n_err += len(errors)
       print(f"[{split}]")
       for k, v in summary.items():
         print(f"  {k}: {json.dumps(v)}")
-    if a.dump:
-      split = a.split or "train"
-      keys = dump(a.dataset_json, split, int(a.dump[0]), _spec(a, split), a.dump[1])
-      print(json.dumps({"dumped": a.dump[1], "split": split, "index": int(a.dump[0]),
+    split = FLAGS.split or "train"
+    if FLAGS.dump:
+      keys = dump(dataset_json, split, FLAGS.dump_index, spec(split), FLAGS.dump)
+      print(json.dumps({"dumped": FLAGS.dump, "split": split, "index": FLAGS.dump_index,
                         "arrays": keys}))
-    if a.picture:
-      import cv2
-      split = a.split or "train"
-      src = af.AuthorsDataset(a.dataset_json, split, _spec(a, split))
-      rows = [picture(src[int(i)]) for i in a.picture[1:] or ["0"]]
-      cv2.imwrite(a.picture[0], np.concatenate(rows, 0)[:, :, ::-1])
-      print(json.dumps({"picture": a.picture[0], "split": split, "indices": a.picture[1:] or [0]}))
+    if FLAGS.picture:
+      src = af.AuthorsDataset(dataset_json, split, spec(split))
+      class_ids, grid = _picture_grid(config, dataset_json)
+      indices = [int(i) for i in FLAGS.picture_indices]
+      rows = [picture(src[i], class_ids, grid, height=FLAGS.picture_height) for i in indices]
+      viz.save_png(FLAGS.picture, viz.vstack(viz.same_size(rows)))
+      print(json.dumps({"picture": FLAGS.picture, "split": split, "indices": indices}))
   except af.DatasetError as e:
     print(f"ERROR {e}")
     return 1
@@ -185,4 +210,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, FLAGS, __doc__)
