@@ -17,6 +17,14 @@ Frames and conventions (fixed once here; every other module inherits them):
   (q, r) = (n-1-Y, X) of the n x n picture `warp_perspective` writes; it is stored with 2 more
   values as the 11-vector `top_ipm_m` = [M row-major (M[2,2] = 1), image height, image width].
 
+* Feature maps (stride 4) are sampled where the backbone computes them: its stride-2 layers
+  (3x3 convs with padding 1, 1x1 shortcuts) compute output o from input index 2o, so feature
+  index o is centred on image pixel 4o, i.e. on the continuous point 4o + 0.5
+  (`feature_index`). The stereo-BEV map [W, max_disp] is the x4 `align_corners=True`
+  upsample of the [W/4, max_disp/4] (column, disparity level) plane; level l is disparity 4l.
+  With `exact=True` the tables below follow these conventions exactly; the default reproduces
+  the reference's two slips (docs/geometry.md).
+
 A *sampling table* is `(idx, w)`: `idx` int32 [P, 4] flat indices into a source image of
 shape [rows, cols] (row-major), `w` float32 [P, 4] bilinear weights, taps outside the source
 carrying weight 0 (and a clamped, harmless index). `sampling.apply_table` applies it.
@@ -174,6 +182,49 @@ def _grid_sample_pos(g, size: int, xnp=np):
   return ((g + xnp.float32(1)) * xnp.float32(size) - xnp.float32(1)) / xnp.float32(2)
 
 
+# --------------------------------------------------------------------------- exact positions
+
+
+FEATURE_STRIDE = 4   # the backbone's output stride (feature map = image / 4)
+
+
+def feature_index(p, stride: int = FEATURE_STRIDE):
+  """Index position, in a stride-`stride` feature map, of the continuous image coordinate p.
+
+  The backbone's stride-2 layers compute output o from input index 2o (3x3 kernels with
+  padding 1 are centred on it, the 1x1 stride-2 shortcuts read it), so feature index o is
+  centred on image pixel stride*o, whose centre is the continuous point stride*o + 0.5:
+  position (p - 0.5) / stride. With stride 1 this is the image's own convention p - 0.5.
+  (Reading the feature pixel as the stride x stride block [4o, 4o+4) would put it at 4o + 2,
+  1.5 image pixels off what the layers compute; docs/geometry.md.)
+  """
+  return (p - 0.5) / stride
+
+
+def align_corners_index(pos, n_in: int, n_out: int):
+  """Index position in the `align_corners=True` resize n_in -> n_out of input position pos.
+
+  Output index o holds input position o (n_in - 1) / (n_out - 1); inverted.
+  """
+  if n_in < 2 or n_out < 2:
+    raise ValueError(f"align_corners resize {n_in} -> {n_out}: both sizes must be >= 2")
+  return pos * ((n_out - 1) / (n_in - 1))
+
+
+def exact_stereo_positions(d, u, image_w: int, max_disp: int):
+  """Index positions (column, disparity) in the stereo-BEV map [W, max_disp] of the scene
+  point seen at continuous left-image column u with disparity d (px).
+
+  The map is the x4 align_corners=True upsample of the (column/4, level) plane: quarter
+  column c is centred on image column 4c + 0.5 (`feature_index`), level l compares F_L(c)
+  with F_R(c - l), i.e. disparity 4l full-resolution pixels.
+  """
+  w4, levels = image_w // FEATURE_STRIDE, max_disp // FEATURE_STRIDE
+  col = align_corners_index(feature_index(u), w4, image_w)
+  disp = align_corners_index(d / FEATURE_STRIDE, levels, max_disp)
+  return col, disp
+
+
 # --------------------------------------------------------------------------- stereo table
 
 
@@ -209,10 +260,22 @@ def stereo_table_from_grid(g, image_w: int, max_disp: int, xnp=np):
 
 
 @functools.lru_cache(maxsize=64)
-def stereo_table(cam: Camera, grid: BEVGrid, image_w: int, max_disp: int):
+def stereo_table(cam: Camera, grid: BEVGrid, image_w: int, max_disp: int, exact: bool = False):
   """Cached numpy stereo table for one camera. Keyed on everything it depends on (unlike the
-  reference's cache, which is keyed on the camera alone). Returns (idx [n*n,4], w [n*n,4])."""
-  return stereo_table_from_grid(stereo_grid(cam, grid, image_w, max_disp), image_w, max_disp)
+  reference's cache, which is keyed on the camera alone). Returns (idx [n*n,4], w [n*n,4]).
+
+  exact=False: the reference's grid (bitwise). exact=True: each cell's ground point (depth
+  z = x - ext_x, disparity d = f tx / z, column u = cx + f (y - ext_y) / z, float64) read
+  where the upsampled map holds it (`exact_stereo_positions`).
+  """
+  if not exact:
+    return stereo_table_from_grid(stereo_grid(cam, grid, image_w, max_disp), image_w, max_disp)
+  x, y = bev_cell_points(grid)
+  z = x - grid.ext_x
+  d = cam.f * cam.tx / z
+  u = cam.cx + cam.f * (y - grid.ext_y) / z
+  col, disp = exact_stereo_positions(d, u, image_w, max_disp)
+  return bilinear_table(col.reshape(-1), disp.reshape(-1), image_w, max_disp)
 
 
 def stereo_grid_xnp(cams, grid: BEVGrid, image_w: int, max_disp: int, xnp):
@@ -229,6 +292,24 @@ def stereo_grid_xnp(cams, grid: BEVGrid, image_w: int, max_disp: int, xnp):
   d = f / (depth / tx)
   u = d * (lat / tx) + cx
   return xnp.stack([d / (max_disp / 2) - 1, u / (image_w / 2) - 1], -1)
+
+
+def stereo_table_xnp(cams, grid: BEVGrid, image_w: int, max_disp: int, xnp, exact: bool = False):
+  """Per-sample stereo tables inside jit: `stereo_table` for a batch of cameras [B, 4].
+
+  Returns (idx, w): [B, n*n, 4]. exact=False is the reference's float32 grid path.
+  """
+  if not exact:
+    g = stereo_grid_xnp(cams, grid, image_w, max_disp, xnp)
+    return stereo_table_from_grid(g, image_w, max_disp, xnp=xnp)
+  x, y = bev_cell_points(grid)
+  depth = xnp.asarray((x - grid.ext_x).astype(np.float32))[None]
+  lat = xnp.asarray((y - grid.ext_y).astype(np.float32))[None]
+  f, cx, tx = (cams[:, i, None, None] for i in (0, 1, 3))
+  col, disp = exact_stereo_positions(f * tx / depth, cx + f * lat / depth, image_w, max_disp)
+  b = cams.shape[0]
+  idx, w = bilinear_table(col.reshape(-1), disp.reshape(-1), image_w, max_disp, xnp)
+  return idx.reshape(b, -1, 4), w.reshape(b, -1, 4)
 
 
 # --------------------------------------------------------------------------- IPM
@@ -286,18 +367,29 @@ def homography_from_ipm_m(vec):
   return vec[:9].reshape(3, 3), int(round(vec[9])), int(round(vec[10]))
 
 
-def ipm_table(ipm_m, n: int, src_h: int, src_w: int, xnp=np):
-  """Sampling table of the reference IPM warp (torchgeometry 0.1.2 `warp_perspective`).
+def ipm_table(ipm_m, n: int, src_h: int, src_w: int, xnp=np, *, exact: bool = False,
+              stride: int = 1):
+  """Sampling table of the IPM warp of a [src_h, src_w] source (image or features).
 
-  The reference rescales M to the source size (first two columns times s = ipm_m[10] / src_w),
-  warps into an n x n picture and flips/transposes it to [Y, X]. Warp pixel (q, r) reads the
-  source at p = M_s^-1 (q, r, 1) (dehomogenised); torchgeometry normalises with 2/(size-1) but
-  samples with align_corners=False, so the index position read is p * size / (size - 1) - 0.5
-  per axis. The network cell (Y, X) is warp pixel (n-1-Y, X).
+  exact=False, the reference (torchgeometry 0.1.2 `warp_perspective`): it rescales M to the
+  source size (first two columns times s = ipm_m[10] / src_w), warps into an n x n picture
+  and flips/transposes it to [Y, X]. Warp pixel (q, r) reads the source at
+  p = M_s^-1 (q, r, 1) (dehomogenised); torchgeometry normalises with 2/(size-1) but samples
+  with align_corners=False, so the index position read is p * size / (size - 1) - 0.5 per
+  axis: up to one source pixel right of / below p.
+
+  exact=True: warp pixel (q, r) = cell (Y, X)'s lower-edge ground point, p = M^-1 (q, r, 1)
+  in the image M was made for (width ipm_m[10]), rescaled to the network image
+  (width src_w * stride), is read at `feature_index(p, stride)` = (p - 0.5) / stride: the
+  image convention for the image itself (stride 1; what the synthetic `top_ipm` files and
+  the predictor's RGB IPM use), the backbone's sample positions for its features (stride 4).
+  As in the reference, nothing tests for cells behind the camera (M fixes p only up to
+  sign; a level camera sees every cell of the grid ahead of it).
 
   Args:
     ipm_m: float [..., 11] authors' vectors (a leading batch axis is allowed).
     src_h, src_w: size of the sampled image (full-resolution image or quarter-res features).
+    stride: exact only: network-image pixels per source pixel (1 image, 4 features).
   Returns:
     (idx, w): [..., n*n, 4] tables into the flattened [src_h, src_w] source, cells in [Y, X]
     order.
@@ -305,6 +397,8 @@ def ipm_table(ipm_m, n: int, src_h: int, src_w: int, xnp=np):
   ipm_m = xnp.asarray(ipm_m)
   lead = ipm_m.shape[:-1]
   m = ipm_m[..., :9].reshape(lead + (3, 3))
+  if exact:
+    return _exact_ipm_table(ipm_m, m, n, src_h, src_w, stride, xnp)
   s = ipm_m[..., 10] / src_w
   col_scale = xnp.stack([s, s, xnp.ones_like(s)], -1)[..., None, :]
   m_inv = xnp.linalg.inv(m * col_scale)                    # [..., 3, 3]
@@ -320,6 +414,21 @@ def ipm_table(ipm_m, n: int, src_h: int, src_w: int, xnp=np):
   return idx.reshape(lead + (n * n, 4)), w.reshape(lead + (n * n, 4))
 
 
+def _exact_ipm_table(ipm_m, m, n, src_h, src_w, stride, xnp):
+  lead = ipm_m.shape[:-1]
+  m_inv = xnp.linalg.inv(m)                                 # [..., 3, 3]
+  yy, xx = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")   # cell (Y, X)
+  pts = np.stack([n - 1 - yy, xx, np.ones_like(xx)], -1).reshape(-1, 3).astype(np.float64)
+  if xnp is not np:
+    pts = xnp.asarray(pts, m_inv.dtype)
+  p = xnp.einsum("...ij,pj->...pi", m_inv, pts)            # [..., n*n, 3]
+  scale = (src_w * stride / ipm_m[..., 10])[..., None]     # M's image -> network image
+  cols = feature_index(p[..., 0] / p[..., 2] * scale, stride)
+  rows = feature_index(p[..., 1] / p[..., 2] * scale, stride)
+  idx, w = bilinear_table(rows.reshape(-1), cols.reshape(-1), src_h, src_w, xnp)
+  return idx.reshape(lead + (n * n, 4)), w.reshape(lead + (n * n, 4))
+
+
 def fov_mask(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
              height: float = 1.5) -> np.ndarray:
   """BEV cells whose ground point is inside the left image and within max_disp (bool [n, n])."""
@@ -328,15 +437,96 @@ def fov_mask(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: i
   return (u >= 0) & (u < image_w) & (v >= 0) & (v < image_h) & (d <= max_disp)
 
 
-def check_geometry(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int) -> None:
-  """Raises ValueError naming the value when the camera cannot see the BEV grid at all."""
+def check_geometry(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
+                   exact: bool = False) -> None:
+  """Raises ValueError naming the value when the camera cannot see the BEV grid at all
+  (or, with `exact`, when the x4 align_corners upsample has fewer than 2 samples per axis)."""
   if cam.f <= 0 or cam.tx <= 0:
     raise ValueError(f"camera: f={cam.f} and tx={cam.tx} must be positive")
+  if exact:
+    for name, v in (("geometry.max_disp", max_disp), ("geometry.image_w", image_w)):
+      if v // FEATURE_STRIDE < 2:
+        raise ValueError(f"{name}={v}: model.exact_geometry needs at least 2 quarter-resolution "
+                         f"samples ({name} >= 8) to place the upsampled stereo-BEV axis")
   g = stereo_grid(cam, grid, image_w, max_disp)
-  _, w = stereo_table(cam, grid, image_w, max_disp)
+  _, w = stereo_table(cam, grid, image_w, max_disp, exact)
   if not np.any(w.sum(-1) > 0):
     raise ValueError(
         f"camera f={cam.f}, cx={cam.cx}, tx={cam.tx}: no BEV cell of x [{grid.xmin}, {grid.xmax}) "
         f"y [{grid.ymin}, {grid.ymax}) falls inside the {image_w}-px-wide image with disparity "
         f"<= max_disp={max_disp} (disparities span {((g[..., 0] + 1) * max_disp / 2).min():.1f}.."
         f"{((g[..., 0] + 1) * max_disp / 2).max():.1f} px); the stereo table would be empty")
+
+
+# --------------------------------------------------------------------------- the reference's slips
+
+
+def reference_slips(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
+                    height: float = 1.5, feature_centre: float = 0.5) -> dict:
+  """Where the reference tables (exact=False) really sample, as BEV-cell offsets.
+
+  For each cell (Y, X) the reference table reads some position of its source; this maps that
+  position back to the scene point whose features sit there (the conventions of
+  `feature_index` and `exact_stereo_positions`) and returns that point's cell coordinates
+  minus (Y, X). `feature_centre` is the continuous image coordinate of feature 0's centre
+  (0.5: the backbone's sample, ours; 2.0: the centre of the 4x4 block, the parity README's
+  reading).
+
+  Returns {'stereo': {...}, 'ipm_feat': {...}}, each with float64 [n, n] arrays `dX` (depth,
+  cells; + = farther), `dY` (lateral, cells), `du` (image column, px) and `dd` (stereo:
+  disparity, px) or `dv` (IPM: image row, px), NaN where the branch does not see the cell
+  (stereo: column outside the image, disparity above max_disp or below 0.5 px, where the
+  reference reads before the zero-disparity sample; IPM: ground point outside the image).
+  """
+  s = FEATURE_STRIDE
+  x, y = bev_cell_points(grid)
+  u, v, d = project_points(cam, grid, x, y, 0.0, height)
+  yy, xx = np.meshgrid(np.arange(grid.n), np.arange(grid.n), indexing="ij")
+  seen = (u >= 0) & (u < image_w) & (v >= 0) & (v < image_h) & (d <= max_disp)
+
+  # stereo: reference index positions in the [W, max_disp] map (float32, as its grid)
+  g = stereo_grid(cam, grid, image_w, max_disp)
+  disp_pos = _grid_sample_pos(g[..., 0], max_disp).astype(np.float64)
+  col_pos = _grid_sample_pos(g[..., 1], image_w).astype(np.float64)
+  w4, levels = image_w // s, max_disp // s
+  u_true = s * col_pos * (w4 - 1) / (image_w - 1) + feature_centre
+  d_true = s * disp_pos * (levels - 1) / (max_disp - 1)
+  ok = (u >= 0) & (u < image_w) & (d <= max_disp) & (disp_pos > 0)   # any height: no v test
+  with np.errstate(divide="ignore", invalid="ignore"):
+    z_true = np.where(ok, cam.f * cam.tx / d_true, np.nan)
+    y_true = grid.ext_y + (u_true - cam.cx) * z_true / cam.f
+  nan = lambda a: np.where(ok, a, np.nan)
+  stereo = {"dX": nan((z_true + grid.ext_x - grid.xmin) / grid.dx - xx),
+            "dY": nan((y_true - grid.ymin) / grid.dy - yy),
+            "du": nan(u_true - u), "dd": nan(d_true - d)}
+
+  # feature IPM: reference index positions in the [H/4, W/4] feature map
+  m = ground_homography(cam, grid, height)
+  h4 = image_h // s
+  pos_c = (u / s) * w4 / (w4 - 1) - 0.5
+  pos_r = (v / s) * h4 / (h4 - 1) - 0.5
+  pu, pv = s * pos_c + feature_centre, s * pos_r + feature_centre
+  q = np.einsum("ij,...j->...i", m, np.stack([pu, pv, np.ones_like(pu)], -1))
+  qx, qy = q[..., 0] / q[..., 2], q[..., 1] / q[..., 2]       # warp pixel (q, r) = (n-1-Y, X)
+  nan = lambda a: np.where(seen, a, np.nan)
+  ipm = {"dX": nan(qy - xx), "dY": nan((grid.n - 1 - qx) - yy), "du": nan(pu - u),
+         "dv": nan(pv - v)}
+  return {"stereo": stereo, "ipm_feat": ipm}
+
+
+def slip_summary(slips: dict, grid: BEVGrid, edges=(5.0, 10.0, 20.0, 30.0)) -> list:
+  """Per depth bin (x, m) and branch of `reference_slips`: (branch, 'a-b m', max |dX|,
+  max |dY|, median dX (cells), max |du|, max |dd| or |dv| (px))."""
+  x, _ = bev_cell_points(grid)
+  bounds = [grid.xmin, *[e for e in edges if grid.xmin < e < grid.xmax], grid.xmax]
+  rows = []
+  for branch, sl in slips.items():
+    other = sl["dd"] if "dd" in sl else sl["dv"]
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+      sel = (x >= lo) & (x < hi) & np.isfinite(sl["dX"])
+      if not sel.any():
+        continue
+      rows.append((branch, f"{lo:g}-{hi:g} m", float(np.abs(sl["dX"][sel]).max()),
+                   float(np.abs(sl["dY"][sel]).max()), float(np.median(sl["dX"][sel])),
+                   float(np.abs(sl["du"][sel]).max()), float(np.abs(other[sel]).max())))
+  return rows
