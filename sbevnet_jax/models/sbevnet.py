@@ -68,6 +68,7 @@ class ModelSpec:
   head_res_blocks: int = 3
   cmd_k: int = 32
   dtype: str = "float32"
+  exact_geometry: bool = False   # True: tables follow the documented geometry (docs/geometry.md)
   disparity_head: bool = False      # loss.disparity_weight > 0: `disparity_head` on the volume
 
   @property
@@ -106,7 +107,8 @@ def spec_from_config(config) -> ModelSpec:
       refine_channels=int(m.refine_channels), refine_blocks=int(m.refine_blocks),
       bev_channels=int(m.bev_channels), reduce_mode=str(m.get("reduce_mode", "concat")),
       unet_widths=tuple(int(v) for v in m.unet_widths), head_res_blocks=int(m.head_res_blocks),
-      cmd_k=int(m.cmd_k), dtype=str(m.dtype))
+      cmd_k=int(m.cmd_k), dtype=str(m.dtype),
+      exact_geometry=bool(m.get("exact_geometry", False)))
   if float(config.get("loss", {}).get("disparity_weight", 0.0)) > 0 and spec.uses_stereo:
     spec = dataclasses.replace(spec, disparity_head=True)
   validate_spec(spec)
@@ -136,7 +138,8 @@ def validate_spec(s: ModelSpec) -> None:
           f"({s.feat_channels} channels) and R_stereo ({s.bev_channels}); K must be in "
           f"1..{min(s.feat_channels, s.bev_channels)}, or -1 for all IPM feature channels")
   if s.uses_stereo:
-    geometry.check_geometry(s.camera, s.grid, s.image_w, s.image_h, s.max_disp)
+    geometry.check_geometry(s.camera, s.grid, s.image_w, s.image_h, s.max_disp,
+                            s.exact_geometry)
 
 
 class SBEVNet(nn.Module):
@@ -179,7 +182,8 @@ class SBEVNet(nn.Module):
       # With a fixed camera the stereo table is static: in inference the last two stereo-BEV
       # convolutions then run only at the map pixels it reads (`read`, exact); the full
       # prewarp map stays an aux output (dropped by jit unless returned).
-      plan = _tail_plan(s.camera, s.grid, s.image_w, s.max_disp) if s.fixed_cam else None
+      plan = (_tail_plan(s.camera, s.grid, s.image_w, s.max_disp, s.exact_geometry)
+              if s.fixed_cam else None)
       prewarp, read, extra = self.ster_bev_feats(refined, train=train, plan=plan)
       aux.update(extra, bev_stereo_prewarp=prewarp)
       if read is not None:
@@ -192,7 +196,8 @@ class SBEVNet(nn.Module):
       head_in.append(batch["ipm_rgb"].astype(_DTYPES[s.dtype]))
     if s.uses_feat_ipm:
       _, h4, w4, _ = feat_left.shape
-      table = geometry.ipm_table(batch["ipm_m"].astype(jnp.float32), s.n, h4, w4, xnp=jnp)
+      table = geometry.ipm_table(batch["ipm_m"].astype(jnp.float32), s.n, h4, w4, xnp=jnp,
+                                 exact=s.exact_geometry, stride=s.image_w // w4)
       aux["bev_ipm_feats"] = warp_to_bev(feat_left, table, s.n)
       if s.variant != "cmd":
         head_in.append(aux["bev_ipm_feats"])
@@ -207,16 +212,15 @@ class SBEVNet(nn.Module):
   def _stereo_table(self, batch):
     s = self.spec
     if s.fixed_cam:
-      idx, w = geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp)
+      idx, w = geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp, s.exact_geometry)
       return jnp.asarray(idx), jnp.asarray(w)
-    g = geometry.stereo_grid_xnp(batch["cam"].astype(jnp.float32), s.grid, s.image_w,
-                                 s.max_disp, jnp)
-    return geometry.stereo_table_from_grid(g, s.image_w, s.max_disp, xnp=jnp)
+    return geometry.stereo_table_xnp(batch["cam"].astype(jnp.float32), s.grid, s.image_w,
+                                     s.max_disp, jnp, s.exact_geometry)
 
 
 @functools.lru_cache(maxsize=16)
-def _tail_plan(camera, grid, image_w: int, max_disp: int):
-  idx, w = geometry.stereo_table(camera, grid, image_w, max_disp)
+def _tail_plan(camera, grid, image_w: int, max_disp: int, exact: bool = False):
+  idx, w = geometry.stereo_table(camera, grid, image_w, max_disp, exact)
   return make_tail_plan(idx, w, image_w, max_disp)
 
 
