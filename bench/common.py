@@ -1,7 +1,7 @@
 """Shared helpers for the benchmarks in bench/: timing, machine facts, XLA cost analysis.
 
-Everything here is measurement plumbing; nothing depends on the model. Import it after
-`sbevnet_jax` (which sets the CPU XLA flags before jax is first imported).
+Measurement plumbing, plus `random_batch` (a model batch of random values). Importing it
+imports `sbevnet_jax` first, which sets the CPU XLA flags before jax is first imported.
 """
 from __future__ import annotations
 
@@ -14,9 +14,14 @@ import sys
 import time
 from typing import Any, Callable, Sequence
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+import sbevnet_jax  # noqa: F401  (first: applies the CPU XLA flags before jax is imported)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import tqdm  # noqa: E402
+
+from sbevnet_jax import models  # noqa: E402
 
 # The authors' PyTorch network on this 2-core CPU (torch 2.13, 2 threads, CARLA config,
 # float32), from ../shared/design/jax-stack.md, with the float32 2048^3 matmul rate measured in
@@ -81,7 +86,6 @@ def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int, desc: str | Non
   """Wall seconds of `runs` calls of `fn` (each blocked until its results are ready), after
   `warmup` untimed calls. The CPU seconds of this process (all threads) for each timed call
   are appended to `cpu_out` when given; `between()` runs (untimed) after each timed call."""
-  import tqdm
   total = warmup + runs
   times = []
   for i in tqdm.tqdm(range(total), desc=desc, leave=False, disable=desc is None or total < 3):
@@ -94,26 +98,6 @@ def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int, desc: str | Non
       if between is not None:
         between()
   return times
-
-
-def best_of_rounds(fns: dict[str, Callable[[], Any]], *, rounds: int, runs: int,
-                   unit: str = "s") -> tuple[dict, dict]:
-  """Alternating A/B(/C...) timing for the prototypes in bench/experiments/: `rounds` rounds,
-  each calling every (already compiled) fn `runs` times in turn. Returns the minimum wall and
-  CPU seconds per name; prints the running minima after each round (in `unit`, s or ms)."""
-  best = {n: float("inf") for n in fns}
-  best_cpu = dict(best)
-  scale = 1e3 if unit == "ms" else 1.0
-  for r in range(rounds):
-    for name, fn in fns.items():
-      cpu = []
-      wall = time_calls(fn, warmup=0, runs=runs, cpu_out=cpu)
-      best[name] = min(best[name], min(wall))
-      best_cpu[name] = min(best_cpu[name], min(cpu))
-    print(f"round {r}: " + ", ".join(f"{n} {t * scale:.4g} {unit} (cpu {best_cpu[n] * scale:.4g})"
-                                     for n, t in best.items()),
-          f"(load {os.getloadavg()[0]:.1f})", flush=True)
-  return best, best_cpu
 
 
 def summarize(times: Sequence[float], cpu: Sequence[float] = ()) -> dict:
@@ -230,7 +214,6 @@ def ratio_to_reference(what: str, seconds: float, batch: int, matmul: dict | Non
 
 def random_batch(spec, batch_size: int, seed: int = 0) -> dict:
   """A model batch with random images/IPM and labels (the camera fields of `dummy_batch`)."""
-  from sbevnet_jax import models
   out = models.dummy_batch(spec, batch_size)
   rng = np.random.default_rng(seed)
   for key in ("left", "right", "ipm_rgb"):

@@ -1,60 +1,58 @@
-"""Benchmark: input-pipeline throughput (decoded samples per second) with 0 and N workers.
+"""Measures input-pipeline throughput (decoded samples per second) with 0 and N workers.
 
-  python bench/pipeline.py DATASET_JSON [--batch-size 4 --batches 60 --workers 0 2]
-                           [--size WxH --n-hmap N] [--json OUT.json]
+usage:
+  python bench/pipeline.py DATASET_JSON [--batch_size 4 --batches 60 --workers 0 2]
+                           [--size WxH] [--json OUT.json]
 
-The first batch (worker start-up) is excluded from the timing and reported separately.
+Reads the training split with the data package's reader and grain pipeline
+(`data.pipeline.train_dataset`). The first batch (worker start-up) is excluded from the timing
+and reported separately. `bench/speed.py --what=pipeline` runs the same loop on a config's data.
 """
-import argparse
+import dataclasses
 import json
 import os
 import sys
-import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# bench/ is not a package: its scripts find the repository and each other through sys.path.
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
+from absl import flags  # noqa: E402
+
+import speed  # noqa: E402  (bench/speed.py: time_pipeline)
+from sbevnet_jax import cli  # noqa: E402
 from sbevnet_jax.data import authors_format as af  # noqa: E402
-from sbevnet_jax.data import pipeline as pl  # noqa: E402
+
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+flags.DEFINE_integer("batch_size", 4, "samples per batch", **_F)
+flags.DEFINE_integer("batches", 60, "timed batches per worker count", **_F)
+flags.DEFINE_list("workers", ["0", "2"], "grain worker counts to time", **_F)
+flags.DEFINE_string("size", None, "decoded WxH (default: the files' size)", **_F)
+flags.DEFINE_string("json", None, "also write the record here (default: not written)", **_F)
 
 
-def run(src, batch_size, batches, workers):
-  ds = pl.train_dataset(src, batch_size=batch_size, seed=0, num_workers=workers, prefetch=4,
-                        shard_index=0, shard_count=1)
-  t0 = time.time()
-  it = iter(ds)
-  next(it)
-  t1 = time.time()
-  for _ in range(batches):
-    next(it)
-  t2 = time.time()
-  it.close()
-  return dict(workers=workers, startup_s=round(t1 - t0, 2),
-              samples_per_s=round(batches * batch_size / (t2 - t1), 1))
-
-
-def main():
-  p = argparse.ArgumentParser()
-  p.add_argument("dataset_json")
-  p.add_argument("--batch-size", type=int, default=4)
-  p.add_argument("--batches", type=int, default=60)
-  p.add_argument("--workers", type=int, nargs="+", default=[0, 2])
-  p.add_argument("--size", default=None, help="decoded WxH (default: the files' size)")
-  p.add_argument("--json", default=None)
-  a = p.parse_args()
-  spec = af.spec_from_files(a.dataset_json)
-  if a.size:
-    w, h = (int(v) for v in a.size.split("x"))
-    spec = af.ReaderSpec(w, h, spec.n_hmap, spec.n_classes)
-  src = af.AuthorsDataset(a.dataset_json, "train", spec)
-  rows = [run(src, a.batch_size, a.batches, w) for w in a.workers]
-  rec = dict(bench="pipeline", dataset=a.dataset_json, image=f"{spec.image_w}x{spec.image_h}",
-             n_hmap=spec.n_hmap, batch_size=a.batch_size, batches=a.batches, runs=rows,
+def main(argv) -> int:
+  if len(argv) != 2:
+    print(f"expected one DATASET_JSON argument, got {argv[1:]} (see --help)", file=sys.stderr)
+    return 2
+  dataset_json = argv[1]
+  spec = af.spec_from_files(dataset_json)
+  if FLAGS.size:
+    w, h = (int(v) for v in FLAGS.size.lower().split("x"))
+    spec = dataclasses.replace(spec, image_w=w, image_h=h)
+  src = af.AuthorsDataset(dataset_json, "train", spec)
+  rows = [speed.time_pipeline(src, FLAGS.batch_size, int(w), FLAGS.batches)
+          for w in FLAGS.workers]
+  rec = dict(bench="pipeline", dataset=dataset_json, image=f"{spec.image_w}x{spec.image_h}",
+             n_hmap=spec.n_hmap, batch_size=FLAGS.batch_size, batches=FLAGS.batches, runs=rows,
              cpus=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2))
   print(json.dumps(rec))
-  if a.json:
-    with open(a.json, "w") as fh:
+  if FLAGS.json:
+    with open(FLAGS.json, "w") as fh:
       json.dump(rec, fh, indent=1)
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  cli.run(main, FLAGS, __doc__)

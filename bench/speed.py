@@ -27,40 +27,55 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# bench/ is not a package: its scripts find the repository and each other through sys.path.
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
 import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
 
 from absl import app, flags  # noqa: E402
 import jax  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
 
 import common as bc  # noqa: E402  (bench/common.py)
+import mixed_precision  # noqa: E402  (bench/mixed_precision.py)
+from sbevnet_jax import (cli, config_lib, inference, models, parity, sharding,  # noqa: E402
+                         train_lib)
+from sbevnet_jax.data import authors_format as af  # noqa: E402
+from sbevnet_jax.data import pipeline as pl  # noqa: E402
+from sbevnet_jax.data import synthetic  # noqa: E402
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/carla.py", lock_config=True)
-_WHAT = flags.DEFINE_string("what", "forward", "forward | train | pipeline (comma list allowed)")
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+_CONFIG = cli.DEFINE_config("config", os.path.join(ROOT, "configs", "carla.py"),
+                            "config (configs/x.py[:arg] or a run directory); fields "
+                            "overridable as --config.model.dtype=bfloat16", **_F)
+_WHAT = flags.DEFINE_string("what", "forward", "forward | train | pipeline (comma list allowed)",
+                            **_F)
 _BATCH = flags.DEFINE_integer("batch", 0, "batch size (0: 1 for forward, optim.batch_size "
-                              "otherwise)")
+                              "otherwise)", **_F)
 _PLAN = flags.DEFINE_string("plan", "", "comma list of what:batch items (overrides --what and "
-                            "--batch), e.g. forward:1,train:3")
+                            "--batch), e.g. forward:1,train:3", **_F)
 _DTYPES = flags.DEFINE_string("dtypes", "", "comma list of model.dtype values to run each "
-                              "forward/train item in (default: the config's)")
-_WARMUP = flags.DEFINE_integer("warmup", 1, "untimed calls after compiling")
-_RUNS = flags.DEFINE_integer("runs", 0, "timed calls (0: 5 for forward, 3 for train)")
-_MATMUL = flags.DEFINE_bool("matmul", True, "time a float32 2048^3 matmul in the same run")
+                              "forward/train item in (default: the config's)", **_F)
+_WARMUP = flags.DEFINE_integer("warmup", 1, "untimed calls after compiling", **_F)
+_RUNS = flags.DEFINE_integer("runs", 0, "timed calls (0: 5 for forward, 3 for train)", **_F)
+_MATMUL = flags.DEFINE_bool("matmul", True, "time a float32 2048^3 matmul in the same run", **_F)
 _PRECISION = flags.DEFINE_enum("precision", "default", ["default", "high", "highest"],
-                               "jax_default_matmul_precision for the timed functions")
+                               "jax_default_matmul_precision for the timed functions", **_F)
 _PARITY = flags.DEFINE_string("parity", "", "fixture dir: run the parity check first "
-                              "(highest matmul precision) and its bf16 forward error")
-_JSON = flags.DEFINE_string("json", "", "write the results here")
+                              "(highest matmul precision) and its bf16 forward error "
+                              "(default: none)", **_F)
+_JSON = flags.DEFINE_string("json", "", "write the results here (default: not written)", **_F)
 _DATASET = flags.DEFINE_string("dataset_json", "", "pipeline: dataset to read (default: the "
                                "config's; if missing, a synthetic one in the config's geometry "
-                               "is rendered under --cache_dir)")
-_CACHE = flags.DEFINE_string("cache_dir", "data/bench", "where the pipeline's synthetic data go")
-_SAMPLES = flags.DEFINE_integer("pipeline_samples", 24, "training samples rendered when needed")
-_WORKERS = flags.DEFINE_string("workers", "0,2", "pipeline: grain worker counts to time")
-_PBATCHES = flags.DEFINE_integer("pipeline_batches", 16, "pipeline: timed batches per setting")
+                               "is rendered under --cache_dir)", **_F)
+_CACHE = flags.DEFINE_string("cache_dir", "data/bench", "where the pipeline's synthetic data go",
+                             **_F)
+_SAMPLES = flags.DEFINE_integer("pipeline_samples", 24, "training samples rendered when needed",
+                                **_F)
+_WORKERS = flags.DEFINE_string("workers", "0,2", "pipeline: grain worker counts to time", **_F)
+_PBATCHES = flags.DEFINE_integer("pipeline_batches", 16, "pipeline: timed batches per setting",
+                                 **_F)
 
 
 # ----------------------------------------------------------------------------- forward / train
@@ -81,11 +96,10 @@ def default_batch(config, what: str) -> int:
 def compile_forward(config, batch_size: int):
   """The jit-compiled inference function (`make_predict_fn`) on a random batch:
   (call() -> log-probabilities, compiled, compile seconds)."""
-  from sbevnet_jax import inference, models
   model = models.build_model(config)
   variables = jax.device_put(models.init_variables(model, 0, config))
   inputs = bc.random_batch(model.spec, batch_size)
-  batch = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
+  batch = jax.device_put({k: inputs[k] for k in model.spec.input_keys})   # what inference reads
   compiled, compile_s = bc.compile_timed(inference.make_predict_fn(config), variables, batch)
   return (lambda: compiled(variables, batch)), compiled, compile_s
 
@@ -102,30 +116,40 @@ def bench_forward(config, batch_size: int, *, warmup: int, runs: int) -> dict:
   return rec
 
 
-def bench_train(config, batch_size: int, *, warmup: int, runs: int) -> dict:
-  """`train_lib.compile_train_step` (exactly train.py's step) on a random batch."""
-  from sbevnet_jax import models, train_lib
+def compile_train(config, batch_size: int):
+  """`train_lib.compile_train_step` (exactly train.py's step) on a random batch:
+  (call() -> metrics, advancing the state; compiled; compile seconds)."""
+  config = copy.deepcopy(config)
   with config.unlocked():
     config.optim.batch_size = batch_size
   model = models.build_model(config)
-  mesh = train_lib.make_mesh()
+  mesh = sharding.make_mesh()
   tx = train_lib.make_optimizer(config)
   variables = models.init_variables(model, 0, config)
-  state = train_lib.put_replicated(
+  state = sharding.put_replicated(
       train_lib.create_train_state(variables, tx, jax.random.key_data(jax.random.key(0))), mesh)
-  inputs = bc.random_batch(model.spec, batch_size)
-  batch = train_lib.shard_batch({k: inputs[k] for k in train_lib.TRAIN_KEYS}, mesh)
+  batch = sharding.shard_batch(bc.random_batch(model.spec, batch_size), mesh)  # inputs, labels
   compiled, compile_s = bc.compile_timed(train_lib.compile_train_step(model, config, mesh),
                                          state, batch)
   holder = {"state": state}
 
   def step():
-    holder["state"], holder["metrics"] = compiled(holder["state"], batch)
-    return holder["metrics"]
-  cpu, paired = [], _paired()
-  times = bc.time_calls(step, warmup=warmup, runs=runs, desc=f"train b{batch_size}",
+    holder["state"], metrics = compiled(holder["state"], batch)
+    return metrics
+  return step, compiled, compile_s
+
+
+def bench_train(config, batch_size: int, *, warmup: int, runs: int) -> dict:
+  """`compile_train`'s step timed; the record says whether the last loss was finite."""
+  step, compiled, compile_s = compile_train(config, batch_size)
+  cpu, paired, last = [], _paired(), {}
+
+  def call():
+    last["metrics"] = step()
+    return last["metrics"]
+  times = bc.time_calls(call, warmup=warmup, runs=runs, desc=f"train b{batch_size}",
                         cpu_out=cpu, between=paired)
-  loss = float(jax.device_get(holder["metrics"]["loss"]))
+  loss = float(jax.device_get(last["metrics"]["loss"]))
   rec = _timing_record(compiled, compile_s, times, cpu)
   rec["_paired_rates"] = paired.rates if paired else []
   rec["samples_per_s"] = round(batch_size / rec["median_s"], 3)
@@ -135,7 +159,7 @@ def bench_train(config, batch_size: int, *, warmup: int, runs: int) -> dict:
 
 def _paired():
   """A PairedMatmul on the CPU when --matmul is on (None elsewhere: no ratio there)."""
-  if not flags.FLAGS.is_parsed() or not _MATMUL.value or jax.devices()[0].platform != "cpu":
+  if not FLAGS.is_parsed() or not _MATMUL.value or jax.devices()[0].platform != "cpu":
     return None
   return bc.PairedMatmul()
 
@@ -166,7 +190,6 @@ def pipeline_dataset(config) -> str:
                      f"{_SAMPLES.value}")
   path = os.path.join(out, "dataset.json")
   if not os.path.exists(path):
-    from sbevnet_jax.data import synthetic
     print(f"config.data.dataset_json={config.data.dataset_json!r} does not exist: rendering "
           f"{_SAMPLES.value} synthetic samples in its geometry into {out}", flush=True)
     synthetic.generate(out, num_train=_SAMPLES.value, num_test=1, geometry=config.geometry,
@@ -175,9 +198,8 @@ def pipeline_dataset(config) -> str:
 
 
 def time_pipeline(source, batch_size: int, workers: int, n_batches: int) -> dict:
-  from sbevnet_jax.data import pipeline as pl
-  ds = pl.train_dataset(source, batch_size=batch_size, seed=0, num_workers=workers,
-                        prefetch=4, shard_index=0, shard_count=1)
+  ds = pl.train_dataset(source, global_batch=batch_size, seed=0, num_steps=n_batches + 1,
+                        num_workers=workers, prefetch=4, process_index=0, process_count=1)
   t0 = time.perf_counter()
   it = iter(ds)
   next(it)
@@ -196,7 +218,6 @@ def time_pipeline(source, batch_size: int, workers: int, n_batches: int) -> dict
 
 
 def bench_pipeline(config, batch_size: int) -> dict:
-  from sbevnet_jax.data import authors_format as af
   path = pipeline_dataset(config)
   source = af.AuthorsDataset(path, "train", af.ReaderSpec.from_config(config))
   rows = [time_pipeline(source, batch_size, int(w), _PBATCHES.value)
@@ -235,9 +256,7 @@ def parse_plan(config) -> list[tuple[str, int]]:
 
 def is_reference_config(config, dtype: str | None) -> bool:
   """The configuration the reference timings were taken at (CARLA sizes and widths, float32)."""
-  from configs import common
-  from sbevnet_jax import models
-  ref = common.base_config()
+  ref = config_lib.base_config()
   ref.model.variant = "full"
   return (models.spec_from_config(with_dtype(config, dtype)) == models.spec_from_config(ref))
 
@@ -259,8 +278,6 @@ def run_item(config, what: str, batch: int, dtype: str | None) -> dict:
 
 
 def parity_record(fixture_dir: str) -> dict:
-  from sbevnet_jax import parity
-  import mixed_precision
   t0 = time.perf_counter()
   with jax.default_matmul_precision("highest"):
     results, _, ok = parity.run(fixture_dir, verbose=True)
@@ -332,4 +349,4 @@ def print_table(results: list[dict]) -> None:
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main, FLAGS, __doc__)

@@ -1,21 +1,37 @@
-"""bench/speed.py and bench/gpu.sh run end to end on a tiny config and write the promised JSON.
+"""Every tool in bench/ runs on a tiny config and writes what it promises.
 
-Functional only: nothing here checks a speed. The runs use `configs/carla.py:smoke` (tiny
-widths, 128x72 images, 32x32 BEV) with one timed call each and XLA's optimisations off, so
-they measure nothing but still execute every code path the full-size runs use.
+Functional only: nothing here checks a speed. bench/speed.py and bench/gpu.sh run as commands
+on `configs/carla.py:smoke` (tiny widths, 128x72 images, 32x32 BEV) with one timed call each
+and XLA's optimisations off; the other tools (datagen, pipeline, mixed_precision,
+stage_times, profile_ops) are called in-process on tiny sizes. They measure nothing but
+execute the code paths the full-size runs use.
 """
+import importlib.util
 import json
 import os
 import shutil
 import subprocess
 import sys
+import tempfile
 
 import pytest
+
+import fakes
+from sbevnet_jax import cli, config_lib, models
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "bench"))
 
 import common as bench_common  # noqa: E402  (bench/common.py)
+import datagen  # noqa: E402
+import mixed_precision  # noqa: E402
+import profile_ops  # noqa: E402
+import stage_times  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location("bench_pipeline", os.path.join(ROOT, "bench",
+                                                                              "pipeline.py"))
+bench_pipeline = importlib.util.module_from_spec(_spec)   # bench/pipeline.py, not the package's
+_spec.loader.exec_module(bench_pipeline)
 
 REQUIRED = ("median_s", "compile_s", "peak_rss_gb", "gflop", "device")
 FAST = ["--runs=1", "--warmup=0", "--nomatmul"]
@@ -127,3 +143,79 @@ def test_paired_ratio_uses_each_calls_own_matmul_rate():
 def test_summarize_reports_the_median_of_the_timed_runs():
   s = bench_common.summarize([3.0, 1.0, 2.0, 10.0, 2.5])
   assert s["median_s"] == 2.5 and s["min_s"] == 1.0 and s["max_s"] == 10.0 and s["runs"] == 5
+
+
+# ----------------------------------------------------------------------------- in-process tools
+
+
+def run_tool(module, *args):
+  """A bench script's main, in-process, with its own flags parsed (and reset after)."""
+  rest = cli.parse_flags(module.FLAGS, [module.__name__, *args], module.__doc__)
+  try:
+    return module.main(rest)
+  finally:
+    module.FLAGS.unparse_flags()
+
+
+@pytest.fixture(scope="module")
+def smoke_config():
+  return config_lib.load_config(os.path.join(ROOT, "configs", "carla.py") + ":smoke")
+
+
+def test_datagen_and_pipeline_benchmarks_write_their_records(tmp_path, capsys):
+  out = tmp_path / "data"
+  rec_path = tmp_path / "datagen.json"
+  assert run_tool(datagen, "--out", str(out), "--num_train", "4", "--num_test", "1", "--size",
+                  "32x24", "--n_hmap", "8", "--workers", "1", "--json", str(rec_path)) == 0
+  rec = json.loads(rec_path.read_text())
+  assert rec["samples"] == 5 and rec["seconds"] > 0 and rec["cpu_seconds"] > 0
+  assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec
+  assert (out / "dataset.json").exists()                 # --out kept
+  pipe_path = tmp_path / "pipeline.json"
+  assert run_tool(bench_pipeline, str(out / "dataset.json"), "--batch_size", "2", "--batches",
+                  "1", "--workers", "0", "--json", str(pipe_path)) == 0
+  pipe = json.loads(pipe_path.read_text())
+  assert pipe["image"] == "32x24" and pipe["n_hmap"] == 8
+  (row,) = pipe["runs"]
+  assert row["workers"] == 0 and row["samples_per_s"] > 0 and row["cpu_s_per_sample"] > 0
+  assert run_tool(bench_pipeline) == 2                   # no DATASET_JSON
+
+
+def test_mixed_precision_compares_dtypes_stage_by_stage():
+  c = fakes.tiny_run_config()
+  with fakes.fast_compile():
+    model = models.build_model(c)
+    v = models.init_variables(model, 0, c)
+    batch = bench_common.random_batch(model.spec, 1)
+    batch = {k: batch[k] for k in model.spec.input_keys}
+    rec = mixed_precision.compare_dtypes(c, v, batch, "bfloat16")
+  assert {"feat_left", "cost_refined", "bev_stereo", "logits", "top_seg"} <= set(rec["stages"])
+  assert rec["top_seg_max_abs_vs_float32"] > 0           # bf16 rounds
+  assert 0.0 <= rec["argmax_agreement"] <= 1.0 and rec["forward_s_low"] > 0
+  assert "top_seg_max_abs_vs_fixture" not in rec          # no reference given
+  assert all(0 < st["rel"] < 1 for st in rec["stages"].values())   # bf16: percent-level
+
+
+def test_stage_times_times_every_stage_and_the_whole_forward(smoke_config):
+  with fakes.fast_compile():
+    rows = stage_times.time_stages(smoke_config, runs=1)
+  spec = models.spec_from_config(smoke_config)
+  assert list(rows) == list(stage_times.stage_fns(spec)) + [stage_times.WHOLE]
+  for name, r in rows.items():
+    assert r["median_s"] > 0 and r["gflop"] and r["gflop"] > 0, name
+  # the stages are the whole forward's parts: their FLOPs add up to about its FLOPs
+  parts = sum(r["gflop"] for k, r in rows.items() if k != stage_times.WHOLE)
+  assert parts == pytest.approx(rows[stage_times.WHOLE]["gflop"], rel=0.25)
+
+
+def test_profile_ops_attributes_instructions_to_stages(smoke_config):
+  with fakes.fast_compile():
+    fn, compiled = profile_ops.build(smoke_config, "forward", 1)
+    index = profile_ops.hlo_index(compiled.as_text())
+    with tempfile.TemporaryDirectory() as d:
+      events, counts = profile_ops.profile(fn, 1, d)
+  total, by_stage, by_class, rows = profile_ops.summarize_profile(events, counts, index, 1)
+  assert total > 0 and rows and index
+  assert any(k.startswith("forward:feature_extraction") for k in by_stage), by_stage
+  assert not any(k.startswith("backward:") for k in by_stage)
+  assert any("conv" in k for k in by_class), by_class

@@ -1,7 +1,8 @@
-"""Where the time goes: a per-HLO-op profile of the forward or the train step, by stage.
+"""Profiles the forward or the train step per HLO instruction and sums the time by stage.
 
-  python bench/experiments/profile_ops.py --config=configs/carla.py --what=forward --batch=1
-  python bench/experiments/profile_ops.py --config=configs/carla.py --what=train --batch=3 \
+usage:
+  python bench/profile_ops.py --config=configs/carla.py --what=forward --batch=1
+  python bench/profile_ops.py --config=configs/carla.py --what=train --batch=3 \
       --json=out/profile_train.json
 
 Runs the same compiled function as bench/speed.py under `jax.profiler.trace`, reads the
@@ -22,24 +23,28 @@ import re
 import sys
 import tempfile
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "bench"))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# bench/ is not a package: its scripts find the repository and each other through sys.path.
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
-import sbevnet_jax  # noqa: E402,F401
+import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
 
-from absl import app, flags  # noqa: E402
+from absl import flags  # noqa: E402
 import jax  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
 
-import common as bc  # noqa: E402
+import common as bc  # noqa: E402  (bench/common.py)
+import speed  # noqa: E402  (bench/speed.py: the functions it times)
+from sbevnet_jax import cli  # noqa: E402
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/carla.py", lock_config=False)
-_WHAT = flags.DEFINE_enum("what", "forward", ["forward", "train"], "what to profile")
-_BATCH = flags.DEFINE_integer("batch", 1, "batch size")
-_RUNS = flags.DEFINE_integer("runs", 2, "profiled calls (after one warm-up)")
-_TOP = flags.DEFINE_integer("top", 25, "instructions to list")
-_JSON = flags.DEFINE_string("json", "", "write the profile here")
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+_CONFIG = cli.DEFINE_config("config", os.path.join(ROOT, "configs", "carla.py"),
+                            "config (configs/x.py[:arg] or a run directory)", **_F)
+_WHAT = flags.DEFINE_enum("what", "forward", ["forward", "train"], "what to profile", **_F)
+_BATCH = flags.DEFINE_integer("batch", 1, "batch size", **_F)
+_RUNS = flags.DEFINE_integer("runs", 2, "profiled calls (after one warm-up)", **_F)
+_TOP = flags.DEFINE_integer("top", 25, "instructions to list", **_F)
+_JSON = flags.DEFINE_string("json", "", "write the profile here (default: not written)", **_F)
 
 STAGES = ("feature_extraction", "cost_vol_refine", "ster_bev_feats", "bev_seg_head/unet",
           "bev_seg_head/dres", "bev_seg_head/classify", "bev_seg_head", "ipm_seg_head")
@@ -100,29 +105,13 @@ def profile(fn, runs: int, trace_dir: str):
 
 
 def build(config, what: str, batch_size: int):
-  """(callable running one step, compiled executable) as bench/speed.py builds them."""
-  from sbevnet_jax import inference, models, train_lib
-  model = models.build_model(config)
-  inputs = bc.random_batch(model.spec, batch_size)
-  variables = models.init_variables(model, 0, config)
+  """(callable running one step, compiled executable): bench/speed.py's forward (the jitted
+  `make_predict_fn`) or train step (`train_lib.compile_train_step`) on a random batch."""
   if what == "forward":
-    batch = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
-    variables = jax.device_put(variables)
-    compiled = inference.make_predict_fn(config).lower(variables, batch).compile()
-    return (lambda: compiled(variables, batch)), compiled
-  config.optim.batch_size = batch_size
-  mesh = train_lib.make_mesh()
-  tx = train_lib.make_optimizer(config)
-  state = train_lib.put_replicated(train_lib.create_train_state(
-      variables, tx, jax.random.key_data(jax.random.key(0))), mesh)
-  batch = train_lib.shard_batch({k: inputs[k] for k in train_lib.TRAIN_KEYS}, mesh)
-  compiled = train_lib.compile_train_step(model, config, mesh).lower(state, batch).compile()
-  holder = {"s": state}
-
-  def step():
-    holder["s"], m = compiled(holder["s"], batch)
-    return m
-  return step, compiled
+    call, compiled, _ = speed.compile_forward(config, batch_size)
+    return call, compiled
+  call, compiled, _ = speed.compile_train(config, batch_size)
+  return call, compiled
 
 
 def summarize_profile(events, counts, index, runs: int):
@@ -144,8 +133,10 @@ def summarize_profile(events, counts, index, runs: int):
       sorted(by_class.items(), key=lambda kv: -kv[1])), rows
 
 
-def main(argv):
-  del argv
+def main(argv) -> int:
+  if len(argv) > 1:
+    print(f"unexpected arguments {argv[1:]} (see --help)", file=sys.stderr)
+    return 2
   config = _CONFIG.value
   fn, compiled = build(config, _WHAT.value, _BATCH.value)
   index = hlo_index(compiled.as_text())
@@ -172,7 +163,8 @@ def main(argv):
                  "top": [dict(ms=r[0] * 1e3, name=r[1], opcode=r[2], stage=r[3], op_name=r[4])
                          for r in rows[:100]], "load_avg": bc.load_avg()}
                 | bc.device_info(), f, indent=1)
+  return 0
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main, FLAGS, __doc__)
