@@ -125,8 +125,9 @@ def rgb_ipm_table(m: np.ndarray, n: int, image_h: int, image_w: int, valid=None)
   Warp pixel (q, r) = (n-1-Y, X) reads the left image at the continuous point M^-1 (q, r, 1),
   bilinearly at index position (u - 0.5, v - 0.5), black outside: what
   `cv2.warpPerspective(left, M @ translate(0.5, 0.5), (n, n))` computes (the synthetic writer's
-  `ipm_picture`). Not `geometry.ipm_table`: that one reproduces torchgeometry's normalisation
-  quirk of the network's *feature* warp, which the stored IPM pictures do not have.
+  `ipm_picture`): `geometry.ipm_table(..., exact=True, stride=1)` plus `valid`, whatever
+  `model.exact_geometry` says. The default `geometry.ipm_table` reproduces torchgeometry's
+  normalisation quirk of the network's *feature* warp, which the stored IPM pictures do not have.
 
   Args:
     m: float64 (3, 3) homography for an image of size image_w x image_h.

@@ -61,3 +61,17 @@ def test_conv3x3_at_listed_pixels_equals_the_dense_convolution(rows, cols):
 def test_conv3x3_neighbours_refuses_missing_inputs():
   with pytest.raises(ValueError, match="not in in_pixels"):
     sampling.conv3x3_neighbours(np.array([7]), np.array([7]), 4, 4)
+
+
+@pytest.mark.parametrize("n_in,n_out", [(16, 64), (4, 16), (128, 512)])
+def test_align_corners_upsample_puts_input_positions_where_geometry_says(n_in, n_out):
+  """The stereo-BEV x4 upsample (align_corners=True) holds input position o (n_in-1)/(n_out-1)
+  at output index o; `geometry.align_corners_index` inverts it (what the exact stereo table
+  assumes about the map it reads)."""
+  from sbevnet_jax import geometry
+  ramp = np.arange(n_in, dtype=np.float32)[None, :, None, None] * np.ones((1, 1, 3, 1), np.float32)
+  up = np.asarray(sampling.resize_bilinear(jnp.asarray(ramp), n_out, 3, align_corners=True))
+  held = up[0, :, 0, 0]                                         # input position at each output
+  np.testing.assert_allclose(held, np.arange(n_out) * (n_in - 1) / (n_out - 1), atol=1e-4)
+  np.testing.assert_allclose(geometry.align_corners_index(held, n_in, n_out), np.arange(n_out),
+                             atol=1e-3)
