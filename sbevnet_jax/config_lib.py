@@ -57,6 +57,7 @@ def base_config() -> ml_collections.ConfigDict:
   # Model
   c.model = ml_collections.ConfigDict()
   c.model.variant = "full"         # stereo | stereo+rgb_ipm | stereo+feat_ipm | full | cmd | ipm_unet
+                                   # | pseudo_lidar_unet | pseudo_lidar_seg (the baselines)
   c.model.n_classes = 25           # raw dataset label ids, as the reference
   c.model.dtype = "float32"        # compute dtype (params stay float32): float32 | bfloat16
   c.model.backbone_widths = (32, 32, 64, 128, 128)  # firstconv, layer1..layer4
@@ -72,6 +73,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.model.head_res_blocks = 3
   c.model.cmd_k = 16               # cmd: L1 on the first K channels; -1 = all feature channels
   c.model.reduce_mode = "concat"   # stereo-BEV height reduction: concat (the reference) | sum
+  c.model.pl_height_edges = (-1.0, 0.2, 1.0, 2.0, 4.0, 30.0)  # pseudo_lidar_*: height bins (m
+                                   # above the ground) of the lifted points; outside: dropped
   c.model.exact_geometry = False   # True: sampling follows the documented geometry exactly
                                    # (no reference slips; breaks parity, see README)
 
@@ -92,6 +95,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.cmd_stop_grad_ipm = False  # True: the L1 pulls only the stereo features
   c.loss.disparity_weight = 0.0    # > 0: smooth-L1 disparity loss on a small head over the
                                    # refined volume (needs `disparity` in the data); 0 = paper
+  c.loss.pseudo_lidar_disparity_weight = 1.0  # pseudo_lidar_*: their depth network's smooth-L1
+                                   # (loss.disparity_weight is for the SBEVNet variants only)
+  c.loss.pseudo_lidar_seg_weight = 1.0  # pseudo_lidar_seg: front-view CE on the data's `rgb_seg`
 
   # Train
   c.train = ml_collections.ConfigDict()

@@ -13,6 +13,8 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 
+from sbevnet_jax.models.pseudo_lidar import PSEUDO_LIDAR_VARIANTS
+
 
 def masked_cross_entropy(log_probs: jax.Array, labels: jax.Array,
                          mask: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -104,6 +106,38 @@ def _disparity_parts(aux: Mapping[str, jax.Array], batch: Mapping[str, Any], con
   return l1, {"disp_l1": l1, "disp_epe": epe}
 
 
+def pseudo_lidar_loss(ce: jax.Array, parts: dict, aux: Mapping[str, jax.Array],
+                      batch: Mapping[str, Any], config: Any) -> tuple[jax.Array, dict]:
+  """The Pseudo-LiDAR baselines' loss: the BEV masked CE `ce` + w_disp * smooth-L1 of their
+  depth network (`loss.pseudo_lidar_disparity_weight`); `pseudo_lidar_seg` adds w_seg * the
+  per-pixel CE of its front-view head against batch['seg'] (`loss.pseudo_lidar_seg_weight`,
+  every pixel: 0 is a class, the sky's and the other ground's)."""
+  lw, variant = config.loss, config.model.variant
+  w_disp = float(lw.get("pseudo_lidar_disparity_weight", 1.0))
+  total, parts = ce, dict(parts)
+  if w_disp > 0:
+    l1, disp_parts = _disparity_parts(aux, batch, config, "loss.pseudo_lidar_disparity_weight",
+                                      w_disp)
+    total = total + w_disp * l1
+    parts.update(disp_parts)
+  if variant == "pseudo_lidar_seg":
+    if "seg" not in batch:
+      raise ValueError(
+          "batch has no 'seg' (the left-image labels of the dataset key 'rgb_seg'), but "
+          "model.variant='pseudo_lidar_seg' trains its front-view segmentation on them: "
+          f"config.data.dataset_json={config.data.get('dataset_json', '')!r} does not list "
+          "'rgb_seg'; render the synthetic dataset again (python -m sbevnet_jax.data.synthetic "
+          "--out DIR --overwrite) or use a dataset that has it")
+    if "seg_log_probs" not in aux:
+      raise KeyError(f"variant 'pseudo_lidar_seg' needs aux['seg_log_probs'] from the model; "
+                     f"got {sorted(aux)}")
+    seg = batch["seg"]
+    fv_ce, _ = masked_cross_entropy(aux["seg_log_probs"], seg, jnp.ones(seg.shape, bool))
+    total = total + float(lw.get("pseudo_lidar_seg_weight", 1.0)) * fv_ce
+    parts["fv_ce"] = fv_ce
+  return total, parts
+
+
 def sbevnet_loss(log_probs: jax.Array, aux: Mapping[str, jax.Array], batch: Mapping[str, Any],
                  config: Any) -> tuple[jax.Array, dict[str, jax.Array]]:
   """The training loss of `config.model.variant` and its named parts (for logging).
@@ -114,10 +148,13 @@ def sbevnet_loss(log_probs: jax.Array, aux: Mapping[str, jax.Array], batch: Mapp
   variant with a cost volume (all but `ipm_unet`, which has none and ignores the weight) adds
   disparity_weight * smooth-L1(aux['disparity'], batch['disparity']) over the known pixels
   (parts `disp_l1`, `disp_epe`); a batch without `disparity` is refused at trace time.
+  The Pseudo-LiDAR variants: `pseudo_lidar_loss` (their own disparity weight).
   """
   labels, mask = batch["label"], batch["mask"]
   ce, n_visible = masked_cross_entropy(log_probs, labels, mask)
   parts = {"ce": ce, "visible_frac": n_visible / mask.size}
+  if config.model.variant in PSEUDO_LIDAR_VARIANTS:
+    return pseudo_lidar_loss(ce, parts, aux, batch, config)
   extra = 0.0
   w_disp = float(config.loss.get("disparity_weight", 0.0))
   if w_disp > 0 and config.model.variant != "ipm_unet":

@@ -113,7 +113,7 @@ def test_workers_give_the_same_batches(tiny):
   it2.close()
   assert len(a) == len(b) == 4
   for x, y in zip(a, b):
-    assert set(x) == set(af.SAMPLE_KEYS) | {"disparity"}
+    assert set(x) == set(af.SAMPLE_KEYS) | {"disparity", "seg"}
     for k in x:
       np.testing.assert_array_equal(x[k], y[k])
   assert a[0]["left"].shape == (2, 48, 64, 3) and a[0]["label"].shape == (2, 16, 16)

@@ -38,7 +38,8 @@ def full_model():
   return c, m, models.init_variables(m, jax.random.key(0), c)
 
 
-@pytest.mark.parametrize("variant", models.VARIANTS)
+# (the Pseudo-LiDAR variants have their own outputs: tests/test_pseudo_lidar.py)
+@pytest.mark.parametrize("variant", sbevnet_module.SBEVNET_VARIANTS)
 def test_every_variant_outputs_normalised_bev_log_probs(variant):
   c = tiny_config(variant, n=20)                       # 20: not divisible by 16
   m = models.build_model(c)

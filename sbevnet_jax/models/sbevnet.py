@@ -19,6 +19,8 @@ Variants: stereo | stereo+rgb_ipm | stereo+feat_ipm | full | cmd | ipm_unet.
 `cmd` has a stereo head (`bev_seg_head`, the output) and an IPM head (`ipm_seg_head` over
 R_ipm_feat), the latter run only in training (and at init), returned as aux `log_probs_ipm`.
 `ipm_unet` is the paper's IPM + BEV U-Net baseline: the head over the RGB IPM image alone.
+`pseudo_lidar_unet` / `pseudo_lidar_seg` are the paper's Pseudo-LiDAR baselines
+(models/pseudo_lidar.py, one submodule `pseudo_lidar_net`).
 """
 from __future__ import annotations
 
@@ -36,10 +38,12 @@ from sbevnet_jax import geometry
 from sbevnet_jax.models.bev import StereoBEVReduce, make_tail_plan, warp_to_bev
 from sbevnet_jax.models.cost_volume import CostVolumeRefine, build_cost_volume
 from sbevnet_jax.models.disparity import DisparityHead
+from sbevnet_jax.models import pseudo_lidar
 from sbevnet_jax.models.features import FeatureExtractor
 from sbevnet_jax.models.unet import BEVSegHead
 
-VARIANTS = ("stereo", "stereo+rgb_ipm", "stereo+feat_ipm", "full", "cmd", "ipm_unet")
+SBEVNET_VARIANTS = ("stereo", "stereo+rgb_ipm", "stereo+feat_ipm", "full", "cmd", "ipm_unet")
+VARIANTS = SBEVNET_VARIANTS + pseudo_lidar.PSEUDO_LIDAR_VARIANTS
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
@@ -70,10 +74,16 @@ class ModelSpec:
   dtype: str = "float32"
   exact_geometry: bool = False   # True: tables follow the documented geometry (docs/geometry.md)
   disparity_head: bool = False      # loss.disparity_weight > 0: `disparity_head` on the volume
+  camera_height: float = 1.5        # pseudo_lidar_*: camera above the ground (m), for lifting
+  pl_height_edges: Sequence[float] = (-1.0, 0.2, 1.0, 2.0, 4.0, 30.0)  # pseudo_lidar_*: bins (m)
 
   @property
   def uses_stereo(self) -> bool:
     return self.variant != "ipm_unet"
+
+  @property
+  def is_pseudo_lidar(self) -> bool:
+    return self.variant in pseudo_lidar.PSEUDO_LIDAR_VARIANTS
 
   @property
   def uses_rgb_ipm(self) -> bool:
@@ -109,8 +119,12 @@ def spec_from_config(config) -> ModelSpec:
       unet_widths=tuple(int(v) for v in m.unet_widths), head_res_blocks=int(m.head_res_blocks),
       cmd_k=int(m.cmd_k), dtype=str(m.dtype),
       exact_geometry=bool(m.get("exact_geometry", False)))
-  if float(config.get("loss", {}).get("disparity_weight", 0.0)) > 0 and spec.uses_stereo:
+  if (float(config.get("loss", {}).get("disparity_weight", 0.0)) > 0 and spec.uses_stereo
+      and not spec.is_pseudo_lidar):
     spec = dataclasses.replace(spec, disparity_head=True)
+  if spec.is_pseudo_lidar:
+    spec = dataclasses.replace(spec, camera_height=float(g.camera_height), pl_height_edges=tuple(
+        float(v) for v in m.get("pl_height_edges", spec.pl_height_edges)))
   validate_spec(spec)
   return spec
 
@@ -137,6 +151,8 @@ def validate_spec(s: ModelSpec) -> None:
           f"model.cmd_k={s.cmd_k}: the CMD L1 compares the first K channels of R_ipm_feat "
           f"({s.feat_channels} channels) and R_stereo ({s.bev_channels}); K must be in "
           f"1..{min(s.feat_channels, s.bev_channels)}, or -1 for all IPM feature channels")
+  if s.is_pseudo_lidar:
+    pseudo_lidar.validate(s)
   if s.uses_stereo:
     geometry.check_geometry(s.camera, s.grid, s.image_w, s.image_h, s.max_disp,
                             s.exact_geometry)
@@ -148,6 +164,9 @@ class SBEVNet(nn.Module):
 
   def setup(self):
     s, dt = self.spec, _DTYPES[self.spec.dtype]
+    if s.is_pseudo_lidar:
+      self.pseudo_lidar_net = pseudo_lidar.PseudoLidarNet(s)
+      return
     if s.uses_stereo or s.uses_feat_ipm:
       self.feature_extraction = FeatureExtractor(
           s.backbone_widths, s.backbone_blocks, s.spp_pools, s.spp_channels,
@@ -163,6 +182,8 @@ class SBEVNet(nn.Module):
 
   def __call__(self, batch: Mapping[str, Any], *, train: bool):
     s = self.spec
+    if s.is_pseudo_lidar:
+      return self.pseudo_lidar_net(batch, train=train)
     _check_batch_shapes(s, batch)
     aux = {}
     head_in = []
