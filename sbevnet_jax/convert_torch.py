@@ -1,6 +1,7 @@
-"""Convert the authors' PyTorch weights into a run directory that evaluate.py can load.
+"""Converts the authors' PyTorch weights into a run directory that evaluate.py can load.
 
-    python -m sbevnet_jax.convert_torch IN.pth OUT_DIR [--config configs/carla.py[:ARG]]
+usage:
+  python -m sbevnet_jax.convert_torch IN.pth OUT_DIR [--config configs/carla.py[:ARG]]
 
 IN.pth may be a bare state_dict or one nested under a key (`state_dict`, `model`, ...), with or
 without `module.` prefixes (DataParallel). Needs torch (`pip install -e .[torch]`) only to
@@ -10,13 +11,18 @@ refused with the first offenders listed.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 import numpy as np
+from absl import flags
 
-from sbevnet_jax import config_lib
+from sbevnet_jax import checkpoints, cli, config_lib, models
+from sbevnet_jax.models import torch_port
+
+FLAGS = flags.FlagValues()
+flags.DEFINE_string("config", "configs/carla.py", "model config: configs/x.py[:arg] or a run "
+                    "directory (config_lib.load_config)", flag_values=FLAGS)
 
 
 def load_state_dict(path: str) -> dict:
@@ -27,7 +33,7 @@ def load_state_dict(path: str) -> dict:
     with np.load(path) as z:
       return {k: z[k] for k in z.files}
   try:
-    import torch
+    import torch  # noqa: PLC0415  (optional dependency, needed only for .pth files)
   except ImportError as e:
     raise SystemExit(f"{path}: reading a PyTorch file needs torch; install it with "
                      "`pip install -e .[torch]` (or save the state_dict as .npz)") from e
@@ -44,8 +50,8 @@ def _to_numpy(obj):
 
 
 def convert(state: dict, config, out_dir: str) -> dict:
-  from sbevnet_jax import checkpoints, models
-  from sbevnet_jax.models import torch_port
+  """The Flax variables of `state` (refused with the offending names when they do not fit the
+  config's model), saved as an inference run directory in `out_dir`."""
   model = models.build_model(config)
   template = models.variable_shapes(model)
   variables = torch_port.torch_to_flax(state, template)
@@ -53,22 +59,25 @@ def convert(state: dict, config, out_dir: str) -> dict:
   return variables
 
 
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m sbevnet_jax.convert_torch", description=__doc__.split("\n")[1])
-  p.add_argument("weights", help="IN.pth (torch) or .npz state_dict")
-  p.add_argument("out_dir", help="run directory to write (config.json + checkpoints/)")
-  p.add_argument("--config", default="configs/carla.py", help="model config, e.g. configs/kitti.py")
-  args = p.parse_args(argv)
-  config = config_lib.load_config(args.config)
-  try:
-    state = load_state_dict(args.weights)
-    convert(state, config, args.out_dir)
-  except (ValueError, FileNotFoundError) as e:
-    print(f"error: {args.weights}: {e}", file=sys.stderr)
+def main(argv) -> int:
+  """`python -m sbevnet_jax.convert_torch IN.pth OUT_DIR [--config ...]`; 0 on success."""
+  if len(argv) != 3:
+    print(f"expected IN.pth and OUT_DIR, got {argv[1:]} (see --help)", file=sys.stderr)
     return 2
-  print(f"wrote {args.out_dir} ({config.name}, variant {config.model.variant})")
+  weights, out_dir = argv[1:]
+  try:
+    config = config_lib.load_config(FLAGS.config)
+    state = load_state_dict(weights)
+    convert(state, config, out_dir)
+  except config_lib.ConfigError as e:
+    print(f"error: --config: {e}", file=sys.stderr)
+    return 2
+  except (ValueError, FileNotFoundError) as e:
+    print(f"error: {weights}: {e}", file=sys.stderr)
+    return 2
+  print(f"wrote {out_dir} ({config.name}, variant {config.model.variant})")
   return 0
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, FLAGS, __doc__)

@@ -1,6 +1,7 @@
-"""Numerical parity with the authors' PyTorch SBEVNet on a recorded fixture.
+"""Checks numerical parity with the authors' PyTorch SBEVNet on a recorded fixture.
 
-    python -m sbevnet_jax.parity FIXTURE_DIR [--save OUT.npz] [--tol 1e-3]
+usage:
+  python -m sbevnet_jax.parity FIXTURE_DIR [--save OUT.npz] [--tol 1e-3]
 
 FIXTURE_DIR holds `fixture.json` (network args, weight recipe with per-entry sha256, storage
 modes) and `fixture.npz` (inputs, intermediates, outputs in PyTorch layout), as
@@ -12,22 +13,25 @@ than `--tol` (absolute), 2 on a malformed fixture.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
 import sys
 import time
 
-from sbevnet_jax import xla_flags
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import flags
 
-xla_flags.apply()
+from sbevnet_jax import cli, config_lib, models
+from sbevnet_jax.models import torch_port
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sbevnet_jax import config_lib  # noqa: E402
+FLAGS = flags.FlagValues()
+flags.DEFINE_string("save", None, "write our log-probabilities as top_seg (B, C, Y, X) to this "
+                    ".npz (default: not written)", flag_values=FLAGS)
+flags.DEFINE_float("tol", 1e-3, "absolute tolerance on top_seg (the pass bound)",
+                   flag_values=FLAGS)
 
 # (our aux key, fixture key, transpose from channels-last to PyTorch layout)
 _NCHW = (0, 3, 1, 2)
@@ -154,8 +158,6 @@ def compare(name: str, ours_torch_layout: np.ndarray, arrays: dict):
 def run(fixture_dir: str, save: str | None = None, tol: float = 1e-3, verbose: bool = True):
   """Runs the parity check; returns {stage: (max_abs, max_rel, n, mode)} and our top_seg."""
   meta, arrays = load_fixture(fixture_dir)
-  from sbevnet_jax import models
-  from sbevnet_jax.models import torch_port
   config = config_from_fixture(meta)
   model = models.build_model(config)
   batch = inputs_from_fixture(meta, arrays)
@@ -202,15 +204,14 @@ def run(fixture_dir: str, save: str | None = None, tol: float = 1e-3, verbose: b
   return results, top, ok
 
 
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m sbevnet_jax.parity", description=__doc__.split("\n")[0])
-  p.add_argument("fixture_dir")
-  p.add_argument("--save", help="write our log-probabilities as top_seg (B, C, Y, X) to this .npz")
-  p.add_argument("--tol", type=float, default=1e-3, help="absolute tolerance on top_seg")
-  args = p.parse_args(argv)
+def main(argv) -> int:
+  """`python -m sbevnet_jax.parity FIXTURE_DIR [--save OUT.npz] [--tol T]`: 0 = PASS."""
+  if len(argv) != 2:
+    print(f"expected one FIXTURE_DIR argument, got {argv[1:]} (see --help)", file=sys.stderr)
+    return 2
   try:
     with jax.default_matmul_precision("highest"):
-      _, _, ok = run(args.fixture_dir, args.save, args.tol)
+      _, _, ok = run(argv[1], FLAGS.save, FLAGS.tol)
   except FixtureError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -218,4 +219,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, FLAGS, __doc__)

@@ -1,49 +1,71 @@
-"""CLI: python -m sbevnet_jax.data.synthetic --out DIR [--num-train N --num-test M ...]."""
-import argparse
+"""Renders the synthetic stereo street-scene dataset in the authors' layout.
+
+usage:
+  python -m sbevnet_jax.data.synthetic --out DIR [--num_train N --num_test M --size WxH ...]
+
+Writes DIR/dataset.json and the train (towns 01-04) and test (town 05) splits; prints one JSON
+line (dataset.json's path, seconds, sample counts). See docs/data.md.
+"""
 import json
 import sys
 import time
 
+from absl import flags
+
+from sbevnet_jax import cli
 from sbevnet_jax.data.synthetic import writer
 
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+flags.DEFINE_string("out", None, "output folder (dataset.json goes there); required", **_F)
+flags.DEFINE_integer("num_train", 600, "training samples", **_F)
+flags.DEFINE_integer("num_test", 100, "test samples", **_F)
+flags.DEFINE_string("size", None, "image WxH (default 192x112; the CARLA camera is scaled to it)",
+                    **_F)
+flags.DEFINE_integer("n_hmap", None, "BEV cells per side (default 48)", **_F)
+flags.DEFINE_integer("seed", 0, "dataset seed (a sample depends only on seed, split, index)", **_F)
+flags.DEFINE_boolean("jitter_camera", False, "per-sample cameras (written as confs)", **_F)
+flags.DEFINE_integer("supersample", 2, "rays per pixel side (anti-aliasing)", **_F)
+flags.DEFINE_float("noise_std", 1.0, "image noise (grey levels)", **_F)
+flags.DEFINE_integer("workers", None, "processes (default: all cores)", **_F)
+flags.DEFINE_boolean("carla", False, "CARLA's full geometry (512x288, n_hmap 100) unless --size "
+                     "or --n_hmap say otherwise", **_F)
+flags.DEFINE_boolean("overwrite", False, "render into a folder that has a dataset", **_F)
+flags.DEFINE_boolean("progress", True, "progress bar (--noprogress or --no-progress: off)", **_F)
 
-def _size(text):
+
+def _size(text: str) -> tuple[int, int]:
   try:
     w, h = (int(v) for v in text.lower().split("x"))
   except ValueError:
-    raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 192x112, got {text!r}") from None
+    raise ValueError(f"--size={text!r}: expected WxH, e.g. 192x112") from None
   return w, h
 
 
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m sbevnet_jax.data.synthetic", description=__doc__)
-  p.add_argument("--out", required=True, help="output folder (dataset.json goes there)")
-  p.add_argument("--num-train", type=int, default=600)
-  p.add_argument("--num-test", type=int, default=100)
-  p.add_argument("--size", type=_size, default=None,
-                 help="image WxH (default 192x112; the CARLA camera is scaled to it)")
-  p.add_argument("--n-hmap", type=int, default=None, help="BEV cells per side (default 48)")
-  p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--jitter-camera", action="store_true", help="per-sample cameras")
-  p.add_argument("--supersample", type=int, default=2)
-  p.add_argument("--noise-std", type=float, default=1.0)
-  p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-  p.add_argument("--carla", action="store_true",
-                 help="CARLA's full geometry (512x288, n_hmap 100) unless --size/--n-hmap say otherwise")
-  p.add_argument("--overwrite", action="store_true")
-  p.add_argument("--no-progress", action="store_true")
-  a = p.parse_args(argv)
-  w, h = a.size if a.size else (None, None)
+def main(argv) -> int:
+  if len(argv) > 1:
+    print(f"unexpected arguments {argv[1:]} (see --help)", file=sys.stderr)
+    return 2
+  if not FLAGS.out:
+    print("--out DIR is required (see --help)", file=sys.stderr)
+    return 2
+  try:
+    w, h = _size(FLAGS.size) if FLAGS.size else (None, None)
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   t0 = time.time()
-  path = writer.generate(a.out, num_train=a.num_train, num_test=a.num_test, image_w=w, image_h=h,
-                         n_hmap=a.n_hmap, seed=a.seed, jitter_camera=a.jitter_camera,
-                         supersample=a.supersample, noise_std=a.noise_std,
-                         geometry=writer.CARLA_GEOMETRY if a.carla else None,
-                         workers=a.workers, progress=not a.no_progress, overwrite=a.overwrite)
+  path = writer.generate(FLAGS.out, num_train=FLAGS.num_train, num_test=FLAGS.num_test,
+                         image_w=w, image_h=h, n_hmap=FLAGS.n_hmap, seed=FLAGS.seed,
+                         jitter_camera=FLAGS.jitter_camera, supersample=FLAGS.supersample,
+                         noise_std=FLAGS.noise_std,
+                         geometry=writer.CARLA_GEOMETRY if FLAGS.carla else None,
+                         workers=FLAGS.workers, progress=FLAGS.progress,
+                         overwrite=FLAGS.overwrite)
   print(json.dumps({"dataset_json": path, "seconds": round(time.time() - t0, 1),
-                    "num_train": a.num_train, "num_test": a.num_test}))
+                    "num_train": FLAGS.num_train, "num_test": FLAGS.num_test}))
   return 0
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run(main, FLAGS, __doc__)
