@@ -123,7 +123,7 @@ class _FoldedConv(nn.Module):
   """3x3 conv (no bias) over rows folded as channel h*C + c, with the kernel stored in the
   reference's order c*H + h ([3, 3, C*H, O]), so weights port unchanged. Permuting the 5 MB
   kernel is cheaper than permuting the activations (the reference's permute+view is an
-  element-wise transpose on XLA's CPU backend; bench/experiments/fold_layout.py)."""
+  element-wise transpose on XLA's CPU backend; docs/benchmarks.md, "What was tried")."""
   features: int
   n_ch: int
   n_rows: int

@@ -146,7 +146,7 @@ class VolumeConv3x3x3(nn.Module):
 
   Same parameter ("kernel", [kd, kh, kw, 2C, O]) as `layers.Conv3x3x3`, so checkpoints and the
   torch port see no difference. At the CARLA size this is 0.3x the time of building the volume
-  and convolving it, forward and backward (bench/experiments/costvol_split.py).
+  and convolving it, forward and backward (docs/benchmarks.md, "What was tried").
   """
   features: int
   n_levels: int

@@ -154,7 +154,7 @@ def _tap_sum(y):
 
   Slicing each tap before padding it (rather than padding the whole tensor, then slicing)
   lets XLA fuse the pads into the sum instead of materialising a padded copy (measured in
-  bench/experiments/conv3d_taps.py: refinement 0.77x forward, 0.67x forward+backward).
+  docs/benchmarks.md, "What was tried": refinement 0.77x forward, 0.67x forward+backward).
   """
   zero = jnp.zeros((), y.dtype)
   cfg = lambda lo, hi: [(0, 0, 0), (lo, hi, 0)] + [(0, 0, 0)] * (y.ndim - 3)
