@@ -22,6 +22,8 @@ flags.DEFINE_boolean("save_predictions", False, "write per-sample PNGs and panel
 flags.DEFINE_integer("num_panels", 8, "side-by-side panels for the first N samples")
 flags.DEFINE_integer("max_samples", None, "evaluate only the first N samples")
 flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)")
+flags.DEFINE_boolean("parallax_control", False, "also score every stereo model with the right "
+                     "image replaced by the left one and report the stereo gain")
 flags.mark_flag_as_required("ensemble")
 FLAGS = flags.FLAGS
 
@@ -53,7 +55,8 @@ def main(argv):
   rep = eval_lib.evaluate_run_dirs(
       FLAGS.ensemble, split=FLAGS.split, out_dir=FLAGS.out, dataset_json=FLAGS.dataset_json,
       batch_size=FLAGS.batch_size, save_predictions=FLAGS.save_predictions,
-      num_panels=FLAGS.num_panels, max_samples=FLAGS.max_samples, step=FLAGS.step)
+      num_panels=FLAGS.num_panels, max_samples=FLAGS.max_samples, step=FLAGS.step,
+      parallax_control=FLAGS.parallax_control)
   print(eval_lib.markdown_table(rep))
   print(f"{rep['frames']} frames in {rep['seconds']:.1f} s: {rep['frames_per_s']:.2f} frames/s "
         f"({len(rep['members'])} model(s), compile excluded)")

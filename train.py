@@ -11,7 +11,7 @@ from absl import flags
 from absl import logging
 from ml_collections import config_flags
 
-from sbevnet_jax import train_lib
+from sbevnet_jax import sharding, train_lib
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/synthetic.py",
                                           "Training config file.", lock_config=True)
@@ -22,7 +22,7 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (default: derived
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  train_lib.maybe_initialize_distributed()   # before anything touches a device
+  sharding.maybe_initialize_distributed()   # before anything touches a device
   logging.set_verbosity(logging.INFO)
   # Orbax logs every save at INFO; keep its warnings only.
   logging.get_absl_handler().addFilter(

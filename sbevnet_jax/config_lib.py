@@ -32,8 +32,10 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.dataset_json = ""         # authors' layout: <root>/dataset.json
   c.data.generate_if_missing = False  # synthetic only: render the dataset when absent
   c.data.synthetic = ml_collections.ConfigDict()  # generator options (synthetic config only)
-  c.data.num_workers = 0           # grain worker processes (0: in-process)
-  c.data.prefetch = 2
+  c.data.num_workers = 0           # grain worker processes (0: read in this process)
+  c.data.read_threads = 2          # reader threads when num_workers = 0
+  c.data.prefetch = 2              # batches read ahead
+  c.data.subset_seed = 0           # seed of the train_fraction subset (independent of c.seed)
 
   # Geometry (a camera is (f, cx, cy, tx) plus the BEV-grid offset of the left camera)
   c.geometry = ml_collections.ConfigDict()
@@ -119,6 +121,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval.batch_size = 1
   c.eval.class_ids = dict(CARLA_CLASSES)
   c.eval.max_samples = 0           # 0: the whole split
+  c.eval.parallax_control = True   # training's evaluation also scores right = left (stereo gain)
   c.eval.distance_bins_m = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0)
   return c
 

@@ -68,6 +68,7 @@ class FakeSource:
 def fake_config(**train):
   c = common.base_config()
   c.name = "fake"
+  c.geometry.n_hmap = 8            # FakeSource's BEV grid (the evaluator's distance rings)
   c.optim.batch_size = 4
   c.optim.num_epochs = 2
   c.optim.lr = 1e-2

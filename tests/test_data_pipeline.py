@@ -29,64 +29,66 @@ def _indices(ds):
 
 def test_train_batches_are_seeded_per_epoch_permutations():
   src = _Source(10)
-  batches = _indices(pl.train_dataset(src, batch_size=3, seed=4, num_epochs=3, shard_index=0,
-                                      shard_count=1))
+  kw = dict(global_batch=3, num_steps=9, process_index=0, process_count=1)
+  batches = _indices(pl.train_dataset(src, seed=4, **kw))
   assert len(batches) == 3 * 3                       # 10 // 3 full batches per epoch
   epochs = [sum(batches[e * 3:(e + 1) * 3], []) for e in range(3)]
   for e in epochs:
     assert len(set(e)) == 9 and set(e) <= set(range(10))
   assert epochs[0] != epochs[1]
-  again = _indices(pl.train_dataset(src, batch_size=3, seed=4, num_epochs=3, shard_index=0,
-                                    shard_count=1))
-  other = _indices(pl.train_dataset(src, batch_size=3, seed=5, num_epochs=3, shard_index=0,
-                                    shard_count=1))
+  again = _indices(pl.train_dataset(src, seed=4, **kw))
+  other = _indices(pl.train_dataset(src, seed=5, **kw))
   assert again == batches and other != batches
-  b = next(iter(pl.train_dataset(src, batch_size=3, seed=4, shard_index=0, shard_count=1)))
+  b = next(iter(pl.train_dataset(src, seed=4, **kw)))
   assert b["x"].shape == (3, 2, 3) and b["index"].shape == (3,)
 
 
-def test_train_shards_are_disjoint_and_cover():
+def test_processes_split_every_global_batch():
   src = _Source(12)
-  seen = []
-  for p in range(3):
-    b = _indices(pl.train_dataset(src, batch_size=2, num_epochs=1, shard_index=p, shard_count=3))
-    assert len(b) == 2
-    seen.append(set(sum(b, [])))
-  assert not (seen[0] & seen[1]) and not (seen[1] & seen[2]) and not (seen[0] & seen[2])
-  assert set.union(*seen) == set(range(12))
-  assert pl.steps_per_epoch(12, batch_size=2, shard_index=0, shard_count=3) == 2
+  full = _indices(pl.train_dataset(src, global_batch=6, seed=0, num_steps=2, process_index=0,
+                                   process_count=1))
+  parts = [_indices(pl.train_dataset(src, global_batch=6, seed=0, num_steps=2, process_index=p,
+                                     process_count=3)) for p in range(3)]
+  for step in range(2):
+    assert sum((parts[p][step] for p in range(3)), []) == full[step]
+    assert all(len(parts[p][step]) == 2 for p in range(3))
 
 
 def test_train_fraction_subset():
   src = _Source(20)
-  b = _indices(pl.train_dataset(src, batch_size=2, num_epochs=2, fraction=0.5, seed=1,
-                                shard_index=0, shard_count=1))
+  sub = pl.subset_indices(20, 0.5, 1)
+  b = _indices(pl.train_dataset(src, global_batch=2, num_steps=10, seed=1, indices=sub,
+                                process_index=0, process_count=1))
   assert len(b) == 2 * 5
-  assert set(sum(b[:5], [])) == set(sum(b[5:], [])) == set(pl.subset_indices(20, 0.5, 1).tolist())
+  assert set(sum(b[:5], [])) == set(sum(b[5:], [])) == set(sub.tolist())
 
 
 def test_eval_padding_keeps_every_sample_once():
   src = _Source(7)
-  ds = pl.eval_dataset(src, batch_size=3, shard_index=0, shard_count=1)
+  ds = pl.eval_dataset(src, batch_size=3, process_index=0, process_count=1)
   it = iter(ds)
   batches = list(it)
   it.close()
   assert len(batches) == 3 == pl.num_eval_batches(7, batch_size=3)
+  head = list(pl.eval_dataset(src, batch_size=3, limit=4, process_index=0, process_count=1))
+  assert [b["valid"].tolist() for b in head] == [[True] * 3, [True, False, False]]
   valid = np.concatenate([b["valid"] for b in batches])
   idx = np.concatenate([b["index"] for b in batches])
   assert valid.tolist() == [True] * 7 + [False] * 2
   assert idx[valid].tolist() == list(range(7)) and (idx[~valid] == -1).all()
   assert (batches[-1]["x"][~batches[-1]["valid"]] == 0).all()
   # two processes: same number of batches, together every sample exactly once
-  per = [list(pl.eval_dataset(src, batch_size=2, shard_index=p, shard_count=2)) for p in range(2)]
+  per = [list(pl.eval_dataset(src, batch_size=2, process_index=p, process_count=2))
+         for p in range(2)]
   assert len(per[0]) == len(per[1]) == 2
   got = sorted(int(i) for bs in per for b in bs for i, v in zip(b["index"], b["valid"]) if v)
   assert got == list(range(7))
 
 
-def test_resume_from_iterator_state():
+def test_resume_from_iterator_state_or_from_the_step():
   src = _Source(9)
-  ds = pl.train_dataset(src, batch_size=2, seed=3, num_epochs=4, shard_index=0, shard_count=1)
+  ds = pl.train_dataset(src, global_batch=2, seed=3, num_steps=16, process_index=0,
+                        process_count=1)
   it = iter(ds)
   for _ in range(5):
     next(it)
@@ -95,6 +97,32 @@ def test_resume_from_iterator_state():
   it2 = iter(ds)
   it2.set_state(state)
   assert [b["index"].tolist() for b in it2] == rest
+  sliced = pl.train_dataset(src, global_batch=2, seed=3, num_steps=16, start_step=5,
+                            process_index=0, process_count=1)
+  assert _indices(sliced) == rest
+
+
+def test_train_iterator_restores_a_record_or_starts_at_the_step():
+  from sbevnet_jax import config_lib
+  c = config_lib.base_config()
+  c.optim.batch_size = 2
+  src = _Source(9)
+  it, how = pl.train_iterator(c, src, num_steps=10, process_index=0, process_count=1)
+  for _ in range(3):
+    next(it)
+  record = pl.train_state_record(it, 0, 3)
+  rest = [b["index"].tolist() for b in it]
+  it2, how = pl.train_iterator(c, src, num_steps=10, start_step=3, record=record,
+                               process_index=0, process_count=1)
+  assert how == "grain iterator state restored" and _indices_of(it2) == rest
+  other = dict(record, num_workers=2)               # saved with another worker count
+  it3, how = pl.train_iterator(c, src, num_steps=10, start_step=3, record=other,
+                               process_index=0, process_count=1)
+  assert how.startswith("data stream started at step 3") and _indices_of(it3) == rest
+
+
+def _indices_of(it):
+  return [b["index"].tolist() for b in it]
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +134,7 @@ def tiny(tmp_path_factory):
 
 def test_workers_give_the_same_batches(tiny):
   src = af.AuthorsDataset(tiny, "train", af.ReaderSpec(64, 48, 16))
-  kw = dict(batch_size=2, seed=0, num_epochs=2, shard_index=0, shard_count=1)
+  kw = dict(global_batch=2, seed=0, num_steps=4, process_index=0, process_count=1)
   it0 = iter(pl.train_dataset(src, num_workers=0, **kw))
   it2 = iter(pl.train_dataset(src, num_workers=1, **kw))   # a worker process
   a, b = list(it0), list(it2)

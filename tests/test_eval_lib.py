@@ -6,7 +6,7 @@ import pytest
 from flax import linen as nn
 
 from sbevnet_jax import config_lib as common
-from sbevnet_jax import eval_lib, geometry
+from sbevnet_jax import eval_lib, geometry, metrics
 
 N, C = 4, 25
 CARLA = common.CARLA_CLASSES     # road 7, sidewalk 8, car 10, building 1, vegetation 9
@@ -68,17 +68,17 @@ def test_confusion_matrix_against_hand_counts():
   label = np.array([[[7, 7], [10, 10]], [[7, 7], [7, 7]]])
   pred = np.array([[[7, 10], [10, 8]], [[10, 10], [10, 10]]])
   mask = np.array([[[1, 1], [1, 1]], [[0, 0], [0, 0]]], bool)
-  cm = jax.jit(eval_lib.confusion_matrix, static_argnames=("n_classes", "n_rings"))(
+  cm = jax.jit(metrics.confusion_matrix, static_argnames=("n_classes", "n_rings"))(
       jnp.asarray(pred), jnp.asarray(label), jnp.asarray(mask), jnp.zeros((2, 2), jnp.int32),
       n_classes=C, n_rings=1)
   cm = np.asarray(cm)[0]
   assert cm.shape == (C + 1, C) and cm.sum() == 4
   assert cm[7, 7] == 1 and cm[7, 10] == 1 and cm[10, 10] == 1 and cm[10, 8] == 1
-  tp, fp, fn = eval_lib.tp_fp_fn(cm)
+  tp, fp, fn = metrics.tp_fp_fn(cm)
   assert (tp[7], fp[7], fn[7]) == (1, 0, 1)         # road: IoU 1/2
   assert (tp[10], fp[10], fn[10]) == (1, 1, 1)      # car: IoU 1/3
   assert (tp[8], fp[8], fn[8]) == (0, 1, 0)         # sidewalk absent from GT, predicted: IoU 0
-  m = eval_lib.named_metrics(cm, CARLA)
+  m = metrics.named_metrics(cm, CARLA)
   assert m["iou"]["road"] == pytest.approx(0.5)
   assert m["iou"]["car"] == pytest.approx(1 / 3)
   assert m["iou"]["sidewalk"] == 0.0 and "sidewalk" not in m["undefined"]
@@ -88,11 +88,11 @@ def test_confusion_matrix_against_hand_counts():
 
 
 def test_ids_outside_classes_are_false_positives_only():
-  cm = np.asarray(eval_lib.confusion_matrix(
+  cm = np.asarray(metrics.confusion_matrix(
       jnp.array([[[7, 7]]]), jnp.array([[[255, 7]]]), jnp.ones((1, 1, 2), bool),
       jnp.zeros((1, 2), jnp.int32), n_classes=C, n_rings=1))[0]
   assert cm[C, 7] == 1                              # the "outside" ground-truth row
-  tp, fp, fn = eval_lib.tp_fp_fn(cm)
+  tp, fp, fn = metrics.tp_fp_fn(cm)
   assert (tp[7], fp[7], fn[7]) == (1, 1, 0)
 
 
@@ -142,7 +142,7 @@ def test_split_not_multiple_of_batch_counts_every_sample_once(pad_last):
   cm = res.split_confusion(0)
   assert cm.sum() == masks.sum()
   ref = _numpy_reference(labels, preds, masks, CARLA)
-  m = eval_lib.named_metrics(cm, eval_lib.class_ids_of(cfg))
+  m = metrics.named_metrics(cm, metrics.class_ids_of(cfg))
   for name in CARLA:
     assert m["iou"][name] == pytest.approx(ref[name], abs=1e-9)
   assert m["miou"] == pytest.approx(np.mean(list(ref.values())), abs=1e-9)
@@ -153,13 +153,13 @@ def test_eval_step_compiles_once_across_batches_and_calls():
   labels, preds, masks = _random_split(rng, 5)
   cfg = _config()
   model = EchoModel(n_classes=C)
-  eval_lib.evaluate_model(model, _echo_vars(), _batches(labels, preds, masks, 2), cfg)
+  eval_lib.run_evaluation([model], [_echo_vars()], _batches(labels, preds, masks, 2), cfg,
+                          progress=False)
   traced = eval_lib.TRACE_COUNTS["eval_step"]
-  out = eval_lib.evaluate_model(model, _echo_vars(), _batches(labels, preds, masks, 2), cfg,
-                                prefix="eval/")
+  res = eval_lib.run_evaluation([model], [_echo_vars()], _batches(labels, preds, masks, 2), cfg,
+                                progress=False)
   assert eval_lib.TRACE_COUNTS["eval_step"] == traced   # 3 batches (last padded), 2nd call: 0 traces
-  assert set(out) >= {"eval/miou", "eval/iou/road", "eval/frames", "eval/frames_per_s"}
-  assert out["eval/frames"] == 5 and out["eval/frames_per_s"] > 0
+  assert res.frames == 5 and res.frames_per_s > 0
 
 
 def test_fake_model_gives_expected_table():
@@ -228,9 +228,9 @@ def test_ensemble_averages_probabilities_not_labels():
   model = FixedLogits()
   res = eval_lib.run_evaluation([model] * 3, [_fixed_vars(m) for m in members], batches,
                                 _config(), progress=False)
-  ens = eval_lib.named_metrics(res.split_confusion(3), CARLA)
+  ens = metrics.named_metrics(res.split_confusion(3), CARLA)
   assert ens["iou"]["road"] == 1.0 and ens["iou"]["car"] == 1.0
-  assert eval_lib.named_metrics(res.split_confusion(0), CARLA)["iou"]["car"] == 0.0
+  assert metrics.named_metrics(res.split_confusion(0), CARLA)["iou"]["car"] == 0.0
 
 
 def test_padding_rows_with_real_content_are_not_counted():
@@ -264,26 +264,26 @@ def test_members_must_share_grid_and_classes():
 
 def test_cell_distances_and_rings():
   cfg = _config(n=4, bins=(5.0, 20.0))
-  d = eval_lib.cell_distances(cfg)
+  d = metrics.cell_distances(cfg)
   cfg.eval.distance_bins_m = (5.0, float(d[1, 2]))  # a cell exactly at d belongs to "within d"
   # cell (Y=1, X=2): lower edge x = 1 + 2 * 38/4 = 20, y = -19 + 38/4 = -9.5; camera (0.9, -0.1)
   assert d[1, 2] == pytest.approx(np.hypot(20 - 0.9, -9.5 + 0.1))
   x, y = geometry.bev_cell_points(geometry.BEVGrid.from_config(cfg.geometry))
   np.testing.assert_allclose(d, np.hypot(x - 0.9, y + 0.1))
-  rings = eval_lib.ring_ids(cfg)
+  rings = metrics.ring_ids(cfg)
   np.testing.assert_array_equal(rings, (d > 5.0).astype(int) + (d > d[1, 2]))
   assert rings[1, 2] == 1
 
 
 def test_distance_curves_partition_and_values():
   cfg = _config(n=4, bins=(15.0, 25.0))
-  d = eval_lib.cell_distances(cfg)
+  d = metrics.cell_distances(cfg)
   labels = np.full((1, N, N), 7)
   preds = np.where(d > 15.0, 8, 7)[None]            # right within 15 m, wrong beyond
   res = eval_lib.run_evaluation([EchoModel()], [_echo_vars()],
                                 [_batch(labels, preds, np.ones((1, N, N), bool))], cfg,
                                 progress=False)
-  curves = eval_lib.distance_curves(res.confusion[0], res.edges, res.class_ids)
+  curves = metrics.distance_curves(res.confusion[0], res.edges, res.class_ids)
   assert curves["d"] == [15.0, 25.0]
   near = int((d <= 15.0).sum())
   assert curves["within"]["cells"][0] == near and curves["beyond"]["cells"][0] == N * N - near
@@ -304,7 +304,7 @@ def test_pad_batch_and_missing_keys():
     eval_lib.pad_batch(p, 2)
   del b["mask"]
   with pytest.raises(KeyError, match="mask"):
-    eval_lib._device_batch(b)
+    eval_lib._step_inputs(b, ())
 
 
 def test_flushing_int32_counts_to_the_host_total_loses_nothing(monkeypatch):
@@ -327,3 +327,61 @@ def test_expand_dirs_globs_in_natural_order(tmp_path):
   with pytest.raises(FileNotFoundError, match="no directory matches"):
     eval_lib.expand_dirs([str(tmp_path / "run_*")])
   assert eval_lib.member_names(["a/x/ckpt_0", "b/y/ckpt_0"]) == ["x/ckpt_0", "y/ckpt_0"]
+
+
+# ---------------------------------------------------------------------------- parallax control
+
+
+class _StereoSpec:
+  input_keys = ("left", "right", "ipm_rgb")
+  uses_stereo = True
+
+
+class ParallaxEcho(nn.Module):
+  """Predicts the id in ipm_rgb[..., 0] where right != left, else class 0 (a model that
+  needs parallax); `spec` says it reads the right image."""
+  n_classes: int = C
+
+  @property
+  def spec(self):
+    return _StereoSpec()
+
+  @nn.compact
+  def __call__(self, batch, *, train=False):
+    scale = self.param("scale", nn.initializers.ones, ())
+    ids = batch["ipm_rgb"][..., 0].astype(jnp.int32)
+    differs = jnp.any(batch["right"] != batch["left"], axis=(1, 2, 3))[:, None, None]
+    ids = jnp.where(differs, ids, 0)
+    return jax.nn.log_softmax(10.0 * scale * jax.nn.one_hot(ids, self.n_classes), -1), {}
+
+
+def test_parallax_control_scores_right_equals_left_and_reports_the_stereo_gain():
+  rng = np.random.default_rng(7)
+  labels, preds, masks = _random_split(rng, 4)
+  cfg = _config()
+
+  def batches():
+    for b in _batches(labels, preds, masks, 2):
+      b["right"] = b["left"] + 1.0                 # parallax present
+      yield b
+
+  res = eval_lib.run_evaluation([ParallaxEcho(), EchoModel()], [_echo_vars()] * 2, batches(),
+                                cfg, names=["stereo", "mono"], parallax_control=True,
+                                progress=False)
+  # only the stereo model gets a control; no ensemble control (not every member reads right)
+  assert res.names == ["stereo", "mono", "ensemble", "stereo (right=left)"]
+  assert res.controls == {"stereo": "stereo (right=left)"}
+  with_p = metrics.named_metrics(res.split_confusion("stereo"), CARLA)
+  without = metrics.named_metrics(res.split_confusion("stereo (right=left)"), CARLA)
+  # with parallax it echoes the predictions; without, it predicts class 0 everywhere
+  ref = metrics.named_metrics(res.split_confusion("mono"), CARLA)
+  assert with_p["miou"] == pytest.approx(ref["miou"]) and without["miou"] == 0.0
+  rep = eval_lib.report(res)
+  assert rep["stereo_gain"]["stereo"]["miou"] == pytest.approx(with_p["miou"])
+  assert set(rep["stereo_gain"]) == {"stereo"}
+  table = eval_lib.markdown_table(rep)
+  assert "stereo (right=left)" in table and "**stereo gain** stereo" in table
+  # without the flag, no control rows at all
+  plain = eval_lib.run_evaluation([ParallaxEcho()], [_echo_vars()], batches(), cfg,
+                                  progress=False)
+  assert plain.names == ["member_0"] and plain.controls == {}

@@ -7,6 +7,7 @@ import pytest
 from PIL import Image
 
 import evaluate
+from sbevnet_jax.data import pipeline
 from sbevnet_jax import checkpoints, eval_lib, models, viz
 import fakes
 
@@ -72,7 +73,7 @@ def test_ensemble_of_two_copies_equals_the_single_model(setup, cli_run):
   c, model, variables, dirs, root = setup
   out, ens_rep = cli_run
   names, configs, mods, var = eval_lib.load_members(dirs[:1])
-  batches, total = eval_lib.dataset_batches(configs[0], "test", 2)
+  batches, total = pipeline.eval_batches(configs[0], pipeline.open_split(configs[0], "test"), 2)
   preds = {}
 
   def keep(batch, p):

@@ -48,11 +48,28 @@ def test_every_variant_outputs_normalised_bev_log_probs(variant):
   assert lp.shape == (2, 20, 20, 6)
   np.testing.assert_allclose(np.exp(lp).sum(-1), 1.0, atol=1e-5)
   assert ("bev_stereo" in aux) == (variant != "ipm_unet")
-  assert ("bev_ipm_feats" in aux) == (variant in ("stereo+feat_ipm", "full", "cmd"))
-  assert "log_probs_ipm" not in aux                    # IPM head of cmd runs only in training
+  # SBEVNet-CMD's IPM branch (features and head) runs only in training
+  assert ("bev_ipm_feats" in aux) == (variant in ("stereo+feat_ipm", "full"))
+  assert "log_probs_ipm" not in aux
   head_in = {"stereo": 16, "stereo+rgb_ipm": 19, "stereo+feat_ipm": 24, "full": 27, "cmd": 16,
              "ipm_unet": 3}[variant]
   assert aux["bev_concat"].shape[-1] == head_in
+
+
+@pytest.mark.parametrize("variant", models.VARIANTS)
+def test_inference_reads_only_the_inputs_the_variant_needs(variant):
+  c = tiny_config(variant)
+  m = models.build_model(c)
+  v = models.init_variables(m, jax.random.key(1), c)
+  keys = m.spec.input_keys
+  assert ("ipm_m" in keys) == (variant in ("stereo+feat_ipm", "full"))    # not cmd
+  assert ("right" in keys) == (variant != "ipm_unet")
+  batch = {k: x for k, x in random_batch(c).items() if k in keys}
+  lp, _ = jax.jit(lambda v, b: m.apply(v, b, train=False))(v, batch)
+  assert lp.shape[:3] == (2, 20, 20)
+  if variant == "cmd":       # training still needs the IPM inputs, and says so
+    with pytest.raises(ValueError, match="batch has no 'ipm_m'"):
+      m.apply(v, batch, train=True, mutable=["batch_stats"])
 
 
 def test_cmd_trains_both_heads_and_infers_with_stereo_head():

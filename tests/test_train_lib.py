@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import fakes
-from sbevnet_jax import checkpoints
-from sbevnet_jax import train_lib
+from sbevnet_jax import checkpoints, metrics, sharding, train_lib
+from sbevnet_jax.data import pipeline
 
 
 def _run(config, workdir, model=None, n_train=16, n_test=4, nan_index=None, **kw):
@@ -32,45 +32,49 @@ def _assert_trees_equal(a, b):
 # ----------------------------------------------------------------------------- data order
 
 
+def _local_indices(src, steps, **kw):
+  """Sample indices of the batches the pipeline yields (one list per step)."""
+  it = iter(pipeline.train_dataset(src, num_steps=steps, **kw))
+  return [b["index"].tolist() for b in it]
+
+
 def test_train_subset_is_seeded_nested_and_sized():
-  a = train_lib.train_subset(100, 0.1)
-  assert len(a) == 10 and np.array_equal(a, train_lib.train_subset(100, 0.1))
-  assert set(a) <= set(train_lib.train_subset(100, 0.5))
-  assert np.array_equal(train_lib.train_subset(7, 1.0), np.arange(7))
+  a = pipeline.subset_indices(100, 0.1)
+  assert len(a) == 10 and np.array_equal(a, pipeline.subset_indices(100, 0.1))
+  assert set(a) <= set(pipeline.subset_indices(100, 0.5))
+  assert np.array_equal(pipeline.subset_indices(7, 1.0), np.arange(7))
   with pytest.raises(ValueError, match="train_fraction"):
-    train_lib.train_subset(10, 0.0)
+    pipeline.subset_indices(10, 0.0)
 
 
 def test_train_batches_cover_each_epoch_once_and_shard_by_process():
   src = fakes.FakeSource(10)
-  idx = np.arange(10)
-  full = train_lib.TrainBatches(src, indices=idx, global_batch=4, seed=3)
-  assert full.steps_per_epoch == 2  # drop remainder
+  kw = dict(global_batch=4, seed=3, process_index=0, process_count=1)
+  full = _local_indices(src, 4, **kw)
+  assert pipeline.steps_per_epoch(10, 4) == 2                  # drop remainder
   for epoch in (0, 1):
-    seen = np.concatenate([full.local_indices(epoch * 2 + b) for b in range(2)])
+    seen = sum(full[2 * epoch:2 * epoch + 2], [])
     assert len(set(seen)) == 8
-  assert not np.array_equal(full.local_indices(0), full.local_indices(2))  # reshuffled
-  halves = [train_lib.TrainBatches(src, indices=idx, global_batch=4, seed=3, process_index=p,
-                                   process_count=2) for p in (0, 1)]
+  assert full[0] != full[2]                                    # reshuffled each epoch
+  # the old TrainBatches order: epoch e is default_rng([seed, e]).permutation(subset)
+  perm0 = np.random.default_rng([3, 0]).permutation(10)
+  assert full[0] == perm0[:4].tolist() and full[1] == perm0[4:8].tolist()
+  halves = [_local_indices(src, 4, global_batch=4, seed=3, process_index=p, process_count=2)
+            for p in (0, 1)]
   for step in range(4):
-    np.testing.assert_array_equal(
-        np.concatenate([h.local_indices(step) for h in halves]), full.local_indices(step))
-  batch = full.batch(1)
-  assert batch["left"].shape == (4, 16, 32, 3) and batch["mask"].dtype == bool
-  got = [s for s, _ in full.iterate(3, 6)]
-  assert got == [3, 4, 5]
-
-
-def test_eval_batches_pad_and_mark_valid():
-  batches = list(train_lib.eval_batches(fakes.FakeSource(5), per_device=2, n_devices=1))
-  assert [b["valid"].tolist() for b in batches] == [[True, True], [True, True], [True, False]]
-  np.testing.assert_array_equal(batches[-1]["left"][1], batches[-1]["left"][0])
+    assert halves[0][step] + halves[1][step] == full[step]
+  assert _local_indices(src, 4, start_step=1, **kw) == full[1:]  # a resumed stream
+  first = next(iter(pipeline.train_dataset(src, num_steps=1, **kw)))
+  assert first["left"].shape == (4, 16, 32, 3) and first["mask"].dtype == bool
 
 
 def test_collapse_rule():
-  assert train_lib.is_collapsed(np.array([86, 10, 4])) == (True, 0, 0.86)
-  collapsed, cls, frac = train_lib.is_collapsed(np.array([10, 85, 5]))
+  assert metrics.is_collapsed(np.array([86, 10, 4])) == (True, 0, 0.86)
+  collapsed, cls, frac = metrics.is_collapsed(np.array([10, 85, 5]))
   assert not collapsed and cls == 1 and frac == pytest.approx(0.85)
+  hist = metrics.class_histogram(np.array([[[1, 1], [2, 0]], [[5, 5], [5, 5]]]),
+                                 np.array([True, False]), 6)
+  assert hist.tolist() == [1, 2, 1, 0, 0, 0]                   # the invalid sample not counted
 
 
 # ----------------------------------------------------------------------------- the step
@@ -79,14 +83,13 @@ def test_collapse_rule():
 def test_train_step_compiles_once_without_implicit_transfers():
   c = fakes.fake_config()
   model = fakes.FakeSBEVNet()
-  mesh = train_lib.make_mesh()
+  mesh = sharding.make_mesh()
   src = fakes.FakeSource(8)
-  sample = {k: src[0][k] for k in train_lib.TRAIN_KEYS}
-  state = train_lib.init_state(model, c, sample, mesh, train_lib.make_optimizer(c))
+  state = train_lib.init_state(model, c, src[0], mesh, train_lib.make_optimizer(c))
   step_fn = train_lib.compile_train_step(model, c, mesh)
-  batches = train_lib.TrainBatches(src, indices=np.arange(8), global_batch=4, seed=0)
-  for step in range(6):
-    batch = train_lib.shard_batch(batches.batch(step), mesh)
+  batches = pipeline.train_dataset(src, global_batch=4, seed=0, num_steps=6)
+  for local in batches:
+    batch = sharding.shard_batch(local, mesh)
     with jax.transfer_guard("disallow"):
       state, metrics = step_fn(state, batch)
   assert step_fn._cache_size() == 1
@@ -97,13 +100,11 @@ def test_train_step_compiles_once_without_implicit_transfers():
 def test_nonfinite_step_keeps_the_previous_state():
   c = fakes.fake_config()
   model = fakes.FakeSBEVNet()
-  mesh = train_lib.make_mesh()
+  mesh = sharding.make_mesh()
   src = fakes.FakeSource(4, nan_index=2)
-  sample = {k: src[0][k] for k in train_lib.TRAIN_KEYS}
-  state = train_lib.init_state(model, c, sample, mesh, train_lib.make_optimizer(c))
+  state = train_lib.init_state(model, c, src[0], mesh, train_lib.make_optimizer(c))
   before = jax.device_get(state.params)
-  batch = train_lib.shard_batch(train_lib.stack([src[i] for i in range(4)], train_lib.TRAIN_KEYS),
-                                mesh)
+  batch = sharding.shard_batch(pipeline.stack_samples([src[i] for i in range(4)]), mesh)
   state, metrics = train_lib.compile_train_step(model, c, mesh)(state, batch)
   assert float(jax.device_get(metrics["finite"])) == 0.0
   _assert_trees_equal(state.params, before)
@@ -152,9 +153,8 @@ def test_resume_after_interruption_ends_bitwise_equal(tmp_path):
 
 def test_nonfinite_loss_stops_with_step_and_keeps_last_checkpoint(tmp_path):
   c = fakes.fake_config()
-  probe = train_lib.TrainBatches(fakes.FakeSource(16), indices=np.arange(16), global_batch=4,
-                                 seed=0)
-  bad_step = next(s for s in range(8) if 9 in probe.local_indices(s) and s >= 2)
+  order = _local_indices(fakes.FakeSource(16), 8, global_batch=4, seed=0)
+  bad_step = next(s for s in range(8) if 9 in order[s] and s >= 2)
   with pytest.raises(train_lib.NonFiniteError, match=f"at step {bad_step}") as err:
     _run(c, tmp_path / "run", nan_index=9)
   good = (bad_step // 2) * 2
@@ -234,12 +234,17 @@ def test_missing_authors_data_says_where_to_put_it(tmp_path):
   c = fakes.fake_config()
   c.data.dataset_json = str(tmp_path / "datasets/carla/dataset.json")
   with pytest.raises(FileNotFoundError, match="huggingface.*dataset.json|dataset.json.*huggingface"):
-    train_lib.open_sources(c)
+    pipeline.open_split(c, "train")
 
 
 def test_batch_not_divisible_by_devices_is_clear(tmp_path):
   c = fakes.fake_config()
   c.optim.batch_size = 3
   with pytest.raises(ValueError, match="not divisible by the 2 processes"):
-    train_lib.TrainBatches(fakes.FakeSource(8), indices=np.arange(8), global_batch=3, seed=0,
-                           process_count=2)
+    pipeline.train_dataset(fakes.FakeSource(8), global_batch=3, seed=0, num_steps=2,
+                           process_index=0, process_count=2)
+  with pytest.raises(sharding.ShardingError, match=r"batch_size=3 is not divisible by the 2 "
+                     r"devices of the data mesh; use 2 or 4"):
+    sharding.check_divisible(3, sharding.make_mesh(jax.devices() * 2), "config.optim.batch_size")
+  with pytest.raises(ValueError, match="batch_size=0: must be a positive"):
+    pipeline.steps_per_epoch(8, 0)

@@ -13,11 +13,11 @@ sys.path[:0] = [os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
 
 import numpy as np  # noqa: E402
 
-from sbevnet_jax import train_lib  # noqa: E402
+from sbevnet_jax import sharding, train_lib  # noqa: E402
 
 
 def main(out_dir, workdir):
-  train_lib.maybe_initialize_distributed()
+  sharding.maybe_initialize_distributed()
   import jax
   import fakes
   c = fakes.fake_config()
@@ -29,9 +29,9 @@ def main(out_dir, workdir):
   flat = {jax.tree_util.keystr(k): np.asarray(jax.device_get(v)) for k, v in
           jax.tree_util.tree_flatten_with_path({"params": state.params,
                                                 "batch_stats": state.batch_stats})[0]}
-  mesh = train_lib.make_mesh()
-  sample = {k: sources[0][0][k] for k in train_lib.TRAIN_KEYS}
-  init = train_lib.init_state(fakes.FakeSBEVNet(), c, sample, mesh, train_lib.make_optimizer(c))
+  mesh = sharding.make_mesh()
+  init = train_lib.init_state(fakes.FakeSBEVNet(), c, sources[0][0], mesh,
+                              train_lib.make_optimizer(c))
   flat["__moved"] = np.float64(max(
       float(np.abs(np.asarray(jax.device_get(a)) - np.asarray(jax.device_get(b))).max())
       for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(init.params))))

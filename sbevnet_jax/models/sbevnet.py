@@ -44,6 +44,7 @@ from sbevnet_jax.models.unet import BEVSegHead
 
 SBEVNET_VARIANTS = ("stereo", "stereo+rgb_ipm", "stereo+feat_ipm", "full", "cmd", "ipm_unet")
 VARIANTS = SBEVNET_VARIANTS + pseudo_lidar.PSEUDO_LIDAR_VARIANTS
+INPUT_KEYS = ("left", "right", "ipm_rgb", "ipm_m", "cam")   # every input a variant may read
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
@@ -92,6 +93,22 @@ class ModelSpec:
   @property
   def uses_feat_ipm(self) -> bool:
     return self.variant in ("stereo+feat_ipm", "full", "cmd")
+
+  @property
+  def input_keys(self) -> tuple[str, ...]:
+    """The batch keys inference reads (SBEVNet-CMD's IPM branch exists only in training)."""
+    keys = []
+    if self.uses_stereo or self.uses_feat_ipm:
+      keys.append("left")
+    if self.uses_stereo:
+      keys.append("right")
+    if self.uses_rgb_ipm:
+      keys.append("ipm_rgb")
+    if self.uses_feat_ipm and self.variant != "cmd":
+      keys.append("ipm_m")
+    if self.uses_stereo and not self.fixed_cam:
+      keys.append("cam")
+    return tuple(keys)
 
   @property
   def n(self) -> int:
@@ -184,7 +201,8 @@ class SBEVNet(nn.Module):
     s = self.spec
     if s.is_pseudo_lidar:
       return self.pseudo_lidar_net(batch, train=train)
-    _check_batch_shapes(s, batch)
+    ipm_branch = s.uses_feat_ipm and (s.variant != "cmd" or train or self.is_initializing())
+    _check_batch_shapes(s, batch, ipm_branch)
     aux = {}
     head_in = []
     if s.uses_stereo or s.uses_feat_ipm:
@@ -215,7 +233,7 @@ class SBEVNet(nn.Module):
       head_in.append(aux["bev_stereo"])
     if s.uses_rgb_ipm:
       head_in.append(batch["ipm_rgb"].astype(_DTYPES[s.dtype]))
-    if s.uses_feat_ipm:
+    if ipm_branch:
       _, h4, w4, _ = feat_left.shape
       table = geometry.ipm_table(batch["ipm_m"].astype(jnp.float32), s.n, h4, w4, xnp=jnp,
                                  exact=s.exact_geometry, stride=s.image_w // w4)
@@ -253,13 +271,12 @@ def batch_shapes(spec: ModelSpec, batch_size: int) -> dict:
           "ipm_rgb": (batch_size, n, n, 3), "ipm_m": (batch_size, 11), "cam": (batch_size, 4)}
 
 
-def _check_batch_shapes(spec: ModelSpec, batch) -> None:
+def _check_batch_shapes(spec: ModelSpec, batch, ipm_branch: bool) -> None:
   """Trace-time check (so before compilation) that the batch matches the configured sizes."""
-  b = batch["left"].shape[0]
-  need = ["left", "right"] if spec.uses_stereo else []
-  need += ["ipm_rgb"] if spec.uses_rgb_ipm else []
-  need += ["ipm_m"] if spec.uses_feat_ipm else []
-  need += ["cam"] if spec.uses_stereo and not spec.fixed_cam else []
+  need = list(spec.input_keys) + (["ipm_m"] if ipm_branch and "ipm_m" not in spec.input_keys
+                                  else [])
+  present = [k for k in need if k in batch]
+  b = batch[present[0]].shape[0] if present else 0
   expected = batch_shapes(spec, b)
   for key in need:
     if key not in batch:
