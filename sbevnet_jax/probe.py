@@ -7,8 +7,9 @@ model's cost volume holds, although it was trained for the BEV layout only.
 cost volume (`aux['cost_refined']` [B, D, H/4, W/4, C], an eval-mode forward: BatchNorm uses
 the run's running statistics, and the volume is under `jax.lax.stop_gradient`), trains a fresh
 `models.disparity.DisparityHead` on it with Adam on the training split's `disparity` (smooth-L1
-over the pixels with known disparity, 0 < d < max_disp), then scores the head on the test
-split:
+over the pixels with known disparity, 0 < d < max_disp), sets the head's BatchNorm statistics
+to their mean over a few training batches (`precise_bn_stats`), then scores the head on the
+test split:
 
   epe       mean |pred - true| (px) over the pixels with known disparity
   bad3_pct  the 3-pixel error as the paper (and PSMNet) report it: percent of those pixels
@@ -37,6 +38,7 @@ import optax
 from sbevnet_jax import checkpoints, losses, models
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.models.disparity import DisparityHead
+from sbevnet_jax.models.layers import BN_MOMENTUM
 
 MODEL_INPUTS = ("left", "right", "ipm_rgb", "ipm_m", "cam")   # what a model variant may read
 PROBE_FILE = "probe.json"
@@ -129,6 +131,38 @@ def make_probe_step(model: Any, head: DisparityHead, tx: optax.GradientTransform
   return jax.jit(step, donate_argnums=(0,))
 
 
+def make_bn_stats_fn(model: Any, head: DisparityHead):
+  """Jitted `f(params, stats, variables, batch) -> this batch's BatchNorm statistics` of the
+  head: with the running values zeroed, one train-mode update leaves (1 - BN_MOMENTUM) x the
+  batch's mean and (unbiased) variance, so dividing gives them exactly."""
+  def bn_stats(params, stats, variables, batch):
+    TRACE_COUNTS["probe_bn"] += 1
+    zero = jax.tree.map(jnp.zeros_like, stats)
+    _, new = head.apply({"params": params, "batch_stats": zero},
+                        frozen_volume(model, variables, batch), train=True,
+                        mutable=["batch_stats"])
+    return jax.tree.map(lambda x: x / (1.0 - BN_MOMENTUM), new["batch_stats"])
+
+  return jax.jit(bn_stats)
+
+
+def precise_bn_stats(bn_fn, params, stats, variables, batches) -> Any:
+  """The head's running BatchNorm statistics replaced by their mean over `batches` ("precise
+  BN"). The exponential average of training starts at (mean 0, var 1), which lingers for
+  ~log(var)/log(0.9) steps when the head's activations are small (an untrained or weakly
+  trained volume; var 1e-6 takes ~130 steps); its eval-mode output is then wrong although
+  its training loss is low. The head has one BatchNorm (on the first convolution), so this is
+  exact for it."""
+  acc, n = None, 0
+  for batch in batches:
+    out = jax.device_get(bn_fn(params, stats, variables, batch))
+    acc = out if acc is None else jax.tree.map(np.add, acc, out)
+    n += 1
+  if n == 0:
+    return stats
+  return jax.tree.map(lambda a: jnp.asarray(a / n, jnp.float32), acc)
+
+
 def make_eval_step(model: Any, head: DisparityHead):
   """Jitted `evaluate(head_vars, variables, batch) -> disparity_error_sums` (eval mode)."""
   def evaluate(head_vars, variables, batch):
@@ -155,7 +189,8 @@ def _to_device(batch: Mapping[str, np.ndarray], keys) -> dict:
 def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
               lr: float = 1e-3, batch_size: int | None = None, eval_batch_size: int | None = None,
               eval_max_samples: int | None = None, seed: int = 0, ckpt_step: int | None = None,
-              dataset_json: str | None = None, log_every: int = 100) -> dict:
+              dataset_json: str | None = None, log_every: int = 100,
+              bn_batches: int = 20) -> dict:
   """Trains a disparity head on the frozen refined volume of `run_dir` and scores it.
 
   Args:
@@ -170,6 +205,8 @@ def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
     ckpt_step: checkpoint step (default the latest).
     dataset_json: read another dataset than the run's `data.dataset_json`.
     log_every: training metrics are averaged and logged every this many steps.
+    bn_batches: after training, the head's BatchNorm statistics are the mean over this many
+      training batches (`precise_bn_stats`; 0 keeps the running averages).
   Returns:
     What probe.json holds: the test scores ('epe', 'bad3_pct', 'd1_pct', ...), the training
     curve ('history'), timings ('seconds_per_100_steps', ...) and the settings.
@@ -227,6 +264,12 @@ def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
   jax.block_until_ready(state)
   t_train = time.time() - t_loop
   params, stats, _ = state
+  if bn_batches > 0:
+    bn_ds = pipeline.train_dataset(train_src, global_batch=bs, seed=int(seed) + 1,
+                                   num_steps=int(bn_batches), num_workers=0, process_index=0,
+                                   process_count=1)
+    stats = precise_bn_stats(make_bn_stats_fn(model, head), params, stats, variables,
+                             (_to_device(b, keys) for b in bn_ds))
 
   eval_fn = make_eval_step(model, head)
   head_vars = {"params": params, "batch_stats": stats}
@@ -245,7 +288,8 @@ def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
       run_dir=os.path.abspath(run_dir), checkpoint_step=checkpoints.latest_step(run_dir)
       if ckpt_step is None else int(ckpt_step), variant=model.spec.variant,
       dataset_json=config.data.dataset_json, max_disp=max_disp, steps=int(steps), lr=float(lr),
-      batch_size=bs, eval_batch_size=ebs, seed=int(seed), train_samples=len(train_src),
+      batch_size=bs, eval_batch_size=ebs, seed=int(seed), bn_batches=int(bn_batches),
+      train_samples=len(train_src),
       test_samples=n_test, head_params=int(sum(np.size(x) for x in jax.tree.leaves(params))),
       history=history, compile_seconds=round(t_compile, 2),
       seconds_per_100_steps=(round(100 * t_train / (steps - 1), 2) if steps > 1 else None),
@@ -278,6 +322,8 @@ def define_flags() -> None:
   flags.DEFINE_integer("step", None, "checkpoint step to probe (default: the latest)")
   flags.DEFINE_string("dataset_json", None, "override the run's data.dataset_json")
   flags.DEFINE_integer("log_every", 100, "log the mean training loss every N steps")
+  flags.DEFINE_integer("bn_batches", 20, "training batches over which the head's BatchNorm "
+                       "statistics are averaged after training (0: keep the running averages)")
   flags.mark_flag_as_required("checkpoint")
 
 
@@ -288,7 +334,7 @@ def main(argv):
   res = run_probe(F.checkpoint, steps=F.steps, out_dir=F.out, lr=F.lr, batch_size=F.batch_size,
                   eval_batch_size=F.eval_batch_size, eval_max_samples=F.max_samples,
                   seed=F.seed, ckpt_step=F.step, dataset_json=F.dataset_json,
-                  log_every=F.log_every)
+                  log_every=F.log_every, bn_batches=F.bn_batches)
   print(f"{res['run_dir']} ({res['variant']}): EPE {res['epe']:.3f} px, 3-px error "
         f"{res['bad3_pct']:.2f}%, D1 {res['d1_pct']:.2f}% on {res['test_samples']} test "
         f"samples; wrote {os.path.join(res['out_dir'], PROBE_FILE)}")

@@ -113,3 +113,27 @@ def test_ipm_only_run_is_refused(smoke_run, tmp_path):
   run_dir = checkpoints.save_for_inference(str(tmp_path / "ipm"), c2, v)
   with pytest.raises(ValueError, match="model.variant='ipm_unet' has no cost volume"):
     probe.run_probe(run_dir, steps=1)
+
+
+def test_precise_bn_makes_eval_mode_match_the_batch_statistics(smoke_run):
+  _, run_dir, _ = smoke_run
+  config, variables = checkpoints.restore_for_inference(run_dir)
+  model = models.build_model(config)
+  head = DisparityHead(int(config.geometry.max_disp), int(config.model.refine_channels))
+  b = models.dummy_batch(config, 2)
+  rng = np.random.default_rng(1)
+  for k in ("left", "right"):
+    b[k] = rng.normal(size=b[k].shape).astype(np.float32)
+  b = jax.tree.map(jnp.asarray, b)
+  vol = jax.jit(lambda v: probe.frozen_volume(model, v, b))(variables)
+  hv = models.module_init(head, 0, jax.ShapeDtypeStruct(vol.shape, vol.dtype), train=False)
+  train_out = head.apply(hv, vol, train=True, mutable=["batch_stats"])[0][1]   # the costs
+  before = head.apply(hv, vol, train=False)[1]
+  stats = probe.precise_bn_stats(probe.make_bn_stats_fn(model, head), hv["params"],
+                                 hv["batch_stats"], variables, [b, b])
+  after = head.apply({"params": hv["params"], "batch_stats": stats}, vol, train=False)[1]
+  spread = float(jnp.std(train_out))
+  # the untrained volume is tiny, so the initial running statistics (0, 1) are far off ...
+  assert float(jnp.abs(before - train_out).max()) > spread
+  # ... and eval mode with the precise statistics is train mode (up to the unbiased variance)
+  assert float(jnp.abs(after - train_out).max()) < 0.02 * spread
