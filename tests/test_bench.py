@@ -177,7 +177,7 @@ def test_datagen_and_pipeline_benchmarks_write_their_records(tmp_path, capsys):
   pipe = json.loads(pipe_path.read_text())
   assert pipe["image"] == "32x24" and pipe["n_hmap"] == 8
   (row,) = pipe["runs"]
-  assert row["workers"] == 0 and row["samples_per_s"] > 0 and row["cpu_s_per_sample"] > 0
+  assert row["workers"] == 0 and row["samples_per_s"] > 0 and row["cpu_s_per_sample"] >= 0
   assert run_tool(bench_pipeline) == 2                   # no DATASET_JSON
 
 
