@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from sbevnet_jax import checkpoints, metrics, models, sharding, viz
+from sbevnet_jax import checkpoints, geometry, metrics, models, sharding, viz
 from sbevnet_jax.data import pipeline
 
 TARGET_KEYS = ("label", "mask", "valid")
@@ -389,8 +389,9 @@ class PredictionWriter:
   colourised top view, and side-by-side panels for the first `n_panels` samples."""
 
   def __init__(self, out_dir: str, class_ids: Mapping[str, int], n_panels: int = 8,
-               pred_index: int = 0):
+               pred_index: int = 0, grid: geometry.BEVGrid | None = None):
     self.viz, self.class_ids, self.n_panels = viz, dict(class_ids), int(n_panels)
+    self.grid = grid                      # the panels' metre scale and ego vehicle
     self.pred_index = int(pred_index)     # which model's prediction (the ensemble's, if any)
     self.palette = viz.palette_for(class_ids)
     self.pred_dir = os.path.join(out_dir, "predictions")
@@ -410,7 +411,7 @@ class PredictionWriter:
       if len(self.panels) < self.n_panels:
         ipm = batch["ipm_rgb"][b] if "ipm_rgb" in batch else None
         pic = v.panel(batch["left"][b], ipm, batch["label"][b], pred, batch["mask"][b],
-                      self.class_ids, self.palette, title=f"sample {idx}")
+                      self.class_ids, self.palette, grid=self.grid, title=f"sample {idx}")
         path = os.path.join(self.panel_dir, f"{idx:06d}.png")
         v.save_png(path, pic)
         self.panels.append(path)
@@ -464,7 +465,8 @@ def evaluate_run_dirs(run_dirs: Sequence[str], *, split: str = "test", out_dir: 
   out_dir = out_dir or os.path.join(os.path.dirname(os.path.abspath(run_dirs[0])), f"eval_{split}")
   main = result_names(names, mods, False)[-1]          # the ensemble when there are several
   writer = (PredictionWriter(out_dir, metrics.class_ids_of(config), num_panels,
-                             pred_index=len(names) if main == "ensemble" else 0)
+                             pred_index=len(names) if main == "ensemble" else 0,
+                             grid=geometry.BEVGrid.from_config(config.geometry))
             if save_predictions else None)
   res = run_evaluation(mods, variables, batches, config, names=names, on_batch=writer,
                        total=total, progress=progress, parallax_control=parallax_control)

@@ -38,7 +38,7 @@ import numpy as np
 import optax
 import tqdm
 
-from sbevnet_jax import checkpoints, eval_lib, losses, metrics, models, sharding, viz
+from sbevnet_jax import checkpoints, eval_lib, geometry, losses, metrics, models, sharding, viz
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.metric_writer import MetricWriter
 
@@ -315,7 +315,8 @@ def _log_pictures(run: Run, step: int, images: Sequence[Mapping]) -> None:
   os.makedirs(folder, exist_ok=True)
   for i, s in enumerate(images):
     pic = viz.panel(s["left"], s.get("ipm_rgb"), s["label"], s["pred"], s["mask"], class_ids,
-                    palette, height=160, title=f"test sample {i}, step {step}")
+                    palette, grid=geometry.BEVGrid.from_config(run.config.geometry), height=160,
+                    title=f"test sample {i}, step {step}")
     run.writer.image(step, f"eval/prediction_{i}", pic)
     viz.save_png(os.path.join(folder, f"step{step:07d}_sample{i}.png"), pic)
 
