@@ -1,35 +1,21 @@
-"""Exports a checkpoint's inference function as a self-contained jax.export (StableHLO) file.
+"""Exports a checkpoint's inference function as one jax.export file plus a JSON sidecar.
 
   python -m sbevnet_jax.export --checkpoint runs/synthetic/ckpt_0 --out model.jax [--batch N]
 
-Writes two files:
+model.jax holds `make_predict_fn(config)` with the checkpoint's variables baked in as
+constants, serialized with jax.export (StableHLO), lowered for every platform in --platforms.
+A consumer needs only jax (and flatbuffers, which its deserializer imports):
 
-  model.jax    `jax.export.Exported.serialize()` bytes: the jitted `make_predict_fn(config)`
-               with the checkpoint's variables baked in as constants, lowered for CPU and CUDA
-               (`--platforms`). The consumer needs only `jax` (and `flatbuffers`, which jax's
-               deserializer imports), not this package:
+  exported = jax.export.deserialize(open("model.jax", "rb").read())
+  log_probs = exported.call(left, right, ipm_rgb, ipm_m, cam)   # [B, N, N, n_classes], [Y, X]
 
-                 exported = jax.export.deserialize(open("model.jax", "rb").read())
-                 log_probs = exported.call(left, right, ipm_rgb, ipm_m, cam)
-
-  model.json   the sidecar: the five inputs in call order with shapes ("B" = the batch
-               dimension) and dtypes, which of them the variant reads, the output, the image
-               size and normalisation, the class ids, the BEV grid and its axes, the checkpoint's
-               camera and the `cam` / `ipm_m` vectors for it.
-
-Inputs (all float32, positional): left, right [B, H, W, 3] ImageNet-normalised RGB; ipm_rgb
-[B, N, N, 3] (normalised the same way, BEV order [Y, X]); ipm_m [B, 11] (the authors'
-top_ipm_m: the IPM homography row-major, then image height and width); cam [B, 4] (f, cx, cy,
-tx). Output: log-probabilities [B, N, N, n_classes] in the BEV order [Y, X]. Every input is
-always an argument, so the call is the same for every variant; the ones a variant does not
-read (`cam` with a fixed camera, `ipm_rgb` without the RGB IPM, ...) are ignored.
-
-The batch dimension is symbolic by default (`--batch 0`): one file serves every batch size
-(each new size compiles once in the consumer). `--batch N` fixes it.
-
-Variables are constants rather than a second input so that the consumer's call is one line
-with no parameter file and no pytree to rebuild; the price is a file the size of the float32
-parameters (147 MB at the CARLA widths) and one compile per batch size.
+All five inputs are float32 and always passed (those the variant does not read are ignored):
+left, right [B, H, W, 3] and ipm_rgb [B, N, N, 3] ImageNet-normalised, ipm_m [B, 11], cam
+[B, 4]. model.json (the sidecar) lists them with shapes ("B" = a symbolic batch) and dtypes,
+and holds the class ids, the BEV grid, the normalisation and the checkpoint camera's cam and
+ipm_m. --batch 0 (default) exports a symbolic batch dimension; --batch N fixes it.
+Variables are constants, not a second input, so that the consumer's call is one line with no
+parameter file to load; see docs/predict.md, 'Exported function'.
 """
 from __future__ import annotations
 
@@ -41,9 +27,9 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+from absl import flags
 
-from sbevnet_jax import checkpoints, geometry, inference, models, xla_flags
+from sbevnet_jax import checkpoints, cli, geometry, inference, models, xla_flags
 
 FORMAT = "sbevnet-jax exported predict function"
 FORMAT_VERSION = 1
@@ -51,10 +37,6 @@ INPUT_NAMES = ("left", "right", "ipm_rgb", "ipm_m", "cam")
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
 DEFAULT_PLATFORMS = ("cpu", "cuda")
 BATCH_SYMBOL = "B"
-_HELP = ("Exports a checkpoint's inference function (variables included) as one jax.export "
-         "file plus a JSON sidecar, callable with only jax installed.\n\n"
-         "  python -m sbevnet_jax.export --checkpoint DIR --out model.jax [--batch N]\n\n"
-         "See docs/predict.md, 'Exported function'.")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -236,27 +218,28 @@ def load(path: str) -> tuple[jax.export.Exported, dict]:
 
 # ----------------------------------------------------------------------------- CLI
 
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+flags.DEFINE_string("checkpoint", None, "run directory to export (train.py's, or one written "
+                    "by checkpoints.save_for_inference); required", **_F)
+flags.DEFINE_string("out", "model.jax", "output file; the JSON sidecar goes next to it "
+                    "(model.jax -> model.json)", **_F)
+flags.DEFINE_integer("batch", 0, "batch size baked into the function; 0 = a symbolic batch "
+                     "dimension (any batch size, one compile per size in the consumer)", **_F)
+flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)", **_F)
+flags.DEFINE_string("platforms", ",".join(DEFAULT_PLATFORMS), "comma list of platforms to "
+                    f"lower for, from {','.join(PLATFORMS)}; several = one file that runs on "
+                    "each", **_F)
 
-def _define_flags():
-  from absl import flags
-  flags.DEFINE_string("checkpoint", None, "run directory to export (train.py's, or one written "
-                      "by checkpoints.save_for_inference)")
-  flags.DEFINE_string("out", "model.jax", "output file; the JSON sidecar goes next to it "
-                      "(model.jax -> model.json)")
-  flags.DEFINE_integer("batch", 0, "batch size baked into the function; 0 = a symbolic batch "
-                       "dimension (any batch size, one compile per size in the consumer)")
-  flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)")
-  flags.DEFINE_string("platforms", ",".join(DEFAULT_PLATFORMS), "comma list of platforms to "
-                      f"lower for, from {PLATFORMS}; several = one file that runs on each")
-  flags.mark_flag_as_required("checkpoint")
 
-
-def main(argv):
-  from absl import flags
+def main(argv) -> int:
   if len(argv) > 1:
-    raise SystemExit(f"sbevnet_jax/export.py: unexpected arguments {argv[1:]}")
-  f = flags.FLAGS
+    print(f"sbevnet_jax/export.py: unexpected arguments {argv[1:]}", file=sys.stderr)
+    return 2
+  f = FLAGS
   try:
+    if not f.checkpoint:
+      raise ExportError("sbevnet_jax/export.py: --checkpoint is required (a run directory)")
     platforms = parse_platforms(f.platforms)
     if f.batch < 0:
       raise ExportError(f"sbevnet_jax/export.py: --batch={f.batch}: must be >= 0 (0 = symbolic)")
@@ -264,16 +247,14 @@ def main(argv):
                                              step=f.step, platforms=platforms)
   except (ExportError, FileNotFoundError) as e:
     print(e, file=sys.stderr)
-    raise SystemExit(2)
+    return 2
   ins = ", ".join(f"{i['name']} {i['shape']}" for i in meta["inputs"])
   size = os.path.getsize(out) / 1e6
   print(f"wrote {out} ({size:.1f} MB, {','.join(meta['platforms'])}, step "
         f"{meta['checkpoint']['step']}) and {json_path}\n  inputs: {ins}\n  output: "
         f"log_probs {meta['output']['shape']} [Y, X]")
+  return 0
 
 
 if __name__ == "__main__":
-  from absl import app
-  sys.modules["__main__"].__doc__ = _HELP      # what absl prints above the flags in --help
-  _define_flags()
-  app.run(main)
+  cli.run(main, FLAGS, __doc__)

@@ -218,11 +218,14 @@ def test_cli_fixed_batch(carla_run, tmp_path):
 
 def test_cli_help_and_errors(tmp_path):
   proc = _cli("--help")
-  assert proc.returncode in (0, 1)                 # absl's --help exits 1
+  assert proc.returncode == 0, proc.stderr[-2000:]
   first = proc.stdout.splitlines()[0]
-  assert first.startswith("Exports a checkpoint's inference function")
-  for flag in ("--checkpoint", "--out", "--batch", "--step", "--platforms"):
-    assert re.search(rf"^\s+{flag}: \S", proc.stdout, re.M), flag
+  assert first == ("Exports a checkpoint's inference function as one jax.export file plus a "
+                   "JSON sidecar.")
+  entries = proc.stdout.split("\n  --")[1:]
+  for flag in ("checkpoint", "out", "batch", "step", "platforms"):
+    (line,) = [e for e in entries if e.startswith(flag + ":")]
+    assert "default" in line or "required" in line, line
   missing = str(tmp_path / "nope")
   proc = _cli("--checkpoint", missing)
   assert proc.returncode == 2
