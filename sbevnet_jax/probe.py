@@ -1,4 +1,6 @@
-"""The disparity probe (the paper's "3D feature volume analysis"): how much depth a trained
+"""Trains a disparity head on a trained run's frozen cost volume and scores its depth.
+
+The disparity probe (the paper's "3D feature volume analysis"): how much depth a trained
 model's cost volume holds, although it was trained for the BEV layout only.
 
   python -m sbevnet_jax.probe --checkpoint RUN_DIR [--out DIR] [--steps N] [--lr 1e-3]
@@ -29,13 +31,13 @@ import os
 import time
 from typing import Any, Mapping
 
-from absl import app, flags, logging
+from absl import flags, logging
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sbevnet_jax import checkpoints, losses, models
+from sbevnet_jax import checkpoints, cli, losses, models
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.models.disparity import DisparityHead
 from sbevnet_jax.models.layers import BN_MOMENTUM
@@ -305,32 +307,40 @@ def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
 # ----------------------------------------------------------------------------- CLI
 
 
-def define_flags() -> None:
-  """The CLI's flags (defined only when run as a program, so importing this module next to
-  other absl programs, e.g. a study runner with its own --steps, defines nothing)."""
-  flags.DEFINE_string("checkpoint", None, "run directory of the trained model (train.py "
-                      "output or checkpoints.save_for_inference)")
-  flags.DEFINE_string("out", None, "output directory for probe.json (default: CHECKPOINT/probe)")
-  flags.DEFINE_integer("steps", 1000, "Adam steps training the probe head")
-  flags.DEFINE_float("lr", 1e-3, "Adam learning rate of the probe head")
-  flags.DEFINE_integer("batch_size", None, "training batch (default: the run's "
-                       "optim.batch_size)")
-  flags.DEFINE_integer("eval_batch_size", None, "test batch (default: the run's "
-                       "eval.batch_size)")
-  flags.DEFINE_integer("max_samples", None, "score only the first N test samples (default: all)")
-  flags.DEFINE_integer("seed", 0, "seed of the head's initialisation and of the batch order")
-  flags.DEFINE_integer("step", None, "checkpoint step to probe (default: the latest)")
-  flags.DEFINE_string("dataset_json", None, "override the run's data.dataset_json")
-  flags.DEFINE_integer("log_every", 100, "log the mean training loss every N steps")
-  flags.DEFINE_integer("bn_batches", 20, "training batches over which the head's BatchNorm "
-                       "statistics are averaged after training (0: keep the running averages)")
-  flags.mark_flag_as_required("checkpoint")
+FLAGS = flags.FlagValues()      # the CLI's own flags (importing this module defines no global)
+flags.DEFINE_string("checkpoint", None, "run directory of the trained model (train.py output or "
+                    "checkpoints.save_for_inference); required", flag_values=FLAGS)
+flags.DEFINE_string("out", None, "output directory for probe.json (default: CHECKPOINT/probe)",
+                    flag_values=FLAGS)
+flags.DEFINE_integer("steps", 1000, "Adam steps training the probe head", flag_values=FLAGS)
+flags.DEFINE_float("lr", 1e-3, "Adam learning rate of the probe head", flag_values=FLAGS)
+flags.DEFINE_integer("batch_size", None, "training batch (default: the run's optim.batch_size)",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("eval_batch_size", None, "test batch (default: the run's eval.batch_size)",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("max_samples", None, "score only the first N test samples (default: all)",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("seed", 0, "seed of the head's initialisation and of the batch order",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("step", None, "checkpoint step to probe (default: the latest)",
+                     flag_values=FLAGS)
+flags.DEFINE_string("dataset_json", None, "read this dataset.json instead of the run's "
+                    "data.dataset_json", flag_values=FLAGS)
+flags.DEFINE_integer("log_every", 100, "log the mean training loss every N steps",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("bn_batches", 20, "training batches over which the head's BatchNorm "
+                     "statistics are averaged after training (0: keep the running averages)",
+                     flag_values=FLAGS)
 
 
-def main(argv):
+def main(argv) -> int:
   if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments {argv[1:]}")
-  F = flags.FLAGS
+    print(f"unexpected arguments {argv[1:]}; pass --help to see the flags")
+    return 2
+  F = FLAGS
+  if not F.checkpoint:
+    print("--checkpoint RUN_DIR is required (pass --help to see the flags)")
+    return 2
   res = run_probe(F.checkpoint, steps=F.steps, out_dir=F.out, lr=F.lr, batch_size=F.batch_size,
                   eval_batch_size=F.eval_batch_size, eval_max_samples=F.max_samples,
                   seed=F.seed, ckpt_step=F.step, dataset_json=F.dataset_json,
@@ -338,8 +348,8 @@ def main(argv):
   print(f"{res['run_dir']} ({res['variant']}): EPE {res['epe']:.3f} px, 3-px error "
         f"{res['bad3_pct']:.2f}%, D1 {res['d1_pct']:.2f}% on {res['test_samples']} test "
         f"samples; wrote {os.path.join(res['out_dir'], PROBE_FILE)}")
+  return 0
 
 
 if __name__ == "__main__":
-  define_flags()
-  app.run(main)
+  cli.run(main, FLAGS, __doc__)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from configs import synthetic
-from sbevnet_jax import checkpoints, models, probe
+from sbevnet_jax import checkpoints, cli, models, probe
 from sbevnet_jax.data.synthetic import writer
 from sbevnet_jax.models.disparity import DisparityHead
 
@@ -54,21 +54,42 @@ def smoke_run(tmp_path_factory):
   return c, run_dir, root
 
 
-def test_probe_run_on_a_smoke_checkpoint_writes_finite_scores(smoke_run):
+def test_probe_cli_on_a_smoke_checkpoint_writes_finite_scores(smoke_run, capsys):
   c, run_dir, root = smoke_run
   probe.TRACE_COUNTS.clear()
-  res = probe.run_probe(run_dir, steps=4, batch_size=2, out_dir=str(root / "out"), log_every=2)
+  rest = cli.parse_flags(probe.FLAGS, ["probe", "--checkpoint", run_dir, "--steps", "4",
+                                       "--batch-size", "2", "--out", str(root / "out"),
+                                       "--log-every", "2", "--bn-batches", "2"], probe.__doc__)
+  try:
+    assert probe.main(rest) == 0
+  finally:
+    probe.FLAGS.unparse_flags()
   with open(root / "out" / "probe.json") as f:
     saved = json.load(f)
+  assert f"EPE {saved['epe']:.3f} px" in capsys.readouterr().out
   for k in ("epe", "bad3_pct", "d1_pct"):
-    assert np.isfinite(saved[k]) and saved[k] == res[k]
+    assert np.isfinite(saved[k])
   assert 0 <= saved["bad3_pct"] <= 100 and saved["d1_pct"] <= saved["bad3_pct"]
   assert saved["test_samples"] == 2 and saved["train_samples"] == 4 and saved["steps"] == 4
   assert saved["n_pixels"] > 0.3 * 2 * c.geometry.image_h * c.geometry.image_w
   assert [h["step"] for h in saved["history"]] == [2, 4]
   assert all(np.isfinite(h["disp_l1"]) for h in saved["history"])
-  # compiled once each: 4 train steps, 2 test batches
-  assert probe.TRACE_COUNTS["probe_step"] == 1 and probe.TRACE_COUNTS["probe_eval"] == 1
+  # compiled once each: 4 train steps, 2 BatchNorm batches, 2 test batches
+  assert (probe.TRACE_COUNTS["probe_step"] == probe.TRACE_COUNTS["probe_bn"]
+          == probe.TRACE_COUNTS["probe_eval"] == 1)
+
+
+def test_help_describes_the_tool_and_every_flag(capsys):
+  with pytest.raises(SystemExit) as e:
+    cli.parse_flags(probe.FLAGS, ["probe", "--help"], probe.__doc__)
+  assert e.value.code == 0
+  out = capsys.readouterr().out
+  assert out.splitlines()[0].endswith(".") and len(out.splitlines()[0]) < 100
+  for n in probe.FLAGS:
+    if "." in n or n in ("flagfile", "undefok"):
+      continue
+    (line,) = [l for l in out.split("\n  --") if l.startswith(n + ":")]
+    assert "default" in line or "required" in line, line
 
 
 def test_probe_does_not_train_the_frozen_model(smoke_run):
