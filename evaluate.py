@@ -9,49 +9,29 @@ model is rebuilt from its config.json. Writes table.md, metrics.json, distance_c
 (and predictions/, panels/, legend.png) to OUT_DIR (default: DIR/../eval_<split>).
 See docs/evaluation.md.
 """
-import sys
-
 from absl import app, flags
 
-flags.DEFINE_list("ensemble", None, "checkpoint dirs (space- or comma-separated)")
-flags.DEFINE_string("split", "test", "dataset.json split to evaluate")
-flags.DEFINE_string("out", None, "output directory (default: <first DIR>/../eval_<split>)")
-flags.DEFINE_string("dataset_json", None, "override the saved config's data.dataset_json")
-flags.DEFINE_integer("batch_size", None, "eval batch size (default: config.eval.batch_size)")
-flags.DEFINE_boolean("save_predictions", False, "write per-sample PNGs and panels")
-flags.DEFINE_integer("num_panels", 8, "side-by-side panels for the first N samples")
-flags.DEFINE_integer("max_samples", None, "evaluate only the first N samples")
-flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)")
+from sbevnet_jax import cli, eval_lib
+
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+flags.DEFINE_list("ensemble", None, "checkpoint dirs (space- or comma-separated)", **_F)
+flags.DEFINE_string("split", "test", "dataset.json split to evaluate", **_F)
+flags.DEFINE_string("out", None, "output directory (default: <first DIR>/../eval_<split>)", **_F)
+flags.DEFINE_string("dataset_json", None, "override the saved config's data.dataset_json", **_F)
+flags.DEFINE_integer("batch_size", None, "eval batch size (default: config.eval.batch_size)", **_F)
+flags.DEFINE_boolean("save_predictions", False, "write per-sample PNGs and panels", **_F)
+flags.DEFINE_integer("num_panels", 8, "side-by-side panels for the first N samples", **_F)
+flags.DEFINE_integer("max_samples", None, "evaluate only the first N samples", **_F)
+flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)", **_F)
 flags.DEFINE_boolean("parallax_control", False, "also score every stereo model with the right "
-                     "image replaced by the left one and report the stereo gain")
-flags.mark_flag_as_required("ensemble")
-FLAGS = flags.FLAGS
-
-
-def normalise_argv(argv):
-  """`--ensemble a b c` -> `--ensemble=a,b,c`; `--save-predictions` -> `--save_predictions`."""
-  out, i = [argv[0]], 1
-  while i < len(argv):
-    arg = argv[i]
-    if arg.startswith("--"):
-      name, eq, value = arg[2:].partition("=")
-      arg = "--" + name.replace("-", "_") + eq + value
-    if arg == "--ensemble":
-      j = i + 1
-      while j < len(argv) and not argv[j].startswith("-"):
-        j += 1
-      out.append("--ensemble=" + ",".join(argv[i + 1:j]))
-      i = j
-      continue
-    out.append(arg)
-    i += 1
-  return out
+                     "image replaced by the left one and report the stereo gain", **_F)
+flags.mark_flag_as_required("ensemble", flag_values=FLAGS)
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
-  from sbevnet_jax import eval_lib
   rep = eval_lib.evaluate_run_dirs(
       FLAGS.ensemble, split=FLAGS.split, out_dir=FLAGS.out, dataset_json=FLAGS.dataset_json,
       batch_size=FLAGS.batch_size, save_predictions=FLAGS.save_predictions,
@@ -67,4 +47,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main, argv=normalise_argv(sys.argv))
+  cli.run(main, FLAGS, __doc__)

@@ -1,22 +1,24 @@
 """Trains SBEVNet: `python train.py --config=configs/synthetic.py [--workdir=DIR]`.
 
+usage:
+  python train.py                                   # the embedded synthetic default
   python train.py --config=configs/carla.py --config.seed=3 --config.model.variant=cmd
   python train.py --config=configs/synthetic.py:smoke
+  python train.py --config=runs/synthetic/ckpt_0    # a run directory: its saved config
 
 The default workdir is `<config.workdir_root>/<config.name>/ckpt_<config.seed>`; running the same
 command again resumes from its latest checkpoint. See docs/training.md.
 """
-from absl import app
-from absl import flags
-from absl import logging
-from ml_collections import config_flags
+from absl import app, flags, logging
 
-from sbevnet_jax import sharding, train_lib
+from sbevnet_jax import cli, sharding, train_lib
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/synthetic.py",
-                                          "Training config file.", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (default: derived from the "
-                               "config name and seed).")
+FLAGS = flags.FlagValues()
+_CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "training config: a config file "
+                            "(configs/NAME.py[:ARG]) or a run directory; override any field "
+                            "with --config.section.field=value", flag_values=FLAGS)
+_WORKDIR = flags.DEFINE_string("workdir", None, "run directory (default: <workdir_root>/<name>/"
+                               "ckpt_<seed>); an existing one is resumed", flag_values=FLAGS)
 
 
 def main(argv):
@@ -28,11 +30,11 @@ def main(argv):
   logging.get_absl_handler().addFilter(
       lambda r: r.levelno >= logging.converter.STANDARD_WARNING or "orbax" not in r.pathname)
   result = train_lib.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
-  summary = " ".join(f"{k}={v:.4f}" for k, v in result.items()
+  summary = " ".join(f"{k} {100 * v:.2f}%" for k, v in result.items()
                      if k.startswith(("miou", "iou/")))
   print(f"done: step {result['step']} in {result['wall_s']:.0f} s, {summary}; "
         f"checkpoint in {result['run_dir']}")
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.run(main, FLAGS, __doc__)

@@ -1,0 +1,51 @@
+"""Reproduces the paper's comparisons as resumable studies: trains and evaluates every row per seed.
+
+  python reproduce.py --config=configs/synthetic.py --study=ablation [--seeds=0,1,2]
+                      [--variants=stereo,full] [--out=DIR] [--runs_root=DIR] [--dry_run]
+                      [--max_runs=N] [--config.optim.num_epochs=6 ...]
+
+Studies: ablation, data_amount, geometry, probe, parallax (see sbevnet_jax/studies.py and
+docs/studies.md). Run it again to continue: finished runs are skipped, an interrupted one
+resumes from its last checkpoint. Outputs: results.json, table.md and pictures in
+--out (default results/<config.name>/<study>/).
+"""
+from absl import app, flags
+
+from sbevnet_jax import cli, sharding, studies
+
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+_CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "base config file; every row's "
+                            "overrides apply on top of it, and so do --config.X=... flags",
+                            flag_values=FLAGS)
+flags.DEFINE_string("study", None, f"Which study: {', '.join(sorted(studies.STUDIES))}.", **_F)
+flags.DEFINE_list("seeds", ["0", "1", "2"], "Seeds of every row.", **_F)
+flags.DEFINE_list("variants", [], "Only these rows of the study (names as in its table; "
+                  "default: all).", **_F)
+flags.DEFINE_string("out", None, "Output folder (default: results/<config.name>/<study>).", **_F)
+flags.DEFINE_string("runs_root", None, "Where run directories go (default: "
+                    "runs/<config.name>/studies).", **_F)
+flags.DEFINE_boolean("dry_run", False, "List what is done and what remains, with a time "
+                     "estimate, and exit.", **_F)
+flags.DEFINE_integer("max_runs", None, "Stop after this many new training runs.", **_F)
+flags.DEFINE_integer("probe_steps", 1000, "Training steps of each disparity probe.", **_F)
+flags.mark_flag_as_required("study", flag_values=FLAGS)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments {argv[1:]}")
+  sharding.maybe_initialize_distributed()
+  plan = studies.make_plan(_CONFIG.value, FLAGS.study, seeds=[int(s) for s in FLAGS.seeds],
+                           variants=FLAGS.variants, runs_root=FLAGS.runs_root, out_dir=FLAGS.out)
+  if FLAGS.dry_run:
+    print(studies.describe(plan, studies.load_results(plan.out_dir)))
+    return
+  studies.execute(plan, max_runs=FLAGS.max_runs, probe_steps=FLAGS.probe_steps)
+  with open(f"{plan.out_dir}/table.md") as f:
+    print(f.read())
+  print(studies.describe(plan, studies.load_results(plan.out_dir)))
+
+
+if __name__ == "__main__":
+  cli.run(main, FLAGS, __doc__)

@@ -1,0 +1,161 @@
+"""The study runner (reproduce.py / sbevnet_jax.studies): run identity, results schema, skip and
+resume, a second invocation that trains nothing, dry runs, the statistics."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sbevnet_jax import checkpoints, config_lib, studies, train_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
+
+
+def smoke_config(tmp):
+  c = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py:smoke"))
+  c.data.dataset_json = str(tmp / "data" / "dataset.json")
+  c.train.log_images = 0
+  return c
+
+
+def test_run_identity_ignores_seed_and_logging_but_not_training_fields():
+  c = config_lib.base_config()
+  h = studies.config_hash(c)
+  assert studies.config_hash(studies.apply_overrides(c, {"seed": 4, "train.log_every": 1,
+                                                         "data.num_workers": 3})) == h
+  assert studies.config_hash(studies.apply_overrides(c, {"optim.lr": 2e-3})) != h
+  a = studies.run_dir("r", studies.apply_overrides(c, {"model.variant": "stereo"}), 0)
+  b = studies.run_dir("r", studies.apply_overrides(c, {"model.variant": "stereo",
+                                                       "model.exact_geometry": True}), 0)
+  assert a != b and a.startswith("r/stereo-") and a.endswith("ckpt_0")
+  # the data-amount 1.0 row and the ablation's full are the same runs
+  full = dict(studies.STUDIES["ablation"][3].overrides)
+  frac1 = dict(studies.STUDIES["data_amount"][-1].overrides)
+  assert studies.run_dir("r", studies.apply_overrides(c, full), 1) == studies.run_dir(
+      "r", studies.apply_overrides(c, frac1), 1)
+  with pytest.raises(KeyError, match="no field 'nope'"):
+    studies.apply_overrides(c, {"model.nope": 1})
+
+
+def test_plan_refuses_unknown_studies_and_rows():
+  c = config_lib.base_config()
+  with pytest.raises(ValueError, match="--study='nope'"):
+    studies.make_plan(c, "nope", seeds=[0])
+  with pytest.raises(ValueError, match=r"--variants: \['fancy'\] are not rows"):
+    studies.make_plan(c, "ablation", seeds=[0], variants=["fancy"])
+
+
+def test_compare_decides_by_the_seed_spread():
+  row = lambda vals: {"seeds": {str(i): {"miou": v} for i, v in enumerate(vals)}}
+  assert studies.compare(row([0.30, 0.31, 0.29]), row([0.40, 0.41, 0.39]))["verdict"] == "higher"
+  assert studies.compare(row([0.40, 0.41, 0.39]), row([0.30, 0.31, 0.29]))["verdict"] == "lower"
+  out = studies.compare(row([0.30, 0.40, 0.35]), row([0.36, 0.30, 0.40]))
+  assert out["verdict"] == "unresolved" and out["diff"] == pytest.approx(0.0033, abs=1e-3)
+  assert studies.compare(row([0.3]), row([0.5]))["verdict"] == "unresolved"   # one seed each
+
+
+def test_summaries_and_table_against_hand_values():
+  seeds = {"0": {"miou": 0.2, "iou": dict.fromkeys(CLASSES, 0.2)},
+           "1": {"miou": 0.4, "iou": dict.fromkeys(CLASSES, 0.4)},
+           "2": {"failed": "TrainingCollapsed: ..."}}
+  mean, std = studies.summarise(seeds)
+  assert mean["miou"] == pytest.approx(0.3) and std["miou"] == pytest.approx(np.std([.2, .4],
+                                                                                    ddof=1))
+  res = {"study": "ablation", "rows": [
+      {"name": "stereo", "seeds": seeds, "mean": mean, "std": std, "ensemble": None},
+      {"name": "full", "seeds": seeds, "mean": {"miou": 0.5, "iou": dict.fromkeys(CLASSES, .5)},
+       "std": std, "ensemble": None}], "paper": {"stereo": studies.PAPER["stereo"],
+                                                 "full": studies.PAPER["full"]}}
+  table = studies.markdown_table(res)
+  full_line = next(line for line in table.splitlines() if line.startswith("| full |"))
+  # ours: +20.00 over stereo; the paper's CARLA: 44.36 - 36.10 = +8.26; KITTI +1.35
+  assert "+20.00" in full_line and "44.36" in full_line and "+8.26" in full_line
+  assert "+1.35" in full_line and "| 2 |" in full_line           # the failed seed not counted
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+  """Two smoke variants x two seeds, run twice; the first pass is interrupted after 1 run."""
+  tmp = tmp_path_factory.mktemp("study")
+  c = smoke_config(tmp)
+  plan = studies.make_plan(c, "ablation", seeds=[0, 1], variants=["stereo", "ipm_unet"],
+                           runs_root=str(tmp / "runs"), out_dir=str(tmp / "out"))
+  logs = []
+  # (no fakes.fast_compile: XLA without optimisations gives NaN U-Net gradients)
+  # An interrupted run: stereo seed 1 was killed after its step-2 checkpoint.
+  t = next(t for t in studies.tasks(plan) if t.row.name == "stereo" and t.seed == 1)
+  train_lib.train_and_evaluate(t.config, t.run_dir, stop_after_steps=2)
+  assert dict((x.seed, s) for x, s, _ in studies.status(plan, {})
+              if x.row.name == "stereo")[1] == "partial"
+  studies.execute(plan, max_runs=1, log=logs.append)         # stops after one new run
+  first = studies.load_results(plan.out_dir)
+  studies.execute(plan, log=logs.append)                    # the rest; resumes seed 1
+  done = json.dumps(studies.load_results(plan.out_dir), sort_keys=True)
+  logs.append("--- second invocation ---")
+  studies.execute(plan, log=logs.append)                    # nothing left to do
+  return plan, first, done, logs, t
+
+
+def test_first_invocation_stops_after_max_runs(study):
+  plan, first, done, logs, t = study
+  got = [(r["name"], s) for r in first["rows"] for s in r["seeds"]]
+  assert got == [("stereo", "0")]
+
+
+def test_results_schema(study):
+  plan, first, done, logs, t = study
+  res = json.loads(done)
+  assert res["study"] == "ablation" and res["config"]["name"] == "synthetic_smoke"
+  assert [r["name"] for r in res["rows"]] == ["stereo", "ipm_unet"]
+  for r in res["rows"]:
+    assert r["overrides"] == {"model.variant": r["name"]}
+    assert set(r["seeds"]) == {"0", "1"}
+    for rec in r["seeds"].values():
+      assert 0.0 <= rec["miou"] <= 1.0 and set(rec["iou"]) == set(CLASSES)
+      assert os.path.exists(rec["run_dir"]) and rec["wall_s"] > 0
+      assert ("stereo_gain" in rec) == (r["name"] == "stereo")     # the parallax control
+    assert set(r["mean"]) == {"miou", "iou"} and set(r["std"]["iou"]) == set(CLASSES)
+    assert r["mean"]["miou"] == pytest.approx(np.mean([s["miou"] for s in r["seeds"].values()]))
+    assert r["ensemble"]["seeds"] == ["0", "1"] and 0.0 <= r["ensemble"]["miou"] <= 1.0
+  assert set(res["paper"]) == {"stereo", "ipm_unet"}
+  assert res["paper"]["stereo"]["carla"]["miou"] == 36.10
+  for name in ("results.json", "table.md", "ablation.png", "distance.png"):
+    assert os.path.exists(os.path.join(plan.out_dir, name)), name
+
+
+def test_interrupted_run_resumed_and_second_invocation_trains_nothing(study):
+  plan, first, done, logs, t = study
+  i = logs.index("--- second invocation ---")
+  assert not any("training in" in line for line in logs[i:])
+  assert json.dumps(studies.load_results(plan.out_dir), sort_keys=True) == done
+  resumed = [line for line in logs[:i] if "stereo seed 1: training in" in line]
+  assert len(resumed) == 1 and "resuming" in resumed[0]
+  assert checkpoints.latest_step(t.run_dir) == 4                  # trained to the end
+
+
+def test_done_from_results_alone_and_dry_run(study, tmp_path):
+  plan, first, done, logs, t = study
+  # A clean clone: the committed results, no run directories at all.
+  clone = studies.Plan(plan.study, plan.rows, plan.seeds, plan.base, str(tmp_path / "none"),
+                       plan.out_dir)
+  states = {s for _, s, _ in studies.status(clone, json.loads(done))}
+  assert states == {"recorded"}
+  text = studies.describe(clone, json.loads(done))
+  assert "4 done, 0 remaining: nothing to do" in text
+  more = studies.make_plan(plan.base, "ablation", seeds=[0, 1, 2],
+                           variants=["stereo", "ipm_unet"], runs_root=plan.runs_root,
+                           out_dir=plan.out_dir)
+  assert "4 done, 2 remaining: about" in studies.describe(more, json.loads(done))
+
+
+def test_cli_dry_run_on_a_clean_output_folder(tmp_path):
+  out = subprocess.run([sys.executable, "reproduce.py", "--config=configs/synthetic.py:smoke",
+                        "--study=data_amount", "--seeds=0,1,2", f"--out={tmp_path / 'o'}",
+                        f"--runs_root={tmp_path / 'r'}", "--dry_run"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-2000:]
+  assert "0 done, 12 remaining: no estimate" in out.stdout
+  assert "full, 10% of the data" in out.stdout
