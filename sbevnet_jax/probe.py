@@ -42,7 +42,6 @@ from sbevnet_jax.data import pipeline
 from sbevnet_jax.models.disparity import DisparityHead
 from sbevnet_jax.models.layers import BN_MOMENTUM
 
-MODEL_INPUTS = ("left", "right", "ipm_rgb", "ipm_m", "cam")   # what a model variant may read
 PROBE_FILE = "probe.json"
 TRACE_COUNTS: collections.Counter = collections.Counter()   # tests: traces of the jitted steps
 
@@ -93,7 +92,7 @@ def disparity_metrics(sums: Mapping[str, float]) -> dict:
 
 
 def model_inputs(batch: Mapping[str, Any]) -> dict:
-  return {k: batch[k] for k in MODEL_INPUTS if k in batch}
+  return {k: batch[k] for k in models.INPUT_KEYS if k in batch}
 
 
 def frozen_volume(model: Any, variables: Mapping, batch: Mapping[str, Any]) -> jax.Array:
@@ -231,7 +230,7 @@ def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
   head = DisparityHead(max_disp, int(config.model.refine_channels))
   bs = int(batch_size or config.optim.batch_size)
   ebs = int(eval_batch_size or config.eval.batch_size)
-  keys = MODEL_INPUTS + ("disparity",)
+  keys = models.INPUT_KEYS + ("disparity",)
 
   vol_shape = jax.eval_shape(
       lambda v, b: frozen_volume(model, v, b), variables,
