@@ -1,0 +1,301 @@
+"""Times our network and the authors' PyTorch network side by side, in alternating processes.
+
+  python bench/vs_reference.py --reference_repo PATH [--config=configs/carla.py] \
+      [--rounds 3] [--items forward_f32,forward_bf16,train_f32,train_bf16] [--threads 2] \
+      [--json out/vs_reference.json]
+  python bench/vs_reference.py --reference_repo PATH --smoke      # small images, 1 round
+
+PATH is a checkout of the authors' public repository (github.com/divamgupta/
+sbevnet-stereo-layout-estimation); their network is imported from it with the stand-ins of
+bench/reference_shims.py (nothing of their code is in this repository). Needs torch and
+torchgeometry (`pip install -e '.[reference]'`); without them, or without the checkout, it
+says so in one line and exits 2.
+
+Every measurement runs in a fresh process (bench/vs_reference_child.py), one per item, side
+and round: round r runs each item as ours then theirs, or theirs then ours, alternating, so
+slow drift of the machine hits both sides alike. Both sides run the same config (the
+reference's widths are built in, so other widths are refused), batch, random inputs and
+threads: each child pins itself to the same `--threads` CPUs (`os.sched_setaffinity`, before
+torch or jax is imported), torch gets `torch.set_num_threads(T)` and OMP/MKL_NUM_THREADS=T,
+and XLA's CPU client sizes its intra-op thread pool from that affinity mask (the way jax's
+maintainers give for limiting it, jax-ml/jax#1539; jax 0.10 has no thread-count option, and
+`--intra_op_parallelism_threads` in XLA_FLAGS aborts as an unknown flag). Either way, neither
+side can use more than T cores at once.
+
+Items: forward_{f32,bf16} (batch --forward_batch, eval mode, no gradients) and
+train_{f32,bf16} (batch --train_batch: forward in train mode, masked NLL loss, backward, Adam
+step); bf16 is ours with model.dtype=bfloat16, theirs under torch.autocast('cpu', bfloat16).
+Exactly what one call is: bench/vs_reference_child.py. Reported per item: the median over
+rounds of each side's per-process median call time, their ratio (ours / theirs, < 1 = we are
+faster), the median of the per-round ratios, CPU seconds per call, and peak RSS (the child's
+ru_maxrss: imports, model, compile and the calls).
+"""
+from __future__ import annotations
+
+import copy
+import datetime
+import importlib.util
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, ROOT)
+sys.path.insert(0, HERE)
+
+from absl import flags  # noqa: E402
+
+from sbevnet_jax import cli  # noqa: E402
+import reference_shims  # noqa: E402  (bench/reference_shims.py; imports torch only when used)
+
+ITEMS = {"forward_f32": ("forward", "float32"), "forward_bf16": ("forward", "bfloat16"),
+         "train_f32": ("train", "float32"), "train_bf16": ("train", "bfloat16")}
+
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+_CONFIG = cli.DEFINE_config("config", os.path.join(ROOT, "configs", "carla.py"),
+                            "config both sides run (the reference's widths are built in); "
+                            "default: configs/carla.py", **_F)
+_REPO = flags.DEFINE_string("reference_repo", None, "checkout of the authors' repository "
+                            "(holds sbevnet/models/network_sbevnet.py); required", **_F)
+_ROUNDS = flags.DEFINE_integer("rounds", 3, "rounds; each runs every item once per side, in "
+                               "alternating order", **_F)
+_ITEMS = flags.DEFINE_list("items", list(ITEMS), f"items to measure, from {','.join(ITEMS)}",
+                           **_F)
+_THREADS = flags.DEFINE_integer("threads", 0, "CPUs (= threads) each side runs on; 0 = all "
+                                "CPUs this process may use", **_F)
+_JSON = flags.DEFINE_string("json", os.path.join("out", "vs_reference.json"), "write all "
+                            "records, the summary and the table here ('' = do not write)", **_F)
+_SMOKE = flags.DEFINE_bool("smoke", False, "quick check: 256x256 images (the reference's "
+                           "smallest), max_disp 16, n_hmap 16, 1 round, 1 timed call, no "
+                           "warm-up, train batch 2", **_F)
+_FBATCH = flags.DEFINE_integer("forward_batch", 1, "batch of the forward items", **_F)
+_TBATCH = flags.DEFINE_integer("train_batch", 3, "batch of the train items (>= 2: the "
+                               "reference's train-mode BatchNorm after its 64-px pool)", **_F)
+_WARMUP = flags.DEFINE_integer("warmup", 1, "untimed calls per process before the timed ones",
+                               **_F)
+_FRUNS = flags.DEFINE_integer("forward_runs", 5, "timed forward calls per process", **_F)
+_TRUNS = flags.DEFINE_integer("train_runs", 3, "timed train steps per process", **_F)
+_TIMEOUT = flags.DEFINE_integer("timeout", 3600, "seconds one child process may take", **_F)
+
+
+def fail(msg: str, code: int = 2):
+  print(f"bench/vs_reference.py: {msg}", file=sys.stderr)
+  raise SystemExit(code)
+
+
+def check_requirements(repo: str | None) -> None:
+  """One line and exit 2 when torch, torchgeometry or the checkout is missing."""
+  for pkg in ("torch", "torchgeometry"):
+    if importlib.util.find_spec(pkg) is None:
+      fail(f"{pkg} is not installed; the authors' network needs torch and torchgeometry "
+           "(pip install -e '.[reference]')")
+  if not repo:
+    fail(f"--reference_repo is required: {reference_shims.REPO_HINT}")
+  missing = reference_shims.missing_files(repo)
+  if missing:
+    fail(f"--reference_repo={repo!r} is not {reference_shims.REPO_HINT} (missing "
+         f"{os.path.relpath(missing[0], os.path.abspath(repo))})")
+
+
+def smoke_config(config):
+  """The config at the reference's smallest usable size (its 64-px pool needs 256 px)."""
+  c = copy.deepcopy(config)
+  with c.unlocked():
+    g = c.geometry
+    s_w, s_h = 256 / g.image_w, 256 / g.image_h
+    g.f, g.cx, g.cy = g.f * s_w, g.cx * s_w, g.cy * s_h
+    g.image_w = g.image_h = 256
+    g.max_disp, g.n_hmap = 16, 16
+  return c
+
+
+def pick_cpus(threads: int) -> list[int]:
+  avail = sorted(os.sched_getaffinity(0))
+  if threads < 0 or threads > len(avail):
+    fail(f"--threads={threads}: this process may use {len(avail)} CPUs ({avail})")
+  return avail[:threads or len(avail)]
+
+
+def make_job(config, item: str, side: str, *, cpus, tmp: str, config_json: str, repo: str,
+             warmup: int, runs: dict, batches: dict, round_i: int) -> dict:
+  from sbevnet_jax import geometry
+  kind, dtype = ITEMS[item]
+  g = config.geometry
+  cam = geometry.Camera(float(g.f), float(g.cx), float(g.cy), float(g.tx))
+  grid = geometry.BEVGrid.from_config(g)
+  ipm_m = geometry.ipm_m_vector(geometry.ground_homography(cam, grid, float(g.camera_height)),
+                                int(g.image_h), int(g.image_w))
+  return {"side": side, "item": item, "kind": kind, "dtype": dtype, "batch": batches[kind],
+          "warmup": warmup, "runs": runs[kind], "cpus": list(cpus), "threads": len(cpus),
+          "config_json": config_json, "reference_repo": os.path.abspath(repo),
+          "network_args": reference_shims.network_args(config),
+          "image_h": int(g.image_h), "image_w": int(g.image_w), "n_hmap": int(g.n_hmap),
+          "n_classes": int(config.model.n_classes), "ipm_m": [float(v) for v in ipm_m],
+          "cam": [float(v) for v in cam.as_array()], "lr": float(config.optim.lr),
+          "betas": [float(config.optim.b1), float(config.optim.b2)],
+          "out": os.path.join(tmp, f"r{round_i}_{item}_{side}.json")}
+
+
+def child_env(threads: int) -> dict:
+  env = dict(os.environ)
+  for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    env[var] = str(threads)
+  env["PYTHONPATH"] = os.pathsep.join([ROOT] + [p for p in [env.get("PYTHONPATH")] if p])
+  return env
+
+
+def run_child(job: dict, tmp: str, timeout: int) -> dict:
+  path = job["out"][:-5] + ".job.json"
+  with open(path, "w") as f:
+    json.dump(job, f)
+  log = job["out"][:-5] + ".log"
+  try:
+    with open(log, "w") as out:
+      proc = subprocess.run([sys.executable, os.path.join(HERE, "vs_reference_child.py"), path],
+                            stdout=out, stderr=subprocess.STDOUT, env=child_env(job["threads"]),
+                            timeout=timeout, cwd=ROOT)
+    rc = proc.returncode
+  except subprocess.TimeoutExpired:
+    rc = "timeout"
+  if rc == 0 and os.path.exists(job["out"]):
+    with open(job["out"]) as f:
+      return json.load(f)
+  with open(log) as f:
+    tail = f.read()[-2000:]
+  return {"side": job["side"], "item": job["item"], "error": f"exit {rc}", "log_tail": tail}
+
+
+def _median(recs, key):
+  vals = [r[key] for r in recs if key in r and r[key] is not None]
+  return statistics.median(vals) if vals else None
+
+
+def summarize(item: str, ours: list, theirs: list) -> dict:
+  out = {"item": item, "kind": ITEMS[item][0], "dtype": ITEMS[item][1]}
+  for side, recs in (("ours", ours), ("theirs", theirs)):
+    ok = [r for r in recs if "error" not in r]
+    out[side] = {"rounds_ok": len(ok), "rounds_failed": len(recs) - len(ok),
+                 "median_s": _median(ok, "median_s"), "cpu_median_s": _median(ok, "cpu_median_s"),
+                 "cpu_per_wall": _median(ok, "cpu_per_wall"),
+                 "peak_rss_gb": _median(ok, "peak_rss_gb"),
+                 "rss_after_setup_gb": _median(ok, "rss_after_setup_gb"),
+                 "setup_s": _median(ok, "setup_s"), "per_round_s": [r.get("median_s") for r in recs]}
+  o, t = out["ours"]["median_s"], out["theirs"]["median_s"]
+  out["ratio_of_medians"] = o / t if o and t else None
+  pairs = [a["median_s"] / b["median_s"] for a, b in zip(ours, theirs)
+           if "error" not in a and "error" not in b]
+  out["per_round_ratios"] = pairs
+  out["median_of_round_ratios"] = statistics.median(pairs) if pairs else None
+  ro, rt = out["ours"]["peak_rss_gb"], out["theirs"]["peak_rss_gb"]
+  out["peak_rss_ratio"] = ro / rt if ro and rt else None
+  return out
+
+
+def _f(v, fmt=".3f"):
+  return "–" if v is None else format(v, fmt)
+
+
+def markdown(summaries: list, batches: dict, threads: int) -> str:
+  head = ("| item | batch | ours median | theirs median | ours / theirs | per-round ratios | "
+          "ours CPU s/call | theirs CPU s/call | ours peak RSS | theirs peak RSS | RSS ratio |")
+  lines = [head, "|" + "---|" * 11]
+  for s in summaries:
+    o, t = s["ours"], s["theirs"]
+    fails = ("" if not (o["rounds_failed"] or t["rounds_failed"]) else
+             f" ({o['rounds_failed']}/{t['rounds_failed']} failed)")
+    lines.append(
+        f"| {s['item']}{fails} | {batches[s['kind']]} | {_f(o['median_s'])} s | "
+        f"{_f(t['median_s'])} s | **{_f(s['ratio_of_medians'])}** | "
+        f"{', '.join(_f(r) for r in s['per_round_ratios']) or '–'} | {_f(o['cpu_median_s'])} | "
+        f"{_f(t['cpu_median_s'])} | {_f(o['peak_rss_gb'], '.2f')} GB | "
+        f"{_f(t['peak_rss_gb'], '.2f')} GB | {_f(s['peak_rss_ratio'], '.2f')} |")
+  lines.append(f"\n{threads} thread(s) per side; ours / theirs < 1: ours is faster or smaller.")
+  return "\n".join(lines)
+
+
+def main(argv):
+  if len(argv) > 1:
+    fail(f"unexpected arguments {argv[1:]}")
+  check_requirements(_REPO.value)
+  bad = [i for i in _ITEMS.value if i not in ITEMS]
+  if bad or not _ITEMS.value:
+    fail(f"--items={','.join(_ITEMS.value)}: unknown {bad}; choose from {list(ITEMS)}")
+  config = copy.deepcopy(_CONFIG.value)
+  rounds, warmup = _ROUNDS.value, _WARMUP.value
+  runs = {"forward": _FRUNS.value, "train": _TRUNS.value}
+  batches = {"forward": _FBATCH.value, "train": _TBATCH.value}
+  if _SMOKE.value:
+    config = smoke_config(config)
+    rounds, warmup, runs, batches["train"] = 1, 0, {"forward": 1, "train": 1}, 2
+  for name, v in (("rounds", rounds), ("forward_runs", runs["forward"]),
+                  ("train_runs", runs["train"]), ("forward_batch", batches["forward"]),
+                  ("train_batch", batches["train"])):
+    if v < 1:
+      fail(f"--{name}={v}: must be >= 1")
+  if any(ITEMS[i][0] == "train" for i in _ITEMS.value) and batches["train"] < 2:
+    fail(f"--train_batch={batches['train']}: train-mode BatchNorm of the reference's pyramid "
+         "pool needs at least 2 samples")
+  try:
+    reference_shims.check_config(config)
+  except reference_shims.ReferenceError as e:
+    fail(str(e))
+  cpus = pick_cpus(_THREADS.value)
+  records = {i: {"ours": [], "theirs": []} for i in _ITEMS.value}
+  with tempfile.TemporaryDirectory(prefix="vs_reference_") as tmp:
+    config_json = os.path.join(tmp, "config.json")
+    with open(config_json, "w") as f:
+      f.write(config.to_json())
+    for r in range(rounds):
+      for k, item in enumerate(_ITEMS.value):
+        sides = ("ours", "theirs") if (r + k) % 2 == 0 else ("theirs", "ours")
+        for side in sides:
+          job = make_job(config, item, side, cpus=cpus, tmp=tmp, config_json=config_json,
+                         repo=_REPO.value, warmup=warmup, runs=runs, batches=batches, round_i=r)
+          rec = run_child(job, tmp, _TIMEOUT.value)
+          rec["round"], rec["order"] = r, list(sides)
+          records[item][side].append(rec)
+          msg = rec.get("error") or f"{rec['median_s']:.3f} s, {rec['peak_rss_gb']:.2f} GB"
+          print(f"round {r + 1}/{rounds} {item} {side}: {msg}", flush=True)
+  summaries = [summarize(i, records[i]["ours"], records[i]["theirs"]) for i in _ITEMS.value]
+  table = markdown(summaries, batches, len(cpus))
+  print("\n" + table)
+  g = config.geometry
+  result = {
+      "date": datetime.datetime.now().isoformat(timespec="seconds"),
+      "host": platform.node(), "cpu_count": os.cpu_count(), "cpus": cpus,
+      "threads": len(cpus), "load_avg": list(os.getloadavg()), "smoke": _SMOKE.value,
+      "reference_repo": os.path.abspath(_REPO.value),
+      "config": {"name": config.name, "image": [int(g.image_h), int(g.image_w)],
+                 "max_disp": int(g.max_disp), "n_hmap": int(g.n_hmap),
+                 "variant": config.model.variant},
+      "network_args": reference_shims.network_args(config),
+      "rounds": rounds, "warmup": warmup, "runs": runs, "batches": batches,
+      "thread_control": {"both": "os.sched_setaffinity(cpus) in the child before importing "
+                                 "torch/jax; OMP_NUM_THREADS=MKL_NUM_THREADS=threads",
+                         "theirs": "torch.set_num_threads(threads)",
+                         "ours": "XLA's CPU thread pool follows the affinity mask"},
+      "summary": summaries, "records": records, "table": table}
+  if _JSON.value:
+    os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
+    with open(_JSON.value, "w") as f:
+      json.dump(result, f, indent=1)
+    print(f"wrote {_JSON.value}")
+  failed = any(s[side]["rounds_failed"] for s in summaries for side in ("ours", "theirs"))
+  if failed:
+    for i in _ITEMS.value:
+      for side in ("ours", "theirs"):
+        for rec in records[i][side]:
+          if "error" in rec:
+            print(f"--- {i} {side} round {rec['round'] + 1}: {rec['error']}\n{rec['log_tail']}",
+                  file=sys.stderr)
+    raise SystemExit(1)
+
+
+if __name__ == "__main__":
+  cli.run(main, FLAGS, __doc__)

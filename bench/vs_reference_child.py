@@ -1,0 +1,207 @@
+"""One measurement of bench/vs_reference.py, in a fresh process: `python vs_reference_child.py JOB.json`.
+
+The job (written by the parent) names the side (`ours` | `theirs`), the kind (`forward` |
+`train`), the dtype, batch, warm-up and timed calls, the CPUs to run on, the config (a JSON
+file) and, for `theirs`, the checkout. The process pins itself to those CPUs before torch or
+jax is imported (both size their thread pools from the affinity mask then), sets torch's
+intra-op threads, builds the network, makes `warmup` untimed calls and `runs` timed ones, and
+writes one JSON record to job["out"]: wall and CPU seconds per call, setup time, peak RSS
+after setup and at the end, the threads the process ended with.
+
+What one call is:
+  ours   forward: the jit-compiled `inference.make_predict_fn(config)` (eval mode; compiled
+                  before timing) on a device-resident random batch, blocked until ready.
+         train:   the jit-compiled `train_lib.compile_train_step` (what train.py runs):
+                  forward in train mode, masked cross-entropy, gradients, Adam update,
+                  BatchNorm statistics; state donated; blocked until ready.
+  theirs forward: `net(data)` in eval mode under `torch.no_grad()`.
+         train:   `opt.zero_grad(); out = net(data)['top_seg']; F.nll_loss(out, target,
+                  ignore_index=-100).backward(); opt.step()` in train mode, Adam with the
+                  config's lr and betas (the authors' loss: NLLLoss2d, masked cells -100).
+  bfloat16: ours `model.dtype=bfloat16`; theirs the forward (and loss) under
+  `torch.autocast('cpu', dtype=torch.bfloat16)`, the backward and Adam outside it.
+Untimed before each call of theirs: a fresh copy of `ipm_feats_m` (their IPM warp rescales it
+in place on the CPU, so reusing it would scale M again on every call).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def rss_gb() -> float:
+  """Peak RSS of this process so far (Linux: KiB)."""
+  return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2, 4)
+
+
+def n_threads() -> int | None:
+  try:
+    return len(os.listdir("/proc/self/task"))
+  except OSError:
+    return None
+
+
+def time_calls(fn, *, warmup: int, runs: int, before=None) -> tuple[list, list]:
+  """Wall and CPU (process, all threads) seconds of `runs` calls after `warmup` untimed ones;
+  `before()` runs untimed before every call."""
+  wall, cpu = [], []
+  for i in range(warmup + runs):
+    if before is not None:
+      before()
+    t0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    t1, c1 = time.perf_counter(), time.process_time()
+    if i >= warmup:
+      wall.append(t1 - t0)
+      cpu.append(c1 - c0)
+  return wall, cpu
+
+
+def random_inputs(job: dict):
+  """numpy inputs, channels-last ([B, H, W, 3] images, [B, N, N] labels and mask)."""
+  import numpy as np
+  b, h, w, n = job["batch"], job["image_h"], job["image_w"], job["n_hmap"]
+  rng = np.random.default_rng(0)
+  return {"left": rng.standard_normal((b, h, w, 3), np.float32),
+          "right": rng.standard_normal((b, h, w, 3), np.float32),
+          "ipm_rgb": rng.standard_normal((b, n, n, 3), np.float32),
+          "ipm_m": np.tile(np.asarray(job["ipm_m"], np.float32), (b, 1)),
+          "cam": np.tile(np.asarray(job["cam"], np.float32), (b, 1)),
+          "label": rng.integers(0, job["n_classes"], (b, n, n)).astype(np.int32),
+          "mask": rng.random((b, n, n)) < 0.7}
+
+
+# ----------------------------------------------------------------------------- ours
+
+
+def setup_ours(job: dict):
+  sys.path.insert(0, os.path.dirname(HERE))
+  import sbevnet_jax  # noqa: F401  (the CPU XLA flags, before jax is imported)
+  import jax
+  from sbevnet_jax import config_lib, inference, models, train_lib
+  config = config_lib.load_config(job["config_json"])
+  with config.unlocked():
+    config.model.dtype = job["dtype"]
+    config.optim.batch_size = job["batch"]
+  model = models.build_model(config)
+  variables = models.init_variables(model, 0, config)
+  inputs = random_inputs(job)
+  t0 = time.perf_counter()
+  if job["kind"] == "forward":
+    batch = jax.device_put({k: inputs[k] for k in ("left", "right", "ipm_rgb", "ipm_m", "cam")})
+    variables = jax.device_put(variables)
+    compiled = inference.make_predict_fn(config).lower(variables, batch).compile()
+    compile_s = time.perf_counter() - t0
+    return (lambda: jax.block_until_ready(compiled(variables, batch))), None, compile_s, dict
+  try:                                   # the mesh helpers moved from train_lib to sharding
+    from sbevnet_jax import sharding as sh
+  except ImportError:
+    sh = train_lib
+  mesh = sh.make_mesh()
+  tx = train_lib.make_optimizer(config)
+  rng = jax.random.key_data(jax.random.key(0))
+  state = sh.put_replicated(train_lib.create_train_state(variables, tx, rng), mesh)
+  batch = sh.shard_batch(inputs, mesh)
+  compiled = train_lib.compile_train_step(model, config, mesh).lower(state, batch).compile()
+  compile_s = time.perf_counter() - t0
+  holder = {"state": state}
+
+  def step():
+    holder["state"], holder["metrics"] = compiled(holder["state"], batch)
+    jax.block_until_ready(holder["metrics"])
+
+  def extra():
+    return {"loss": float(jax.device_get(holder["metrics"]["loss"]))}
+  return step, None, compile_s, extra
+
+
+# ----------------------------------------------------------------------------- theirs
+
+
+def setup_theirs(job: dict):
+  import numpy as np
+  import torch
+  import torch.nn.functional as F
+  torch.set_num_threads(job["threads"])
+  sys.path.insert(0, HERE)
+  import reference_shims
+  module = reference_shims.load_network(job["reference_repo"])
+  net = module.SBEVNet(**job["network_args"])
+  inputs = random_inputs(job)
+  nchw = lambda x: torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, 1)))
+  ipm_m = torch.from_numpy(inputs["ipm_m"])
+  data = {"input_imgs": [nchw(inputs["left"]), nchw(inputs["right"])],
+          "ipm_rgb": nchw(inputs["ipm_rgb"]), "ipm_feats_m": ipm_m.clone()}
+  if not job["network_args"]["fixed_cam_confs"]:
+    data["cam_confs"] = torch.from_numpy(inputs["cam"])
+  bf16 = job["dtype"] == "bfloat16"
+
+  def fresh_m():
+    data["ipm_feats_m"] = ipm_m.clone()
+
+  def autocast():
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+  if job["kind"] == "forward":
+    net.eval()
+
+    def forward():
+      with torch.no_grad(), autocast():
+        out = net(data)["top_seg"]
+      return out
+    return forward, fresh_m, 0.0, lambda: {}
+  net.train()
+  opt = torch.optim.Adam(net.parameters(), lr=job["lr"], betas=tuple(job["betas"]))
+  target = torch.from_numpy(np.where(inputs["mask"], inputs["label"], -100).astype(np.int64))
+  holder = {}
+
+  def step():
+    opt.zero_grad()
+    with autocast():
+      out = net(data)["top_seg"]
+      loss = F.nll_loss(out.float(), target, ignore_index=-100)
+    loss.backward()
+    opt.step()
+    holder["loss"] = loss.detach()
+
+  return step, fresh_m, 0.0, lambda: {"loss": float(holder["loss"])}
+
+
+def main(job_path: str) -> None:
+  with open(job_path) as f:
+    job = json.load(f)
+  os.sched_setaffinity(0, job["cpus"])         # before torch / jax create thread pools
+  load_before = list(os.getloadavg())
+  t0 = time.perf_counter()
+  setup = setup_ours if job["side"] == "ours" else setup_theirs
+  fn, before, compile_s, extra = setup(job)
+  setup_s = time.perf_counter() - t0
+  rss_setup = rss_gb()
+  wall, cpu = time_calls(fn, warmup=job["warmup"], runs=job["runs"], before=before)
+  rec = {"side": job["side"], "item": job["item"], "kind": job["kind"], "dtype": job["dtype"],
+         "batch": job["batch"], "median_s": statistics.median(wall), "min_s": min(wall),
+         "times_s": wall, "cpu_s": cpu, "cpu_median_s": statistics.median(cpu),
+         "cpu_per_wall": statistics.median(c / w for c, w in zip(cpu, wall)),
+         "setup_s": setup_s, "compile_s": compile_s or None, "rss_after_setup_gb": rss_setup,
+         "peak_rss_gb": rss_gb(), "threads_in_process": n_threads(),
+         "affinity": sorted(os.sched_getaffinity(0)), "python": platform.python_version(),
+         "load_avg_before": load_before, "load_avg_after": list(os.getloadavg())}
+  rec.update(extra() if extra else {})
+  if job["side"] == "theirs":
+    import torch
+    rec.update(torch=torch.__version__, torch_threads=torch.get_num_threads())
+  else:
+    import jax
+    rec.update(jax=jax.__version__, xla_flags=os.environ.get("XLA_FLAGS", ""))
+  with open(job["out"], "w") as f:
+    json.dump(rec, f, indent=1)
+
+
+if __name__ == "__main__":
+  main(sys.argv[1])

@@ -1,0 +1,201 @@
+"""bench/vs_reference.py: exits 2 in one line without torch or the checkout; the shims import
+the authors' network (when torch and the mirrored checkout are here) and a --smoke run
+measures both sides; config checks name the field."""
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from sbevnet_jax import config_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "bench", "vs_reference.py")
+sys.path.insert(0, os.path.join(ROOT, "bench"))
+import reference_shims  # noqa: E402
+
+HAVE_TORCH = all(importlib.util.find_spec(p) is not None for p in ("torch", "torchgeometry"))
+# The authors' public repository, if this machine has it (a bare mirror or a checkout).
+MIRROR = os.environ.get("SBEVNET_REFERENCE_MIRROR", os.path.join(
+    os.sep, "work", ".mirror", "divamgupta+sbevnet-stereo-layout-estimation", "repo"))
+CHECKOUT = os.environ.get("SBEVNET_REFERENCE_REPO", "")
+
+_BLOCK_TORCH = (
+    "import importlib.abc, runpy, sys\n"
+    "class B(importlib.abc.MetaPathFinder):\n"
+    "  def find_spec(self, name, path=None, target=None):\n"
+    "    if name.split('.')[0] in ('torch', 'torchgeometry'):\n"
+    "      raise ImportError(name)\n"
+    "sys.meta_path.insert(0, B())\n"
+    "import importlib.util\n"
+    "_find = importlib.util.find_spec\n"
+    "importlib.util.find_spec = lambda n, *a: None if n.split('.')[0] in ('torch', "
+    "'torchgeometry') else _find(n, *a)\n"
+    "sys.argv = [sys.argv[1]] + sys.argv[2:]\n"
+    "runpy.run_path(sys.argv[0], run_name='__main__')\n")
+
+
+def _run(args, *, block_torch=False, timeout=120):
+  cmd = [sys.executable] + (["-c", _BLOCK_TORCH] if block_torch else []) + [SCRIPT] + args
+  return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def _one_line(proc) -> str:
+  lines = [l for l in proc.stderr.splitlines() if l.strip()]
+  assert len(lines) == 1, proc.stderr
+  assert lines[0].startswith("bench/vs_reference.py: ")
+  return lines[0]
+
+
+def test_without_torch_it_says_so_and_exits_2(tmp_path):
+  proc = _run(["--reference_repo", str(tmp_path)], block_torch=True)
+  assert proc.returncode == 2
+  line = _one_line(proc)
+  assert "torch" in line and "not installed" in line and ".[reference]" in line
+
+
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch/torchgeometry not installed")
+def test_without_the_checkout_it_says_so_and_exits_2(tmp_path):
+  proc = _run(["--reference_repo", str(tmp_path)])
+  assert proc.returncode == 2
+  line = _one_line(proc)
+  assert f"--reference_repo={str(tmp_path)!r}" in line
+  assert "network_sbevnet.py" in line
+  proc = _run([])
+  assert proc.returncode == 2 and "--reference_repo is required" in _one_line(proc)
+
+
+def test_help_describes_the_tool_and_every_flag():
+  proc = _run(["--help"])
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  assert proc.stdout.splitlines()[0] == ("Times our network and the authors' PyTorch network "
+                                         "side by side, in alternating processes.")
+  entries = proc.stdout.split("\n  --")[1:]
+  for flag in ("reference_repo", "config", "rounds", "items", "threads", "json", "smoke",
+               "forward_batch", "train_batch", "warmup", "forward_runs", "train_runs", "timeout"):
+    (line,) = [e for e in entries if e.startswith((flag + ":", "[no]" + flag + ":"))]
+    assert "default" in line or "required" in line, line
+
+
+def test_bad_flags_exit_2_naming_the_flag(tmp_path):
+  if HAVE_TORCH:
+    repo = tmp_path / "ref"
+    os.makedirs(repo / "sbevnet" / "models")
+    for f in reference_shims.REFERENCE_FILES:
+      (repo / "sbevnet" / "models" / f).write_text("")
+    for args, want in ((["--items=forward_f32,backward"], "--items=forward_f32,backward"),
+                       (["--threads=999"], "--threads=999"),
+                       (["--train_batch=1"], "--train_batch=1"),
+                       (["--config.model.bev_channels=16"], "model.bev_channels=16")):
+      proc = _run(["--reference_repo", str(repo)] + args)
+      assert proc.returncode == 2, (args, proc.stderr)
+      assert want in _one_line(proc)
+
+
+def test_config_checks_name_the_field():
+  c = config_lib.load_config(os.path.join(ROOT, "configs", "carla.py"))
+  reference_shims.check_config(c)                       # the reference's own config passes
+  args = reference_shims.network_args(c)
+  assert args == dict(image_w=512, image_h=288, xmin=1.0, xmax=39.0, ymin=-19.0, ymax=19.0,
+                      n_hmap=100, max_disp=64, cx=256.0, cy=144.0, f=179.2531, tx=0.2,
+                      camera_ext_x=0.9, camera_ext_y=-0.1, n_classes_seg=25, do_ipm_rgb=True,
+                      do_ipm_feats=True, fixed_cam_confs=True, reduce_mode="concat")
+  for field, value, match in (("model.bev_channels", 16, r"model.bev_channels=16"),
+                              ("model.variant", "cmd", r"model.variant='cmd'"),
+                              ("geometry.image_h", 128, r"geometry.image_h=128"),
+                              ("geometry.n_hmap", 40, r"geometry.n_hmap=40")):
+    bad = config_lib.load_config(os.path.join(ROOT, "configs", "carla.py"))
+    section, name = field.split(".")
+    bad[section][name] = value
+    with pytest.raises(reference_shims.ReferenceError, match=match):
+      reference_shims.check_config(bad)
+  stereo = config_lib.load_config(os.path.join(ROOT, "configs", "carla.py"))
+  stereo.model.variant = "stereo"
+  a = reference_shims.network_args(stereo)
+  assert (a["do_ipm_rgb"], a["do_ipm_feats"]) == (False, False)
+
+
+def _checkout(tmp_path_factory) -> str:
+  if CHECKOUT:
+    return CHECKOUT
+  if not os.path.isdir(MIRROR):
+    pytest.skip("no checkout of the authors' repository (set SBEVNET_REFERENCE_REPO)")
+  dest = str(tmp_path_factory.mktemp("authors"))
+  archive = subprocess.run(["git", f"--git-dir={MIRROR}", "archive", "HEAD"], check=True,
+                           capture_output=True).stdout
+  subprocess.run(["tar", "-x", "-C", dest], input=archive, check=True)
+  return dest
+
+
+@pytest.fixture(scope="module")
+def checkout(tmp_path_factory):
+  if not HAVE_TORCH:
+    pytest.skip("torch/torchgeometry not installed")
+  return _checkout(tmp_path_factory)
+
+
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch/torchgeometry not installed")
+def test_shims_let_the_reference_run_forward_and_backward(checkout):
+  """In a subprocess (the shims patch torch and sys.modules): their network, built from our
+  smoke config, runs a forward in eval mode and a backward + Adam step in train mode."""
+  code = f"""
+import sys
+sys.path.insert(0, {os.path.join(ROOT, 'bench')!r})
+import numpy as np, torch, torch.nn.functional as F
+import reference_shims as rs
+from sbevnet_jax import config_lib
+import vs_reference as vr
+config = vr.smoke_config(config_lib.load_config({os.path.join(ROOT, 'configs', 'carla.py')!r}))
+module = rs.load_network({checkout!r})
+assert 'cv2' in sys.modules and not hasattr(sys.modules['cv2'], 'imread')   # the stand-in
+net = module.SBEVNet(**rs.network_args(config))
+torch.manual_seed(0)
+b, n = 2, config.geometry.n_hmap
+data = {{'input_imgs': [torch.randn(b, 3, 256, 256), torch.randn(b, 3, 256, 256)],
+        'ipm_rgb': torch.randn(b, 3, n, n),
+        'ipm_feats_m': torch.tensor([[1, 0, 0, 0, 1, 0, 0, 0, 1, 256, 256]] * b, dtype=torch.float32)}}
+net.eval()
+with torch.no_grad():
+  out = net(dict(data, ipm_feats_m=data['ipm_feats_m'].clone()))['top_seg']
+assert out.shape == (b, 25, n, n), out.shape
+assert torch.allclose(out.exp().sum(1), torch.ones(b, n, n), atol=1e-4)
+net.train()
+opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+before = net.bev_seg_head.classify_seg.weight.detach().clone()
+loss = F.nll_loss(net(data)['top_seg'], torch.randint(0, 25, (b, n, n)))
+loss.backward()
+opt.step()
+assert torch.isfinite(loss) and not torch.equal(before, net.bev_seg_head.classify_seg.weight)
+print('ok', float(loss))
+"""
+  proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                        timeout=900)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert "ok" in proc.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch/torchgeometry not installed")
+def test_smoke_run_measures_both_sides(checkout, tmp_path):
+  out = tmp_path / "vs.json"
+  proc = _run(["--reference_repo", checkout, "--smoke", "--items=forward_bf16,train_f32",
+               "--threads=1", f"--json={out}"], timeout=3000)
+  assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+  result = json.loads(out.read_text())
+  assert result["smoke"] and result["threads"] == 1 and result["rounds"] == 1
+  assert result["config"]["image"] == [256, 256]
+  assert [s["item"] for s in result["summary"]] == ["forward_bf16", "train_f32"]
+  for s in result["summary"]:
+    for side in ("ours", "theirs"):
+      rec = result["records"][s["item"]][side][0]
+      assert "error" not in rec, rec
+      assert rec["affinity"] == result["cpus"] and len(rec["affinity"]) == 1
+      assert rec["median_s"] > 0 and rec["peak_rss_gb"] > 0.1
+      assert rec["dtype"] == s["dtype"] and rec["batch"] == (1 if s["kind"] == "forward" else 2)
+    assert result["records"][s["item"]]["theirs"][0]["torch_threads"] == 1
+    assert s["ratio_of_medians"] == pytest.approx(s["ours"]["median_s"] / s["theirs"]["median_s"])
+  train = result["records"]["train_f32"]
+  assert all(0.0 < train[side][0]["loss"] < 10.0 for side in ("ours", "theirs"))
+  assert "| forward_bf16 | 1 |" in proc.stdout and "| train_f32 | 2 |" in proc.stdout
