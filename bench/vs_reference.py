@@ -27,8 +27,9 @@ train_{f32,bf16} (batch --train_batch: forward in train mode, masked NLL loss, b
 step); bf16 is ours with model.dtype=bfloat16, theirs under torch.autocast('cpu', bfloat16).
 Exactly what one call is: bench/vs_reference_child.py. Reported per item: the median over
 rounds of each side's per-process median call time, their ratio (ours / theirs, < 1 = we are
-faster), the median of the per-round ratios, CPU seconds per call, and peak RSS (the child's
-ru_maxrss: imports, model, compile and the calls).
+faster), the median of the per-round ratios, CPU seconds per call and their ratio (steadier
+than wall time when other jobs share the cores), and peak RSS (the child's ru_maxrss:
+imports, model, compile and the calls).
 """
 from __future__ import annotations
 
@@ -188,6 +189,8 @@ def summarize(item: str, ours: list, theirs: list) -> dict:
                  "setup_s": _median(ok, "setup_s"), "per_round_s": [r.get("median_s") for r in recs]}
   o, t = out["ours"]["median_s"], out["theirs"]["median_s"]
   out["ratio_of_medians"] = o / t if o and t else None
+  co, ct = out["ours"]["cpu_median_s"], out["theirs"]["cpu_median_s"]
+  out["cpu_ratio_of_medians"] = co / ct if co and ct else None
   pairs = [a["median_s"] / b["median_s"] for a, b in zip(ours, theirs)
            if "error" not in a and "error" not in b]
   out["per_round_ratios"] = pairs
@@ -203,8 +206,9 @@ def _f(v, fmt=".3f"):
 
 def markdown(summaries: list, batches: dict, threads: int) -> str:
   head = ("| item | batch | ours median | theirs median | ours / theirs | per-round ratios | "
-          "ours CPU s/call | theirs CPU s/call | ours peak RSS | theirs peak RSS | RSS ratio |")
-  lines = [head, "|" + "---|" * 11]
+          "ours CPU s/call | theirs CPU s/call | CPU ratio | ours peak RSS | theirs peak RSS | "
+          "RSS ratio |")
+  lines = [head, "|" + "---|" * 12]
   for s in summaries:
     o, t = s["ours"], s["theirs"]
     fails = ("" if not (o["rounds_failed"] or t["rounds_failed"]) else
@@ -213,7 +217,8 @@ def markdown(summaries: list, batches: dict, threads: int) -> str:
         f"| {s['item']}{fails} | {batches[s['kind']]} | {_f(o['median_s'])} s | "
         f"{_f(t['median_s'])} s | **{_f(s['ratio_of_medians'])}** | "
         f"{', '.join(_f(r) for r in s['per_round_ratios']) or '–'} | {_f(o['cpu_median_s'])} | "
-        f"{_f(t['cpu_median_s'])} | {_f(o['peak_rss_gb'], '.2f')} GB | "
+        f"{_f(t['cpu_median_s'])} | {_f(s['cpu_ratio_of_medians'])} | "
+        f"{_f(o['peak_rss_gb'], '.2f')} GB | "
         f"{_f(t['peak_rss_gb'], '.2f')} GB | {_f(s['peak_rss_ratio'], '.2f')} |")
   lines.append(f"\n{threads} thread(s) per side; ours / theirs < 1: ours is faster or smaller.")
   return "\n".join(lines)

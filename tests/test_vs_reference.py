@@ -79,19 +79,19 @@ def test_help_describes_the_tool_and_every_flag():
     assert "default" in line or "required" in line, line
 
 
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch/torchgeometry not installed")
 def test_bad_flags_exit_2_naming_the_flag(tmp_path):
-  if HAVE_TORCH:
-    repo = tmp_path / "ref"
-    os.makedirs(repo / "sbevnet" / "models")
-    for f in reference_shims.REFERENCE_FILES:
-      (repo / "sbevnet" / "models" / f).write_text("")
-    for args, want in ((["--items=forward_f32,backward"], "--items=forward_f32,backward"),
-                       (["--threads=999"], "--threads=999"),
-                       (["--train_batch=1"], "--train_batch=1"),
-                       (["--config.model.bev_channels=16"], "model.bev_channels=16")):
-      proc = _run(["--reference_repo", str(repo)] + args)
-      assert proc.returncode == 2, (args, proc.stderr)
-      assert want in _one_line(proc)
+  repo = tmp_path / "ref"                 # passes the file check; nothing is imported from it
+  os.makedirs(repo / "sbevnet" / "models")
+  for f in reference_shims.REFERENCE_FILES:
+    (repo / "sbevnet" / "models" / f).write_text("")
+  for args, want in ((["--items=forward_f32,backward"], "--items=forward_f32,backward"),
+                     (["--threads=999"], "--threads=999"),
+                     (["--train_batch=1"], "--train_batch=1"),
+                     (["--config.model.bev_channels=16"], "model.bev_channels=16")):
+    proc = _run(["--reference_repo", str(repo)] + args)
+    assert proc.returncode == 2, (args, proc.stderr)
+    assert want in _one_line(proc)
 
 
 def test_config_checks_name_the_field():
@@ -199,3 +199,25 @@ def test_smoke_run_measures_both_sides(checkout, tmp_path):
   train = result["records"]["train_f32"]
   assert all(0.0 < train[side][0]["loss"] < 10.0 for side in ("ours", "theirs"))
   assert "| forward_bf16 | 1 |" in proc.stdout and "| train_f32 | 2 |" in proc.stdout
+
+
+def test_summary_ratios_and_table_from_records():
+  import vs_reference as vr
+  rec = lambda s, c, rss: {"median_s": s, "cpu_median_s": c, "cpu_per_wall": c / s,
+                           "peak_rss_gb": rss, "rss_after_setup_gb": rss / 2, "setup_s": 1.0}
+  ours = [rec(1.0, 2.0, 2.0), rec(3.0, 6.0, 2.2), rec(2.0, 4.0, 2.1)]
+  theirs = [rec(2.0, 4.0, 1.0), rec(4.0, 8.0, 1.0), {"error": "exit 1", "log_tail": ""}]
+  s = vr.summarize("train_bf16", ours, theirs)
+  assert (s["kind"], s["dtype"]) == ("train", "bfloat16")
+  assert s["ours"]["median_s"] == 2.0 and s["theirs"]["median_s"] == 3.0
+  assert s["ratio_of_medians"] == pytest.approx(2.0 / 3.0)
+  assert s["per_round_ratios"] == [0.5, 0.75]             # the failed round has no pair
+  assert s["median_of_round_ratios"] == pytest.approx(0.625)
+  assert s["cpu_ratio_of_medians"] == pytest.approx(4.0 / 6.0)
+  assert s["peak_rss_ratio"] == pytest.approx(2.1 / 1.0)
+  assert (s["theirs"]["rounds_ok"], s["theirs"]["rounds_failed"]) == (2, 1)
+  table = vr.markdown([s], {"forward": 1, "train": 3}, 2)
+  row = [l for l in table.splitlines() if l.startswith("| train_bf16")][0]
+  assert row.startswith("| train_bf16 (0/1 failed) | 3 | 2.000 s | 3.000 s | **0.667** | "
+                        "0.500, 0.750 |")
+  assert "2 thread(s) per side" in table
