@@ -186,7 +186,8 @@ def summarize(item: str, ours: list, theirs: list) -> dict:
                  "cpu_per_wall": _median(ok, "cpu_per_wall"),
                  "peak_rss_gb": _median(ok, "peak_rss_gb"),
                  "rss_after_setup_gb": _median(ok, "rss_after_setup_gb"),
-                 "setup_s": _median(ok, "setup_s"), "per_round_s": [r.get("median_s") for r in recs]}
+                 "setup_s": _median(ok, "setup_s"),
+                 "per_round_s": [r.get("median_s") for r in recs]}
   o, t = out["ours"]["median_s"], out["theirs"]["median_s"]
   out["ratio_of_medians"] = o / t if o and t else None
   co, ct = out["ours"]["cpu_median_s"], out["theirs"]["cpu_median_s"]

@@ -1,4 +1,4 @@
-"""One measurement of bench/vs_reference.py, in a fresh process: `python vs_reference_child.py JOB.json`.
+"""One measurement of bench/vs_reference.py in a fresh process: `vs_reference_child.py JOB.json`.
 
 The job (written by the parent) names the side (`ours` | `theirs`), the kind (`forward` |
 `train`), the dtype, batch, warm-up and timed calls, the CPUs to run on, the config (a JSON

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from sbevnet_jax import checkpoints, config_lib, export, geometry, inference, models
+from sbevnet_jax import checkpoints, config_lib, export, geometry, inference, models, predictor
 from sbevnet_jax.data import authors_format
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -141,13 +141,6 @@ sys.meta_path.insert(0, _Block())
 """
 
 
-def _find_predictor():
-  if hasattr(inference, "Predictor"):
-    return inference.Predictor
-  from sbevnet_jax import predictor                  # after the predict_lib split
-  return predictor.Predictor
-
-
 def test_consumer_snippet_runs_without_sbevnet_jax(carla_run, tmp_path):
   for name in ("model.jax", "model.json"):
     os.symlink(os.path.join(carla_run.run, name), tmp_path / name)
@@ -162,7 +155,7 @@ def test_consumer_snippet_runs_without_sbevnet_jax(carla_run, tmp_path):
                         capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-3000:]
   out = np.load(tmp_path / "out.npz")
-  pred = _find_predictor()(carla_run.config, carla_run.variables)(out["left"], out["right"])
+  pred = predictor.Predictor(carla_run.config, carla_run.variables)(out["left"], out["right"])
   # the snippet's IPM picture is the one the numpy API computes (uint8 rounding aside)
   ours = authors_format.denormalize_rgb(pred.ipm_rgb).astype(int)
   diff = np.abs(out["ipm"].astype(int) - ours)

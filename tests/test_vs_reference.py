@@ -155,7 +155,8 @@ torch.manual_seed(0)
 b, n = 2, config.geometry.n_hmap
 data = {{'input_imgs': [torch.randn(b, 3, 256, 256), torch.randn(b, 3, 256, 256)],
         'ipm_rgb': torch.randn(b, 3, n, n),
-        'ipm_feats_m': torch.tensor([[1, 0, 0, 0, 1, 0, 0, 0, 1, 256, 256]] * b, dtype=torch.float32)}}
+        'ipm_feats_m': torch.tensor([[1, 0, 0, 0, 1, 0, 0, 0, 1, 256, 256]] * b,
+                                    dtype=torch.float32)}}
 net.eval()
 with torch.no_grad():
   out = net(dict(data, ipm_feats_m=data['ipm_feats_m'].clone()))['top_seg']
