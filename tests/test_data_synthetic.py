@@ -263,3 +263,27 @@ def test_jittered_cameras_are_stored_per_sample():
                                rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(s["cam"], view.cam.as_array())
   assert len({tuple(c) for c in cams}) == 3
+
+
+def test_texture_scales_the_surface_noise_and_default_is_unchanged():
+  scene = sc.sample_scene(np.random.default_rng(3), sc.TRAIN_TOWNS[0])
+  view = _view()
+  img1, t1 = render.render_view(scene, view, False, 1)
+  img_default, _ = render.render_view(scene, view, False, 1, texture=1.0)
+  np.testing.assert_array_equal(img1, img_default)            # 1.0 is the default look
+  flat, t0 = render.render_view(scene, view, False, 1, texture=0.0)
+  strong, _ = render.render_view(scene, view, False, 1, texture=2.0)
+  np.testing.assert_array_equal(t0, t1)                       # geometry does not change
+  ground = np.isfinite(t1) & (np.arange(t1.shape[0])[:, None] > t1.shape[0] * 0.7)
+  # local contrast on the ground (horizontal pixel differences) grows with the texture
+  def contrast(img):
+    return np.abs(np.diff(img, axis=1))[ground[:, 1:]].mean()
+  assert contrast(flat) < contrast(img1) < contrast(strong)
+
+
+def test_options_of_an_existing_dataset_must_match(tmp_path):
+  path = writer.generate(str(tmp_path / "d"), num_train=1, num_test=1, image_w=64, image_h=48,
+                         n_hmap=16, workers=0, progress=False, supersample=1, texture=0.5)
+  writer.check_options_match(path, {"texture": 0.5, "num_train": 99})   # counts may differ
+  with pytest.raises(ValueError, match=r"other generator options .*'texture': \(0.5, 2.0\)"):
+    writer.check_options_match(path, {"texture": 2.0})

@@ -42,8 +42,9 @@ def pixel_rays(view: View, supersample: int = 1):
   return d, np.stack([uu, vv], -1)
 
 
-def shade(scene: sc.Scene, o, d, hits: rc.Hits) -> np.ndarray:
-  """RGB in [0, 1] of every ray's nearest hit (Lambert + ambient, ground shadows, haze)."""
+def shade(scene: sc.Scene, o, d, hits: rc.Hits, texture: float = 1.0) -> np.ndarray:
+  """RGB in [0, 1] of every ray's nearest hit (Lambert + ambient, ground shadows, haze);
+  `texture` scales the surface noise (`textures.ground` etc.)."""
   light = scene.light
   sun = light["sun"]
   col = np.zeros((len(d), 3))
@@ -56,7 +57,7 @@ def shade(scene: sc.Scene, o, d, hits: rc.Hits) -> np.ndarray:
   if g.any():
     rng = np.random.default_rng(scene.tex_seed)
     off = rng.uniform(-500, 500, 2)
-    gc, _ = tx.ground(pts[g, 0], pts[g, 1], scene.roads, scene.style, off)
+    gc, _ = tx.ground(pts[g, 0], pts[g, 1], scene.roads, scene.style, off, texture)
     col[g] = gc
     sh = rc.shadowed(scene.prims, pts[g], sun)
     lit[g] = np.where(sh, 0.0, sun[2])
@@ -72,17 +73,17 @@ def shade(scene: sc.Scene, o, d, hits: rc.Hits) -> np.ndarray:
       hx, hy = prim.p[3], prim.p[4]
       c, s_ = np.cos(prim.p[2]), np.sin(prim.p[2])
       lnx = nrm[:, 0] * c + nrm[:, 1] * s_
-      c_ = tx.facade(loc, np.abs(lnx) > 0.5, hx + hy, prim.color, prim.extra)
+      c_ = tx.facade(loc, np.abs(lnx) > 0.5, hx + hy, prim.color, prim.extra, texture)
       roof = nrm[:, 2] > 0.5
       c_[roof] = 0.35 + 0.05 * tx.fbm2(loc[roof, 0], loc[roof, 1], 2, 0.5)[:, None]
     elif prim.material in (sc.M_CAR_BODY, sc.M_CAR_CABIN):
       c_ = tx.car(loc, prim.material == sc.M_CAR_CABIN, prim.p[3], prim.color)
     elif prim.material == sc.M_HEDGE:
-      c_ = tx.foliage(pts[m], prim.color, 4.0)
+      c_ = tx.foliage(pts[m], prim.color, 4.0, texture)
     elif prim.material == sc.M_TRUNK:
-      c_ = tx.bark(loc)
+      c_ = tx.bark(loc, texture)
     else:
-      c_ = tx.foliage(pts[m], prim.color, 2.0)
+      c_ = tx.foliage(pts[m], prim.color, 2.0, texture)
     col[m] = c_
     lit[m] = np.clip(nrm @ sun, 0, 1)
   gain = np.where(sky, 1.0, light["ambient"] + light["sun_gain"] * lit)
@@ -94,7 +95,7 @@ def shade(scene: sc.Scene, o, d, hits: rc.Hits) -> np.ndarray:
 
 
 def render_view(scene: sc.Scene, view: View, right: bool, supersample: int = 2,
-                with_prim: bool = False):
+                with_prim: bool = False, texture: float = 1.0):
   """One camera's image (float [H, W, 3] in [0, 1]) and pixel-centre depth t ([H, W], inf sky).
 
   With `with_prim`, also the primitive each pixel-centre ray hits (int [H, W]: an index into
@@ -106,7 +107,7 @@ def render_view(scene: sc.Scene, view: View, right: bool, supersample: int = 2,
   hs, ws = d.shape[:2]
   d, uv = d.reshape(-1, 3), uv.reshape(-1, 2)
   hits = rc.cast(scene.prims, o, d, cam=f, grid=(hs, ws, supersample))
-  img = shade(scene, o, d, hits).reshape(hs, ws, 3)
+  img = shade(scene, o, d, hits, texture).reshape(hs, ws, 3)
   s = supersample
   img = img.reshape(view.image_h, s, view.image_w, s, 3).mean((1, 3))
   dc, uvc = pixel_rays(view, 1)

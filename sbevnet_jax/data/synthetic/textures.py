@@ -55,12 +55,13 @@ def _mix(c, color, amount):
   return np.asarray(color)[None] * (1 + amount * c)[:, None]
 
 
-def ground(x, y, roads, style, seed_off):
-  """Ground colour at (x, y): asphalt with lane markings, paved sidewalks with kerbs, grass."""
+def ground(x, y, roads, style, seed_off, texture: float = 1.0):
+  """Ground colour at (x, y): asphalt with lane markings, paved sidewalks with kerbs, grass.
+  `texture` scales the amplitude of the surface noise (1 = the default look, 0 = flat)."""
   nx, ny = x + seed_off[0], y + seed_off[1]       # noise coordinates (per-scene offset)
   cls, near = sc.ground_class(roads, x, y)
-  n_fine = fbm2(nx, ny, 3, 3.0)
-  n_coarse = fbm2(nx, ny, 2, 0.15)
+  n_fine = texture * fbm2(nx, ny, 3, 3.0)
+  n_coarse = texture * fbm2(nx, ny, 2, 0.15)
   col = np.empty(x.shape + (3,))
   # off-road: grass / earth
   m = cls == sc.OTHER
@@ -103,13 +104,13 @@ def ground(x, y, roads, style, seed_off):
   return col, cls
 
 
-def facade(local, normal_axis_is_x, size, color, win):
+def facade(local, normal_axis_is_x, size, color, win, texture: float = 1.0):
   """Building facade: wall colour, a grid of windows, a darker ground floor band, a roof."""
   along = np.where(normal_axis_is_x, local[:, 1], local[:, 0]) + size
   z = local[:, 2]
   sx, sz, fw, fh = win
   n = fbm2(along * 1.3, z * 1.3, 2, 1.0)
-  col = _mix(0.12 * n, color, 1.0)
+  col = _mix(0.12 * texture * n, color, 1.0)
   wu, wv = np.mod(along, sx) / sx, np.mod(z, sz) / sz
   window = (np.abs(wu - 0.5) < fw / 2) & (np.abs(wv - 0.55) < fh / 2) & (z > sz * 0.9)
   glass = 0.18 + 0.12 * value_noise2(np.floor(along / sx) * 3.1, np.floor(z / sz) * 1.7)
@@ -134,14 +135,14 @@ def car(local, cabin, hx, color):
   return col
 
 
-def foliage(p, color, scale=2.5):
+def foliage(p, color, scale=2.5, texture: float = 1.0):
   n = fbm3(p, 3, scale)
-  return _mix(0.45 * n, color, 1.0)
+  return _mix(0.45 * texture * n, color, 1.0)
 
 
-def bark(local):
+def bark(local, texture: float = 1.0):
   n = fbm2(local[:, 0] * 6, local[:, 2] * 1.5, 2, 1.0)
-  return _mix(0.3 * n, (0.33, 0.24, 0.16), 1.0)
+  return _mix(0.3 * texture * n, (0.33, 0.24, 0.16), 1.0)
 
 
 def sky(d, light):

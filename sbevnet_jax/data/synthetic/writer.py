@@ -30,7 +30,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
-from sbevnet_jax import geometry
+from sbevnet_jax import errors, geometry
 from sbevnet_jax.data.synthetic import render
 from sbevnet_jax.data.synthetic import scene as sc
 
@@ -88,6 +88,7 @@ class Options:
   supersample: int = 2
   noise_std: float = 1.0            # sensor noise (0..255 units), independent per camera
   object_depth_m: float = 5.0       # visibility: how far behind a seen face an object counts
+  texture: float = 1.0              # surface-noise amplitude (0 = flat colours)
 
 
 def sample_view(opts: Options, rng: np.random.Generator | None) -> render.View:
@@ -125,7 +126,8 @@ def render_sample(scene: sc.Scene, view: render.View, grid: geometry.BEVGrid, op
   """Everything one sample stores, in network order (BEV [Y, X]), before file encoding."""
   imgs, depth, seg = [], None, None
   for right in (False, True):
-    img, t, prim = render.render_view(scene, view, right, opts.supersample, with_prim=True)
+    img, t, prim = render.render_view(scene, view, right, opts.supersample, with_prim=True,
+                                      texture=opts.texture)
     img = img * 255.0
     if opts.noise_std > 0:
       img = img + noise_rng.normal(0, opts.noise_std, img.shape)
@@ -193,7 +195,8 @@ def _default_workers() -> int:
 def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
              image_w: int | None = None, image_h: int | None = None, n_hmap: int | None = None,
              seed: int = 0, jitter_camera: bool = False, supersample: int = 2,
-             noise_std: float = 1.0, object_depth_m: float = 5.0, geometry: Any = None,
+             noise_std: float = 1.0, object_depth_m: float = 5.0, texture: float = 1.0,
+             geometry: Any = None,
              workers: int | None = None, progress: bool = True, overwrite: bool = False) -> str:
   """Renders a synthetic dataset into `out_dir` in the authors' layout; returns dataset.json's path.
 
@@ -207,6 +210,7 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
     supersample: sub-pixels per axis for anti-aliasing.
     noise_std: sensor noise std in 0..255 units (independent per camera).
     object_depth_m: see `render.visibility_mask`.
+    texture: amplitude of the procedural surface noise (1 = default, 0 = flat colours).
     geometry: a ConfigDict / dict with the configs/common.py geometry fields.
     workers: processes (default: all cores); 0 or 1 renders in this process.
   """
@@ -215,7 +219,7 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
     raise FileExistsError(f"{json_path} exists (pass overwrite=True / --overwrite)")
   g = resolve_geometry(geometry, image_w, image_h, n_hmap)
   opts = Options(g, int(seed), bool(jitter_camera), int(supersample), float(noise_std),
-                 float(object_depth_m))
+                 float(object_depth_m), float(texture))
   counts = {"train": int(num_train), "test": int(num_test)}
   for split in counts:
     for key in KEYS:
@@ -240,7 +244,7 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
   meta = dict(generator="sbevnet_jax.data.synthetic", geometry=g,
               options=dict(seed=opts.seed, jitter_camera=opts.jitter_camera,
                            supersample=opts.supersample, noise_std=opts.noise_std,
-                           object_depth_m=opts.object_depth_m),
+                           object_depth_m=opts.object_depth_m, texture=opts.texture),
               counts=counts, towns={"train": [t.name for t in sc.TRAIN_TOWNS],
                                     "test": [sc.TEST_TOWN.name]},
               seconds=round(time.time() - t0, 2), workers=workers)
@@ -280,7 +284,7 @@ def ensure_dataset(config: Any) -> str:
   path = config.data.dataset_json
   if not os.path.exists(path):
     if not config.data.get("generate_if_missing", False):
-      raise FileNotFoundError(
+      raise errors.InputFileError(
           f"{path} not found; render the synthetic dataset with `python -m "
           f"sbevnet_jax.data.synthetic --out {os.path.dirname(path) or '.'}` or set "
           "data.generate_if_missing=True")
@@ -288,7 +292,25 @@ def ensure_dataset(config: Any) -> str:
     opts.pop("out_dir", None)
     generate(os.path.dirname(path) or ".", geometry=config.geometry, **opts)
   check_geometry_matches(path, config.geometry)
+  check_options_match(path, dict(config.data.get("synthetic", {}) or {}))
   return path
+
+
+def check_options_match(dataset_json: str, options: Mapping) -> None:
+  """Raises ValueError when a synthetic dataset was rendered with other generator options
+  (seed, texture, noise_std, ...) than the config asks for (sample counts may differ)."""
+  meta_path = os.path.join(os.path.dirname(dataset_json), "synthetic.json")
+  if not os.path.exists(meta_path):
+    return
+  with open(meta_path) as fh:
+    rec = json.load(fh).get("options", {})
+  diff = {k: (rec[k], v) for k, v in options.items()
+          if k in rec and k not in ("workers", "progress") and rec[k] != v
+          and not (isinstance(v, (int, float)) and abs(float(rec[k]) - float(v)) < 1e-9)}
+  if diff:
+    raise ValueError(f"{dataset_json} was rendered with other generator options (dataset vs "
+                     f"config.data.synthetic: {diff}); regenerate it (--overwrite) or point "
+                     "config.data.dataset_json elsewhere")
 
 
 def check_geometry_matches(dataset_json: str, geometry_cfg: Any, tol: float = 1e-4) -> None:
@@ -302,5 +324,5 @@ def check_geometry_matches(dataset_json: str, geometry_cfg: Any, tol: float = 1e
   diff = {k: (rec[k], get(k)) for k in GEOMETRY_FIELDS
           if k != "max_disp" and get(k) is not None and abs(float(rec[k]) - float(get(k))) > tol * max(1.0, abs(float(rec[k])))}
   if diff:
-    raise ValueError(f"{dataset_json} was rendered for another geometry (dataset vs config: "
+    raise errors.ConfigError(f"{dataset_json} was rendered for another geometry (dataset vs config: "
                      f"{diff}); regenerate it (--overwrite) or change the config")
