@@ -1,0 +1,147 @@
+"""The model that ships with the repository (checkpoints/synthetic) still predicts what it
+predicted when it was shipped (examples/reference.npz), and predict.py runs on its examples.
+
+Both were written by `tools/ship_checkpoint.py` (docs/shipped_model.md). A change that silently
+breaks old checkpoints (a renamed parameter, a changed default in a config field, a moved
+sampling offset) changes the arg-max on the examples and fails here. Skipped, with the reason,
+only while the repository ships no checkpoint.
+
+Other locations (a smoke run shipped into a temporary folder while developing):
+  SBEVNET_SHIPPED_CHECKPOINT=DIR SBEVNET_SHIPPED_EXAMPLES=DIR python -m pytest tests/test_shipped_model.py
+The helpers (`load_reference`, `agreement`, `assert_layout_written`) are also used by
+tests/test_ship_checkpoint.py on a tiny model the tool ships into a temporary folder, so they
+are exercised (passing, and failing on perturbed weights) before a checkpoint ships.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import jax
+import numpy as np
+import pytest
+from PIL import Image
+
+from sbevnet_jax import checkpoints, predict_cli, predictor
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CHECKPOINT = os.environ.get("SBEVNET_SHIPPED_CHECKPOINT",
+                            os.path.join(ROOT, "checkpoints", "synthetic"))
+EXAMPLES = os.environ.get("SBEVNET_SHIPPED_EXAMPLES", os.path.join(ROOT, "examples"))
+MIN_AGREEMENT = 0.99           # share of BEV cells whose arg-max equals the reference
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def load_reference(examples: str) -> dict:
+  """reference.npz of `examples` as {name: (label uint8 [N, N], camera or None)}, in order."""
+  path = os.path.join(examples, "reference.npz")
+  assert os.path.exists(path), (
+      f"{path} is missing but the checkpoint is there: ship both with tools/ship_checkpoint.py "
+      "(docs/shipped_model.md)")
+  with np.load(path) as ref:
+    labels, names, cams = ref["label"], [str(n) for n in ref["names"]], ref["camera"]
+    info = json.loads(str(ref["info"]))
+  assert labels.ndim == 3 and labels.shape[0] == len(names) == len(cams) > 0, (
+      f"{path}: label {labels.shape}, {len(names)} names, {len(cams)} cameras")
+  return {"info": info, "examples": {
+      n: (labels[i], None if np.isnan(cams[i]).all() else cams[i]) for i, n in enumerate(names)}}
+
+
+def example_pair(examples: str, name: str) -> tuple[str, str]:
+  pair = (os.path.join(examples, "left", name), os.path.join(examples, "right", name))
+  for p in pair:
+    assert os.path.exists(p), f"{p}: listed in {examples}/reference.npz but missing"
+  return pair
+
+
+def agreement(checkpoint: str, examples: str, variables=None) -> dict[str, float]:
+  """{example name: share of BEV cells where the checkpoint's arg-max (through
+  `predictor.Predictor`, as predict.py) equals reference.npz}. `variables` replaces the
+  checkpoint's weights (a perturbed copy)."""
+  ref = load_reference(examples)["examples"]
+  config, restored = checkpoints.restore_for_inference(checkpoint)
+  pred = predictor.Predictor(config, restored if variables is None else variables)
+  out = {}
+  for name, (want, cam) in ref.items():
+    left, right = (predict_cli.load_rgb(p) for p in example_pair(examples, name))
+    got = pred(left, right, cam).label
+    assert got.shape == want.shape, (
+        f"{checkpoint}: predicts a {got.shape} BEV grid for {name}, reference.npz has {want.shape}")
+    out[name] = float(np.mean(got == want))
+  return out
+
+
+def run_predict_py(checkpoint: str, examples: str, out_dir: str, timeout: float = 600):
+  """`python predict.py` on the first example pair in a fresh interpreter (cwd: the repository
+  root); returns (the finished process, the pair's name, its reference label)."""
+  ref = load_reference(examples)["examples"]
+  name, (want, cam) = next(iter(ref.items()))
+  left, right = example_pair(examples, name)
+  cmd = [sys.executable, "predict.py", "--checkpoint", checkpoint, "--left", left, "--right",
+         right, "--out", out_dir]
+  if cam is not None:
+    cmd += ["--camera", ",".join(repr(float(v)) for v in cam)]
+  proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+  return proc, name, want
+
+
+def assert_layout_written(out_dir: str, name: str, want: np.ndarray) -> None:
+  """predict.py wrote NAME_layout.png (a picture) and NAME_ids.png agreeing with the reference
+  `want` on at least MIN_AGREEMENT of the cells."""
+  stem = os.path.splitext(name)[0]
+  layout = os.path.join(out_dir, f"{stem}_layout.png")
+  assert os.path.exists(layout), f"predict.py wrote no {layout}"
+  pic = np.asarray(Image.open(layout))
+  assert pic.ndim == 3 and pic.shape[0] == predict_cli.LAYOUT_HEIGHT and pic.std() > 0
+  ids = cv2.imread(os.path.join(out_dir, f"{stem}_ids.png"), cv2.IMREAD_UNCHANGED).T  # [Y, X]
+  assert ids.shape == want.shape
+  assert np.mean(ids == want) >= MIN_AGREEMENT
+
+
+def reset_batch_stats(variables):
+  """The variables with every BatchNorm statistic at its initial value (mean 0, var 1): what a
+  loader that silently dropped them would run."""
+  def reset(path, x):
+    return jax.numpy.ones_like(x) if jax.tree_util.keystr(path).endswith("['var']") \
+        else jax.numpy.zeros_like(x)
+  return dict(variables, batch_stats=jax.tree_util.tree_map_with_path(
+      reset, variables["batch_stats"]))
+
+
+# ----------------------------------------------------------------------------- the tests
+
+needs_shipped = pytest.mark.skipif(
+    not os.path.isdir(CHECKPOINT),
+    reason=f"no shipped checkpoint at {CHECKPOINT} yet (ship one with tools/ship_checkpoint.py, "
+           "docs/shipped_model.md)")
+
+
+@needs_shipped
+def test_the_shipped_model_still_predicts_its_reference():
+  ref = load_reference(EXAMPLES)
+  for name, (want, _) in ref["examples"].items():
+    assert len(np.unique(want)) > 1, f"reference.npz: {name} is one class: a degenerate model"
+  agree = agreement(CHECKPOINT, EXAMPLES)
+  bad = {n: a for n, a in agree.items() if a < MIN_AGREEMENT}
+  assert not bad, (f"{CHECKPOINT} no longer predicts examples/reference.npz: arg-max agreement "
+                   f"{bad} (need {MIN_AGREEMENT:.0%} of the cells); the code changed what an old "
+                   "checkpoint computes")
+
+
+@needs_shipped
+def test_the_reference_notices_a_model_run_without_its_batchnorm_statistics():
+  _, variables = checkpoints.restore_for_inference(CHECKPOINT)
+  agree = agreement(CHECKPOINT, EXAMPLES, reset_batch_stats(variables))
+  assert min(agree.values()) < MIN_AGREEMENT, agree
+
+
+@needs_shipped
+def test_predict_py_writes_the_layout_of_a_shipped_example(tmp_path):
+  out = str(tmp_path / "predict")
+  proc, name, want = run_predict_py(CHECKPOINT, EXAMPLES, out)
+  assert proc.returncode == 0, f"predict.py exited {proc.returncode}:\n{proc.stderr[-3000:]}"
+  assert "1 frame in" in proc.stdout, proc.stdout[-2000:]
+  assert_layout_written(out, name, want)
