@@ -29,11 +29,11 @@ import jax
 import jax.numpy as jnp
 from absl import flags
 
-from sbevnet_jax import checkpoints, cli, geometry, inference, models, xla_flags
+from sbevnet_jax import checkpoints, cli, errors, geometry, inference, models, xla_flags
 
 FORMAT = "sbevnet-jax exported predict function"
 FORMAT_VERSION = 1
-INPUT_NAMES = ("left", "right", "ipm_rgb", "ipm_m", "cam")
+INPUT_NAMES = models.INPUT_KEYS          # ("left", "right", "ipm_rgb", "ipm_m", "cam")
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
 DEFAULT_PLATFORMS = ("cpu", "cuda")
 BATCH_SYMBOL = "B"
@@ -51,7 +51,7 @@ _MEANING = {
 }
 
 
-class ExportError(ValueError):
+class ExportError(errors.UserInputError):
   """An export that cannot be made; the message names the flag or field and its value."""
 
 
@@ -101,9 +101,7 @@ def export_predict(config, variables, *, batch: int | None = None,
 
 
 def _reads(spec: models.ModelSpec) -> dict[str, bool]:
-  return {"left": spec.uses_stereo or spec.uses_feat_ipm, "right": spec.uses_stereo,
-          "ipm_rgb": spec.uses_rgb_ipm, "ipm_m": spec.uses_feat_ipm,
-          "cam": spec.uses_stereo and not spec.fixed_cam}
+  return {name: name in spec.input_keys for name in INPUT_NAMES}
 
 
 def _shape_json(shape) -> list:
