@@ -12,11 +12,9 @@ The camera is the checkpoint's unless --camera (f,cx,cy,tx in the given images' 
 orientation), NAME_layout.png (colourised top view + legend), NAME_panel.png, and for a folder
 sequence.gif. See docs/predict.md; the runner is sbevnet_jax/predict_cli.py.
 """
-import sys
-
 from absl import app, flags, logging
 
-from sbevnet_jax import cameras, cli, predict_cli
+from sbevnet_jax import cli, predict_cli
 
 # Own FlagValues: this module imports next to evaluate.py (which defines --out and --step too).
 FLAGS = flags.FlagValues()
@@ -67,14 +65,13 @@ def main(argv):
   if not (flags.FLAGS.is_parsed() and flags.FLAGS["verbosity"].present):
     logging.set_verbosity(logging.ERROR)          # Orbax logs every restore
   pairs, folder = pairs_from_flags()
-  try:
-    rep = predict_cli.run(FLAGS.checkpoint, pairs, FLAGS.out, camera=FLAGS.camera,
-                          calib=FLAGS.calib, camera_height=FLAGS.camera_height,
-                          pitch_deg=FLAGS.pitch, ipm=FLAGS.ipm, resize=FLAGS.resize,
-                          step=FLAGS.step, gif=folder, gif_fps=FLAGS.gif_fps,
-                          save_probs=FLAGS.save_probs)
-  except cameras.CameraError as e:
-    sys.exit(f"refused: {e}")
+  # A bad checkpoint, camera, calibration file or image pair raises an errors.UserInputError
+  # before any work starts; cli.run prints it as one message and exits 2.
+  rep = predict_cli.run(FLAGS.checkpoint, pairs, FLAGS.out, camera=FLAGS.camera,
+                        calib=FLAGS.calib, camera_height=FLAGS.camera_height,
+                        pitch_deg=FLAGS.pitch, ipm=FLAGS.ipm, resize=FLAGS.resize,
+                        step=FLAGS.step, gif=folder, gif_fps=FLAGS.gif_fps,
+                        save_probs=FLAGS.save_probs)
   if rep["frames"] > 1:
     print(f"{rep['frames']} frames in {rep['seconds']:.2f} s: {rep['frames_per_s']:.2f} frames/s "
           f"after the first frame ({rep['first_frame_s']:.2f} s, compilation included); "

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from sbevnet_jax import geometry
+from sbevnet_jax import errors, geometry
 
 # Camera-mismatch warning thresholds against the checkpoint's training camera.
 REL_TOLERANCES = {"focal length": 0.10, "baseline": 0.10, "height": 0.10}   # relative
@@ -38,7 +38,7 @@ MIN_VISIBLE_FRACTION = 0.05          # warn when fewer BEV cells than this are i
 MAX_PITCH_DEG = 45.0                 # refused at or beyond
 
 
-class CameraError(ValueError):
+class CameraError(errors.UserInputError):
   """The camera cannot be used with this checkpoint (the message says why and by how much)."""
 
 
@@ -71,26 +71,44 @@ def parse_camera(text: str) -> geometry.Camera:
   try:
     vals = [float(p) for p in parts]
   except ValueError:
-    raise ValueError(f"--camera {text!r}: expected four numbers f,cx,cy,tx") from None
+    raise CameraError(f"--camera {text!r}: expected four numbers f,cx,cy,tx") from None
   if len(vals) != 4:
-    raise ValueError(f"--camera {text!r}: expected four numbers f,cx,cy,tx, got {len(vals)}")
+    raise CameraError(f"--camera {text!r}: expected four numbers f,cx,cy,tx, got {len(vals)}")
   return geometry.Camera(*vals)
 
 
+CALIB_KEYS = ("P2", "P3", "P_rect_02", "P_rect_03")   # the rows a stereo camera is read from
+
+
 def read_calib_entries(path: str) -> dict[str, list[float]]:
-  """`key: numbers` lines of a KITTI-style calibration file (non-numeric lines are skipped)."""
+  """`key: numbers` lines of a KITTI-style calibration file. Lines of other keys whose values
+  are not numbers are skipped (e.g. 'calib_time: 09-Jan-2012 13:57:47'); a projection row
+  (`CALIB_KEYS`) that does not parse is a CameraError naming the line."""
   if not os.path.exists(path):
-    raise FileNotFoundError(f"{path}: calibration file not found")
+    raise errors.InputFileError(f"{path}: calibration file not found")
+  try:
+    with open(path, encoding="utf-8") as f:
+      lines = f.readlines()
+  except UnicodeDecodeError:
+    raise CameraError(f"{path}: not a text calibration file (expected lines like "
+                      "'P2: <12 numbers>')") from None
+  except OSError as e:
+    raise CameraError(f"{path}: calibration file cannot be read ({e.strerror or e})") from None
   out = {}
-  with open(path) as f:
-    for line in f:
-      key, sep, rest = line.partition(":")
-      if not sep:
-        continue
-      try:
-        out[key.strip()] = [float(v) for v in rest.split()]
-      except ValueError:
-        continue                                  # e.g. 'calib_time: 09-Jan-2012 13:57:47'
+  for lineno, line in enumerate(lines, 1):
+    key, sep, rest = line.partition(":")
+    if not sep:
+      continue
+    key = key.strip()
+    try:
+      out[key] = [float(v) for v in rest.split()]
+    except ValueError:
+      if key in CALIB_KEYS:
+        raise CameraError(f"{path}, line {lineno}: {key} has values that are not numbers "
+                          f"({rest.strip()[:80]!r}); expected 12 numbers") from None
+      continue
+    if key in CALIB_KEYS and not all(math.isfinite(v) for v in out[key]):
+      raise CameraError(f"{path}, line {lineno}: {key} holds non-finite values")
   return out
 
 
@@ -100,33 +118,34 @@ def _calib_matrix(entries: dict, names: Sequence[str], path: str) -> np.ndarray:
     if name in entries:
       vals = entries[name]
       if len(vals) != 12:
-        raise ValueError(f"{path}: {name} has {len(vals)} values, a 3x4 projection matrix needs 12")
+        raise CameraError(f"{path}: {name} has {len(vals)} values, a 3x4 projection matrix "
+                          "needs 12")
       return np.asarray(vals, np.float64).reshape(3, 4)
-  raise ValueError(f"{path}: no {' / '.join(names)} line (a KITTI calibration file has "
-                   f"'P2: <12 numbers>' and 'P3: <12 numbers>'); found {sorted(entries)}")
+  raise CameraError(f"{path}: no {' / '.join(names)} line (a KITTI calibration file has "
+                    f"'P2: <12 numbers>' and 'P3: <12 numbers>'); found {sorted(entries)}")
 
 
 def read_kitti_calib(path: str) -> geometry.Camera:
   """Rectified stereo camera from a KITTI calibration file (object `P2`/`P3`, or raw
   `P_rect_02`/`P_rect_03`): f = P2[0,0], cx = P2[0,2], cy = P2[1,2]; each camera's x offset
   is (P[0,3] - cx P[2,3]) / f (P = K [I | t]), and tx = offset(P2) - offset(P3) > 0 (the right
-  camera is to the right). Raises ValueError naming the file and the field."""
+  camera is to the right). Raises CameraError naming the file and the field."""
   entries = read_calib_entries(path)
   p2 = _calib_matrix(entries, ("P2", "P_rect_02"), path)
   p3 = _calib_matrix(entries, ("P3", "P_rect_03"), path)
   f, cx, cy = p2[0, 0], p2[0, 2], p2[1, 2]
   if not f > 0:
-    raise ValueError(f"{path}: P2[0,0] = {f} is not a positive focal length")
+    raise CameraError(f"{path}: P2[0,0] = {f} is not a positive focal length")
   if abs(p2[1, 1] - f) > 1e-3 * f:
-    raise ValueError(f"{path}: P2 has fx = {f} and fy = {p2[1, 1]}; the network needs square "
+    raise CameraError(f"{path}: P2 has fx = {f} and fy = {p2[1, 1]}; the network needs square "
                      "pixels (fx = fy)")
   if not np.allclose(p3[:, :3], p2[:, :3], rtol=1e-4, atol=1e-6):
-    raise ValueError(f"{path}: P2 and P3 have different intrinsics; the pair is not rectified")
+    raise CameraError(f"{path}: P2 and P3 have different intrinsics; the pair is not rectified")
   off2 = (p2[0, 3] - cx * p2[2, 3]) / f
   off3 = (p3[0, 3] - cx * p3[2, 3]) / f
   tx = off2 - off3
   if not tx > 0:
-    raise ValueError(f"{path}: P3 is not to the right of P2 (baseline {tx:.4f} m from P2[0,3] = "
+    raise CameraError(f"{path}: P3 is not to the right of P2 (baseline {tx:.4f} m from P2[0,3] = "
                      f"{p2[0, 3]}, P3[0,3] = {p3[0, 3]})")
   return geometry.Camera(float(f), float(cx), float(cy), float(tx))
 
@@ -137,7 +156,7 @@ def spec_from_args(config, *, camera: str | None = None, calib: str | None = Non
   the checkpoint's; `--camera_height` / `--pitch` override the height (default: the
   checkpoint's geometry.camera_height) and the pitch (default 0, level)."""
   if camera and calib:
-    raise ValueError("give either --camera f,cx,cy,tx or --calib FILE, not both")
+    raise CameraError("give either --camera f,cx,cy,tx or --calib FILE, not both")
   base = spec_from_config(config)
   height = base.height if camera_height is None else float(camera_height)
   if camera:
@@ -167,15 +186,40 @@ def validate_spec(spec: CameraSpec) -> None:
 
 
 def camera_at_input(spec: CameraSpec, in_w: int, in_h: int) -> geometry.Camera:
-  """The spec's camera in the pixels of a (in_w, in_h) input image."""
+  """The spec's camera in the pixels of a (in_w, in_h) input image; refuses a principal point
+  outside that image."""
   if spec.size is None or tuple(spec.size) == (in_w, in_h):
-    return spec.camera
-  w, h = spec.size
-  if not math.isclose(in_w / in_h, w / h, rel_tol=1e-3):
-    raise CameraError(
-        f"the images are {in_w}x{in_h} but the camera ({spec.source}) is stated for {w}x{h}, "
-        "another aspect ratio; give this camera with --camera f,cx,cy,tx or --calib FILE")
-  return spec.camera.scaled(in_w / w, in_h / h)
+    cam = spec.camera
+  else:
+    w, h = spec.size
+    if not math.isclose(in_w / in_h, w / h, rel_tol=1e-3):
+      raise CameraError(
+          f"the images are {in_w}x{in_h} but the camera ({spec.source}) is stated for {w}x{h}, "
+          "another aspect ratio; give this camera with --camera f,cx,cy,tx or --calib FILE")
+    cam = spec.camera.scaled(in_w / w, in_h / h)
+  if not (0 <= cam.cx <= in_w and 0 <= cam.cy <= in_h):
+    raise CameraError(f"camera ({spec.source}): principal point (cx, cy) = ({cam.cx:g}, "
+                      f"{cam.cy:g}) px lies outside the {in_w}x{in_h} images (cx must be in "
+                      f"[0, {in_w}], cy in [0, {in_h}]); the intrinsics are in the given images' "
+                      "pixels")
+  return cam
+
+
+def ipm_homography(cam: geometry.Camera, grid: geometry.BEVGrid, spec: CameraSpec,
+                   fy: float | None = None) -> np.ndarray:
+  """`geometry.ground_homography` of this camera, refused (CameraError) when it is not
+  finite or singular (a degenerate camera: the ground cannot be warped to the BEV grid)."""
+  try:
+    with np.errstate(all="ignore"):
+      m = geometry.ground_homography(cam, grid, spec.height, pitch_deg=spec.pitch_deg, fy=fy)
+    problem = geometry.homography_problem(m)
+  except np.linalg.LinAlgError as e:
+    problem = f"cannot be computed ({e})"
+  if problem:
+    raise CameraError(f"camera ({spec.source}: f={cam.f:g} cx={cam.cx:g} cy={cam.cy:g} px, "
+                      f"height {spec.height:g} m, pitch {spec.pitch_deg:g} deg): its IPM ground "
+                      f"homography {problem}")
+  return m
 
 
 # ----------------------------------------------------------------------------- what it sees

@@ -16,21 +16,44 @@ Atomicity: Orbax writes a step into a `<step>.orbax-checkpoint-tmp-*` folder and
 when every item is complete, so a process killed during a save leaves only a temporary folder
 that is ignored (and removed when the next manager opens the directory); the previous step
 stays the latest good one.
+
+Faults (docs/reliability.md): every read of a run directory turns a missing, empty, truncated
+or foreign one into an `errors.CheckpointError` naming the path (`load_config`, `restore`,
+`restore_variables`). Training resumes with `restore_latest_good`: the newest step that
+restores; a step that does not is moved to `<run_dir>/corrupt_checkpoints/<step>` with a
+warning naming it, and the next older one is tried (all unreadable: a CheckpointError, never
+a silent restart from scratch). A save that fails (disk full, ...) raises
+`errors.CheckpointSaveError` naming the previous, intact step. `SBEVNET_FAULT` and
+`save_hook` inject faults for the tests (`fault_point`).
 """
 from __future__ import annotations
 
+import contextlib
+import errno
+import glob
 import json
+import logging as std_logging
 import os
-from typing import Any, Mapping
+import shutil
+import signal
+import time
+from typing import Any, Callable, Mapping
+
+from absl import logging
 
 import jax
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
+from sbevnet_jax import errors
+
 CONFIG_FILE = "config.json"
 CKPT_SUBDIR = "checkpoints"
 ITEMS = ("variables", "train", "meta")
+CORRUPT_SUBDIR = "corrupt_checkpoints"   # unreadable steps that resume moved aside
+CONFIG_SECTIONS = ("data", "geometry", "model", "optim", "train", "eval")
+_READ_ERRORS = (ValueError, KeyError, OSError)   # what Orbax / tensorstore raise on bad files
 
 
 # ----------------------------------------------------------------------------- run dirs
@@ -65,14 +88,74 @@ def save_config(run_dir: str, config: ml_collections.ConfigDict) -> str:
 
 
 def load_config(run_dir: str) -> ml_collections.ConfigDict:
-  """The resolved config saved in `run_dir/config.json` (JSON lists turned back into tuples)."""
+  """The resolved config saved in `run_dir/config.json` (JSON lists turned back into tuples).
+
+  A missing directory or config.json, an empty, truncated or unparsable file, or a JSON file
+  that is not a config of this project raise `errors.CheckpointError` naming the path."""
+  if not os.path.exists(run_dir):
+    raise errors.CheckpointNotFoundError(f"{run_dir}: no such run directory")
+  if not os.path.isdir(run_dir):
+    raise errors.CheckpointError(f"{run_dir}: not a directory (a run directory holds "
+                                 f"{CONFIG_FILE} and {CKPT_SUBDIR}/)")
   path = os.path.join(run_dir, CONFIG_FILE)
   if not os.path.exists(path):
-    raise FileNotFoundError(f"{path}: no config.json; is {run_dir!r} a run directory written "
-                            "by train.py or checkpoints.save_for_inference?")
-  with open(path) as f:
-    raw = json.load(f)
+    raise errors.CheckpointNotFoundError(
+        f"{path}: no config.json; is {run_dir!r} a run directory written by train.py or "
+        "checkpoints.save_for_inference?")
+  try:
+    with open(path, "rb") as f:
+      text = f.read()
+  except OSError as e:
+    raise errors.CheckpointError(f"{path}: cannot be read ({e.strerror or e})") from e
+  if not text.strip():
+    raise errors.CheckpointError(f"{path}: the file is empty (truncated by a crash or a full "
+                                 "disk?); restore it or train again into a new run directory")
+  try:
+    raw = json.loads(text.decode("utf-8"))
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise errors.CheckpointError(f"{path}: not valid JSON ({e}); the file is truncated or "
+                                 "corrupt") from e
+  missing = [k for k in CONFIG_SECTIONS if not isinstance(raw, dict) or
+             not isinstance(raw.get(k), dict)]
+  if missing:
+    raise errors.CheckpointError(f"{path}: not a config of this project (no section(s) "
+                                 f"{', '.join(missing)}); is {run_dir!r} a run directory of "
+                                 "sbevnet-jax?")
   return ml_collections.ConfigDict(_lists_to_tuples(raw))
+
+
+def step_dir(run_dir: str, step: int) -> str:
+  return os.path.join(checkpoint_dir(run_dir), str(int(step)))
+
+
+def _short(e: BaseException, limit: int = 400) -> str:
+  text = " ".join(f"{type(e).__name__}: {e}".split())
+  return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def read_error(path: str, e: BaseException, hint: str = "") -> errors.CheckpointError:
+  """A CheckpointError for a step Orbax could not read (the reason on one line)."""
+  return errors.CheckpointError(f"checkpoint {path} cannot be read (truncated, corrupt or "
+                                f"not written by this project): {_short(e)}{hint}")
+
+
+class _DropOrbaxLogs(std_logging.Filter):
+  def filter(self, record):
+    return record.levelno >= std_logging.CRITICAL or "orbax" not in record.pathname
+
+
+@contextlib.contextmanager
+def quiet_orbax():
+  """Drops Orbax's own log lines (below CRITICAL) while we read a checkpoint: its warnings
+  about read-only managers and its errors about a file it cannot parse. A failure becomes
+  one `errors.CheckpointError` that carries the reason; the rest is noise on stderr."""
+  f = _DropOrbaxLogs()
+  logger = std_logging.getLogger("absl")
+  logger.addFilter(f)
+  try:
+    yield
+  finally:
+    logger.removeFilter(f)
 
 
 # ----------------------------------------------------------------------------- managers
@@ -87,25 +170,111 @@ def make_manager(run_dir: str, *, keep: int | None = None,
   return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options, item_names=ITEMS)
 
 
+# ----------------------------------------------------------------------------- faults
+
+FAULT_ENV = "SBEVNET_FAULT"
+save_hook: Callable[[int], None] | None = None   # tests: called with the step before each save
+
+
+def fault_point(point: str, step: int) -> None:
+  """Test-only fault injection at `point` of saving `step`, from `SBEVNET_FAULT`:
+
+    kill_during_save:STEP[:DELAY_S]   SIGKILL this process DELAY_S (default 0) seconds after
+                                      the save of STEP started (its write still in flight)
+    sleep_during_save:STEP:SECONDS    sleep there (a window for an outside kill)
+
+  Unset (always, outside tests): nothing happens."""
+  spec = os.environ.get(FAULT_ENV, "")
+  if not spec:
+    return
+  kind, _, rest = spec.partition(":")
+  args = rest.split(":") if rest else []
+  if point != "during_save" or not args or int(args[0]) != int(step):
+    return
+  delay = float(args[1]) if len(args) > 1 else 0.0
+  if kind == "kill_during_save":
+    time.sleep(delay)
+    logging.flush()
+    os.kill(os.getpid(), signal.SIGKILL)
+  elif kind == "sleep_during_save":
+    time.sleep(delay)
+
+
+def _is_disk_error(e: BaseException) -> bool:
+  text = str(e)
+  return (isinstance(e, OSError) or "No space left on device" in text
+          or "Disk quota exceeded" in text or "ENOSPC" in text)
+
+
+def save_failed(mngr: ocp.CheckpointManager, step: int | None,
+                e: BaseException) -> errors.CheckpointSaveError:
+  """The error for a failed save of `step`: names it, the reason and the previous step (which
+  is intact: Orbax commits a step by renaming its temporary folder, and deletes old steps
+  only after a commit). The failed step's temporary folders are removed (disk space)."""
+  root = str(mngr.directory)
+  if step is not None:
+    for tmp in glob.glob(os.path.join(root, f"{int(step)}.orbax-checkpoint-tmp-*")):
+      shutil.rmtree(tmp, ignore_errors=True)
+  try:
+    good = [s for s in mngr.all_steps(read=True) if s != step]
+  except Exception:  # noqa: BLE001  (listing a directory on a failing disk: report without it)
+    good = []
+  reason = (f"[Errno {e.errno}] {e.strerror}" if isinstance(e, OSError) and e.strerror
+            else _short(e))
+  full = isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT) or \
+      "No space left" in str(e)
+  prev = (f"the previous checkpoint, step {max(good)}, is intact; " if good
+          else "no earlier checkpoint exists; ")
+  what = "free some disk space (or lower --config.train.keep_checkpoints)" if full \
+      else "fix the cause"
+  at = f"step {step}" if step is not None else "a checkpoint"
+  return errors.CheckpointSaveError(
+      f"saving {at} to {root} failed: {reason}; {prev}{what} and rerun the same command to "
+      "resume from it")
+
+
 def save(mngr: ocp.CheckpointManager, step: int, *, variables: Mapping, train: Mapping | None,
          meta: Mapping) -> bool:
-  """Starts an asynchronous save of one step; `mngr.wait_until_finished()` completes it."""
+  """Starts an asynchronous save of one step; `wait(mngr)` (or the next save) completes it.
+  A failure that is the disk's (OSError, 'No space left on device') raises
+  `errors.CheckpointSaveError` (`save_failed`)."""
+  step = int(step)
   items = dict(variables=ocp.args.StandardSave(dict(variables)),
-               meta=ocp.args.JsonSave(dict(meta, step=int(step))))
+               meta=ocp.args.JsonSave(dict(meta, step=step)))
   if train is not None:
     items["train"] = ocp.args.StandardSave(dict(train))
-  return mngr.save(int(step), args=ocp.args.Composite(**items), force=True)
+  try:
+    if save_hook is not None:
+      save_hook(step)
+    ok = mngr.save(step, args=ocp.args.Composite(**items), force=True)
+  except Exception as e:  # noqa: BLE001  (re-raised unless it is the disk's)
+    if _is_disk_error(e):
+      raise save_failed(mngr, step, e) from e
+    raise
+  fault_point("during_save", step)
+  return ok
+
+
+def wait(mngr: ocp.CheckpointManager, step: int | None = None) -> None:
+  """`mngr.wait_until_finished()`, a failed background write as `save_failed`."""
+  try:
+    mngr.wait_until_finished()
+  except Exception as e:  # noqa: BLE001  (re-raised unless it is the disk's)
+    if _is_disk_error(e):
+      raise save_failed(mngr, step, e) from e
+    raise
 
 
 def latest_step(run_dir: str) -> int | None:
   """The newest complete step in `run_dir/checkpoints` (None if there is none)."""
   if not os.path.isdir(checkpoint_dir(run_dir)):
     return None
-  mngr = make_manager(run_dir, read_only=True)
-  try:
-    return mngr.latest_step()
-  finally:
-    mngr.close()
+  with quiet_orbax():
+    mngr = make_manager(run_dir, read_only=True)
+    try:
+      return mngr.latest_step()
+    finally:
+      mngr.close()
 
 
 def _abstract(template: Any) -> Any:
@@ -114,47 +283,149 @@ def _abstract(template: Any) -> Any:
 
 def restore(mngr: ocp.CheckpointManager, step: int, *, variables: Any,
             train: Any) -> tuple[Any, Any, dict]:
-  """Restores one training step onto the structure, shapes and shardings of the templates."""
+  """Restores one training step onto the structure, shapes and shardings of the templates;
+  a step that cannot be read raises `errors.CheckpointError` naming its folder."""
   args = ocp.args.Composite(variables=ocp.args.StandardRestore(_abstract(variables)),
                             train=ocp.args.StandardRestore(_abstract(train)),
                             meta=ocp.args.JsonRestore())
-  out = mngr.restore(int(step), args=args)
-  return out["variables"], out["train"], dict(out["meta"])
+  try:
+    with quiet_orbax():
+      out = mngr.restore(int(step), args=args)
+    meta = out["meta"]
+    if not isinstance(meta, Mapping):
+      raise ValueError(f"meta item is {type(meta).__name__}, not a JSON object")
+  except _READ_ERRORS as e:
+    raise read_error(os.path.join(str(mngr.directory), str(int(step))), e) from e
+  return out["variables"], out["train"], dict(meta)
+
+
+def quarantine(run_dir: str, step: int) -> str:
+  """Moves the unreadable `step` out of `run_dir/checkpoints` into
+  `run_dir/corrupt_checkpoints/<step>[.N]`; returns where it went."""
+  dest_root = os.path.join(run_dir, CORRUPT_SUBDIR)
+  os.makedirs(dest_root, exist_ok=True)
+  dest, k = os.path.join(dest_root, str(int(step))), 1
+  while os.path.exists(dest):
+    dest, k = os.path.join(dest_root, f"{int(step)}.{k}"), k + 1
+  os.replace(step_dir(run_dir, step), dest)
+  return dest
+
+
+def restore_latest_good(mngr: ocp.CheckpointManager, run_dir: str, *, variables: Any,
+                        train: Any, move_bad: bool = True,
+                        log: Callable[[str], None] = logging.warning):
+  """Resume: the newest step of `mngr` that restores, as (step, variables, train, meta), or
+  None when there is no step at all.
+
+  A step that does not restore (truncated, corrupt) is reported with `log` (naming it and the
+  reason), moved aside (`quarantine`, when `move_bad`) and the next older step is tried. When
+  every step is unreadable, or an earlier resume moved steps aside and none is left, raises
+  `errors.CheckpointError`: a run is never silently restarted from scratch."""
+  steps = sorted(mngr.all_steps(), reverse=True)
+  bad = []
+  for step in steps:
+    try:
+      v, t, meta = restore(mngr, step, variables=variables, train=train)
+    except errors.CheckpointError as e:
+      where = quarantine(run_dir, step) if move_bad else step_dir(run_dir, step)
+      bad.append(f"step {step} ({where})")
+      older = [s for s in steps if s < step]
+      log(f"{e}; moved it to {where}; "
+          + (f"falling back to step {older[0]}" if older else "no older step is left"))
+      continue
+    if bad:
+      mngr.reload()
+    return step, v, t, meta
+  if bad:
+    mngr.reload()
+    raise errors.CheckpointError(
+        f"no checkpoint of {checkpoint_dir(run_dir)} can be read (moved aside: "
+        f"{', '.join(bad)}); to train from scratch, remove {run_dir} or pick another --workdir")
+  moved = os.path.join(run_dir, CORRUPT_SUBDIR)
+  if os.path.isdir(moved) and os.listdir(moved):
+    raise errors.CheckpointError(
+        f"{checkpoint_dir(run_dir)} holds no checkpoint but {moved} holds unreadable ones an "
+        f"earlier resume moved aside ({', '.join(sorted(os.listdir(moved)))}); to train from "
+        f"scratch, remove {moved} (or {run_dir})")
+  return None
 
 
 # ----------------------------------------------------------------------------- inference
 
 
-def _resolve_step(run_dir: str, step: int | None) -> int:
+def _resolve_step(run_dir: str, step: int | None) -> tuple[int, list[int]]:
   ckpt = checkpoint_dir(run_dir)
+  if not os.path.isdir(run_dir):
+    raise errors.CheckpointNotFoundError(f"{run_dir}: no such run directory")
   latest = latest_step(run_dir)
   if latest is None:
-    raise FileNotFoundError(f"{ckpt}: no complete checkpoint (a run killed before its first "
-                            "save, or not a run directory)")
-  return latest if step is None else int(step)
+    raise errors.CheckpointNotFoundError(
+        f"{ckpt}: no complete checkpoint (a run killed before its first save, or not a run "
+        "directory)")
+  with quiet_orbax():
+    mngr = make_manager(run_dir, read_only=True)
+    try:
+      steps = sorted(mngr.all_steps())
+    finally:
+      mngr.close()
+  if step is not None and int(step) not in steps:
+    raise errors.CheckpointError(f"{ckpt}: no step {step} (steps saved: {steps})")
+  return (latest if step is None else int(step)), steps
 
 
 def restore_variables(run_dir: str, step: int | None = None) -> tuple[dict, int]:
   """{'params', 'batch_stats'} of a step (default latest) as host numpy arrays, and the step.
 
   Reads the array metadata first, so a checkpoint written on any device topology (GPU, several
-  hosts) restores on a single CPU.
+  hosts) restores on a single CPU. A step that cannot be read (truncated, corrupt, foreign)
+  raises `errors.CheckpointError` naming its folder and the other steps there.
   """
-  step = _resolve_step(run_dir, step)
+  step, steps = _resolve_step(run_dir, step)
   path = os.path.join(checkpoint_dir(run_dir), str(step), "variables")
-  meta = ocp.PyTreeCheckpointer().metadata(path)
-  tree = getattr(meta, "item_metadata", meta)
-  tree = getattr(tree, "tree", tree)
-  restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
-  mngr = make_manager(run_dir, read_only=True)
+  others = [s for s in steps if s != step]
+  hint = f"; other steps there: {others} (pass --step N)" if others else ""
+  if not os.path.isdir(path):
+    raise errors.CheckpointError(f"checkpoint {os.path.dirname(path)} has no 'variables' item "
+                                 f"(not written by this project?){hint}")
   try:
-    out = mngr.restore(step, args=ocp.args.Composite(
-        variables=ocp.args.PyTreeRestore(restore_args=restore_args)))
-  finally:
-    mngr.close()
+    with quiet_orbax():
+      meta = ocp.PyTreeCheckpointer().metadata(path)
+    tree = getattr(meta, "item_metadata", meta)
+    tree = getattr(tree, "tree", tree)
+    restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
+    with quiet_orbax():
+      mngr = make_manager(run_dir, read_only=True)
+      try:
+        out = mngr.restore(step, args=ocp.args.Composite(
+            variables=ocp.args.PyTreeRestore(restore_args=restore_args)))
+      finally:
+        mngr.close()
+  except _READ_ERRORS as e:
+    raise read_error(os.path.dirname(path), e, hint) from e
   variables = dict(out["variables"])
+  if not isinstance(variables.get("params"), Mapping):
+    raise errors.CheckpointError(f"checkpoint {os.path.dirname(path)}: its variables hold no "
+                                 f"'params' (keys {sorted(variables)}); not a checkpoint of "
+                                 "this project")
   variables.setdefault("batch_stats", {})
   return variables, step
+
+
+def check_structure(got: Any, want: Any, where: str, hint: str = "") -> None:
+  """Raises `errors.CheckpointError` when the arrays of `got` do not have the paths and shapes
+  of `want` (e.g. `models.variable_shapes(model)`), naming the first differences."""
+  shapes = lambda t: {jax.tree_util.keystr(k): tuple(np.shape(v)) for k, v in
+                      jax.tree_util.tree_flatten_with_path(t)[0]}
+  a, b = shapes(got), shapes(want)
+  if a != b:
+    missing = sorted(set(b) - set(a))[:3]
+    extra = sorted(set(a) - set(b))[:3]
+    wrong = [f"{k}: {a[k]} vs {b[k]}" for k in sorted(set(a) & set(b)) if a[k] != b[k]][:3]
+    parts = ([f"missing {missing}"] if missing else []) + ([f"unexpected {extra}"] if extra
+                                                           else []) + \
+        ([f"shapes (checkpoint vs model) {wrong}"] if wrong else [])
+    raise errors.CheckpointError(f"{where}: its variables do not fit this model "
+                                 f"({'; '.join(parts)}){hint}")
 
 
 def save_for_inference(run_dir: str, config: ml_collections.ConfigDict, variables: Mapping,
@@ -165,7 +436,8 @@ def save_for_inference(run_dir: str, config: ml_collections.ConfigDict, variable
   """
   missing = {"params", "batch_stats"} - set(variables)
   if missing:
-    raise ValueError(f"save_for_inference({run_dir!r}): variables lack {sorted(missing)}; "
+    raise errors.CheckpointError(
+        f"save_for_inference({run_dir!r}): variables lack {sorted(missing)}; "
                      "expected {'params': ..., 'batch_stats': ...}")
   save_config(run_dir, config)
   host = jax.tree.map(np.asarray, {"params": variables["params"],
@@ -173,7 +445,7 @@ def save_for_inference(run_dir: str, config: ml_collections.ConfigDict, variable
   mngr = make_manager(run_dir)
   try:
     save(mngr, step, variables=host, train=None, meta={"source": "save_for_inference"})
-    mngr.wait_until_finished()
+    wait(mngr, step)
   finally:
     mngr.close()
   return run_dir

@@ -14,7 +14,12 @@
   the rest of `doc` (usage), then every flag with its help and its default.
 * `parse_flags(flag_values, argv, doc)`: prints that help and exits on --help / -h; parses the
   tool's flags, then absl's own (--verbosity, ...) on what is left; returns the positional
-  arguments (argv[0] first). `run(main, flag_values, doc)` is `absl.app.run` with it.
+  arguments (argv[0] first). A bad flag exits with status 2 and one line naming it.
+  `run(main, flag_values, doc)` is `absl.app.run` with it, and turns a bad input
+  (`errors.UserInputError`: a dataset, config, checkpoint, camera, ... that cannot be used;
+  or an `app.UsageError`) into `PROG: error: MESSAGE` on stderr and exit status 2, with no
+  traceback unless `--verbose` (or absl's `--verbosity=1`) is given. Any other exception is a
+  bug and keeps its traceback.
 * `DEFINE_config(name, default, help, flag_values)`: a config flag read by
   `config_lib.load_config` (`configs/x.py[:arg]` or a run directory), with ml_collections'
   field overrides (`--config.seed=3`).
@@ -22,14 +27,16 @@
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import textwrap
+import traceback
 from typing import Callable, Sequence
 
 from absl import app, flags
 from ml_collections import config_flags
 
-from sbevnet_jax import config_lib
+from sbevnet_jax import config_lib, errors
 
 HELP_ARGS = ("--help", "-h", "-?", "--helpshort", "--helpfull")
 
@@ -121,23 +128,61 @@ def help_text(flag_values: flags.FlagValues, doc: str) -> str:
 def parse_flags(flag_values: flags.FlagValues, argv: Sequence[str], doc: str) -> list[str]:
   """--help / -h: prints `help_text` and exits 0. Else parses the tool's flags (any order),
   then absl's global flags on the rest; returns the positional arguments with argv[0] first.
-  A bad flag exits with status 1 and a message naming it."""
+  A bad flag (or a config flag that cannot be loaded) exits with status 2 and a message
+  naming it."""
+  global _VERBOSE
   argv = normalise_argv(list(argv), flag_values)
   if any(a in HELP_ARGS for a in argv[1:]):
     print(help_text(flag_values, doc))
     sys.exit(0)
   try:
     rest = flag_values(argv, known_only=True)
-    return flags.FLAGS(rest)
+    rest = flags.FLAGS(rest)
   except flags.Error as e:
-    sys.exit(f"FATAL Flags parsing error: {e}\nPass --help to see the flags.")
+    print(f"{_prog(argv)}: error: {e}\nPass --help to see the flags.", file=sys.stderr)
+    sys.exit(2)
+  own = _flag(flag_values, "verbose")
+  _VERBOSE = bool(own is not None and own.value) or flags.FLAGS["verbosity"].value >= 1
+  return rest
+
+
+_VERBOSE = False          # --verbose or --verbosity >= 1 as parsed (tools reset the verbosity)
+
+
+def _prog(argv: Sequence[str]) -> str:
+  return os.path.basename(argv[0]) if argv and argv[0] else "sbevnet_jax"
+
+
+def guard(main: Callable[[list[str]], int | None]) -> Callable[[list[str]], int | None]:
+  """`main` with bad inputs (`errors.UserInputError`, `app.UsageError`) turned into one
+  message on stderr and exit status 2 (what `run` does; also for calling a main in-process)."""
+
+  @functools.wraps(main)
+  def guarded(argv):
+    try:
+      return main(argv)
+    except (errors.UserInputError, app.UsageError) as e:
+      sys.stdout.flush()
+      if _VERBOSE:
+        traceback.print_exc()
+      hint = " (pass --help to see the flags)" if isinstance(e, app.UsageError) else ""
+      print(f"{_prog(argv)}: error: {e}{hint}", file=sys.stderr)
+      sys.stderr.flush()
+      return 2
+
+  return guarded
 
 
 def run(main: Callable[[list[str]], int | None], flag_values: flags.FlagValues, doc: str,
         argv: Sequence[str] | None = None):
-  """`absl.app.run(main)` with the tool's own flags (`parse_flags`); main's return value is
-  the exit status."""
-  app.run(main, argv=list(sys.argv if argv is None else argv),
+  """`absl.app.run(main)` with the tool's own flags (`parse_flags`) and a `--verbose` flag;
+  main's return value is the exit status. An `errors.UserInputError` (or `app.UsageError`)
+  from main prints `PROG: error: MESSAGE` on stderr and exits 2; `--verbose` (or
+  `--verbosity=1`) prints its traceback first."""
+  if "verbose" not in flag_values:
+    flags.DEFINE_boolean("verbose", False, "on a refused input also print the Python "
+                         "traceback (as --verbosity=1 does)", flag_values=flag_values)
+  app.run(guard(main), argv=list(sys.argv if argv is None else argv),
           flags_parser=functools.partial(parse_flags, flag_values, doc=doc))
 
 

@@ -14,6 +14,8 @@ import sys
 
 import ml_collections
 
+from sbevnet_jax import errors
+
 # The authors' CARLA label ids (sbevnet/evaluate.py) and KITTI ones; the paper's five classes.
 CARLA_CLASSES = {"road": 7, "sidewalk": 8, "car": 10, "building": 1, "vegetation": 9}
 KITTI_CLASSES = {"road": 2, "sidewalk": 7, "car": 5, "building": 8, "vegetation": 4}
@@ -36,6 +38,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.data.read_threads = 2          # reader threads when num_workers = 0
   c.data.prefetch = 2              # batches read ahead
   c.data.subset_seed = 0           # seed of the train_fraction subset (independent of c.seed)
+  c.data.allow_outside_paths = False  # True: dataset.json may list absolute paths and paths
+                                   # that climb out of its folder ('..'); refused by default
 
   # Geometry (a camera is (f, cx, cy, tx) plus the BEV-grid offset of the left camera)
   c.geometry = ml_collections.ConfigDict()
@@ -165,8 +169,7 @@ def make_smoke(c: ml_collections.ConfigDict, scale: float = 0.25) -> None:
 # ----------------------------------------------------------------------------- loading
 
 
-class ConfigError(ValueError):
-  """A config that cannot be loaded; the message names the file and what is wrong."""
+ConfigError = errors.ConfigError   # a config that cannot be loaded or used (names the field)
 
 
 def _load_file(path: str, arg: str | None) -> ml_collections.ConfigDict:
@@ -181,7 +184,17 @@ def _load_file(path: str, arg: str | None) -> ml_collections.ConfigDict:
     raise ConfigError(f"config file {path!r} failed to load: {type(e).__name__}: {e}") from e
   if not hasattr(module, "get_config"):
     raise ConfigError(f"config file {path!r} defines no get_config(arg=None)")
-  return module.get_config(arg) if arg else module.get_config()
+  try:
+    config = module.get_config(arg) if arg else module.get_config()
+  except errors.UserInputError:
+    raise
+  except (ValueError, KeyError, TypeError, AttributeError) as e:  # e.g. an unknown ':ARG'
+    where = f"{path}:{arg}" if arg else path
+    raise ConfigError(f"config {where!r}: get_config failed: {type(e).__name__}: {e}") from e
+  if not isinstance(config, ml_collections.ConfigDict):
+    raise ConfigError(f"config file {path!r}: get_config returned a {type(config).__name__}, "
+                      "not an ml_collections.ConfigDict")
+  return config
 
 
 def load_config(spec: str) -> ml_collections.ConfigDict:

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from sbevnet_jax import checkpoints, geometry, metrics, models, sharding, viz
+from sbevnet_jax import checkpoints, errors, geometry, metrics, models, sharding, validate, viz
 from sbevnet_jax.data import pipeline
 
 TARGET_KEYS = ("label", "mask", "valid")
@@ -325,20 +325,22 @@ _GRID_FIELDS = ("xmin", "xmax", "ymin", "ymax", "n_hmap", "camera_ext_x", "camer
 
 
 def check_compatible(configs: Sequence[Any], names: Sequence[str]) -> None:
-  """Raises ValueError naming the member and field when members differ in BEV grid or classes."""
+  """Raises errors.CheckpointError naming the member and field when members differ in BEV
+  grid or classes."""
+  Mismatch = errors.CheckpointError  # noqa: N806
   ref, ref_name = configs[0], names[0]
   for cfg, name in zip(configs[1:], names[1:]):
     for f in _GRID_FIELDS:
       a, b = ref.geometry[f], cfg.geometry[f]
       if not math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-9):
-        raise ValueError(f"ensemble members differ in the BEV grid: {ref_name} has "
-                         f"geometry.{f}={a}, {name} has geometry.{f}={b}")
+        raise Mismatch(f"ensemble members differ in the BEV grid: {ref_name} has "
+                       f"geometry.{f}={a}, {name} has geometry.{f}={b}")
     if int(ref.model.n_classes) != int(cfg.model.n_classes):
-      raise ValueError(f"ensemble members differ in classes: {ref_name} has model.n_classes="
-                       f"{ref.model.n_classes}, {name} has {cfg.model.n_classes}")
+      raise Mismatch(f"ensemble members differ in classes: {ref_name} has model.n_classes="
+                     f"{ref.model.n_classes}, {name} has {cfg.model.n_classes}")
     if metrics.class_ids_of(ref) != metrics.class_ids_of(cfg):
-      raise ValueError(f"ensemble members differ in classes: {ref_name} has eval.class_ids="
-                       f"{metrics.class_ids_of(ref)}, {name} has {metrics.class_ids_of(cfg)}")
+      raise Mismatch(f"ensemble members differ in classes: {ref_name} has eval.class_ids="
+                     f"{metrics.class_ids_of(ref)}, {name} has {metrics.class_ids_of(cfg)}")
 
 
 def member_names(run_dirs: Sequence[str]) -> list[str]:
@@ -358,7 +360,7 @@ def expand_dirs(patterns: Sequence[str]) -> list[str]:
       hits = sorted(glob.glob(p), key=lambda s: [int(t) if t.isdigit() else t
                                                  for t in re.split(r"(\d+)", s)])
       if not hits:
-        raise FileNotFoundError(f"--ensemble {p!r}: no directory matches")
+        raise errors.CheckpointNotFoundError(f"--ensemble {p!r}: no directory matches")
       out += hits
     else:
       out.append(p)
@@ -368,19 +370,29 @@ def expand_dirs(patterns: Sequence[str]) -> list[str]:
 def load_members(run_dirs: Sequence[str], step: int | None = None):
   """Rebuilds every member from its saved config: (names, configs, models, variables).
 
-  Raises ValueError when the members do not share the BEV grid and classes.
+  Every bad member is refused (`errors.UserInputError` naming it) before any is restored: a
+  missing, empty or foreign run directory, a config the network cannot take
+  (`validate.check_config`), members that do not share the BEV grid and classes
+  (`check_compatible`); then a checkpoint that cannot be read or whose variables do not fit
+  its config's model (`validate.check_variables`).
   """
   if not run_dirs:
-    raise ValueError("no checkpoint directory given (--ensemble DIR [DIR ...])")
+    raise errors.UserInputError("no checkpoint directory given (--ensemble DIR [DIR ...])")
   run_dirs = expand_dirs(run_dirs)
   names = member_names(run_dirs)
-  configs, mods, variables = [], [], []
+  configs = [checkpoints.load_config(d) for d in run_dirs]
+  for d, config in zip(run_dirs, configs):
+    try:
+      validate.check_config(config)
+    except errors.ConfigError as e:
+      raise errors.ConfigError(f"{d}/{checkpoints.CONFIG_FILE}: {e}") from e
+  check_compatible(configs, names)
+  mods, variables = [], []
   for d in run_dirs:
     config, v = checkpoints.restore_for_inference(d, step)
-    configs.append(config)
+    validate.check_variables(config, v, d)
     mods.append(models.build_model(config))
     variables.append(v)
-  check_compatible(configs, names)
   return names, configs, mods, variables
 
 

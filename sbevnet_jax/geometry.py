@@ -437,25 +437,65 @@ def fov_mask(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: i
   return (u >= 0) & (u < image_w) & (v >= 0) & (v < image_h) & (d <= max_disp)
 
 
+def cell_disparities(cam: Camera, grid: BEVGrid, image_w: int):
+  """(d float64 [n, n], in_columns bool [n, n]): each cell's disparity f tx / depth (px) and
+  whether its image column u = cx + f (y - ext_y) / depth lies inside [0, image_w)."""
+  x, y = bev_cell_points(grid)
+  depth = x - grid.ext_x
+  with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+    d = cam.f * cam.tx / depth
+    u = cam.cx + cam.f * (y - grid.ext_y) / depth
+  return d, np.isfinite(u) & (u >= 0) & (u < image_w)
+
+
 def check_geometry(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
                    exact: bool = False) -> None:
-  """Raises ValueError naming the value when the camera cannot see the BEV grid at all
-  (or, with `exact`, when the x4 align_corners upsample has fewer than 2 samples per axis)."""
-  if cam.f <= 0 or cam.tx <= 0:
+  """Raises ValueError naming the values when the stereo path cannot use the camera: no BEV
+  cell inside the image, every cell's disparity beyond `max_disp` (an empty stereo table),
+  or every cell's disparity below one disparity level (`FEATURE_STRIDE` px: the cost volume's
+  max_disp/4 levels are that far apart, so no depth is resolved); with `exact`, also when the
+  x4 align_corners upsample has fewer than 2 samples per axis. The message gives the
+  disparity range over the cells inside the image."""
+  if not (cam.f > 0 and cam.tx > 0):
     raise ValueError(f"camera: f={cam.f} and tx={cam.tx} must be positive")
   if exact:
     for name, v in (("geometry.max_disp", max_disp), ("geometry.image_w", image_w)):
       if v // FEATURE_STRIDE < 2:
         raise ValueError(f"{name}={v}: model.exact_geometry needs at least 2 quarter-resolution "
                          f"samples ({name} >= 8) to place the upsampled stereo-BEV axis")
-  g = stereo_grid(cam, grid, image_w, max_disp)
+  where = f"BEV cell of x [{grid.xmin}, {grid.xmax}) y [{grid.ymin}, {grid.ymax})"
+  cam_txt = f"camera f={cam.f}, cx={cam.cx}, tx={cam.tx}"
+  d, in_cols = cell_disparities(cam, grid, image_w)
+  if not in_cols.any():
+    raise ValueError(f"{cam_txt}: no {where} falls inside the {image_w}-px-wide image; the "
+                     "stereo table would be empty")
+  lo, hi = float(d[in_cols].min()), float(d[in_cols].max())
   _, w = stereo_table(cam, grid, image_w, max_disp, exact)
   if not np.any(w.sum(-1) > 0):
     raise ValueError(
-        f"camera f={cam.f}, cx={cam.cx}, tx={cam.tx}: no BEV cell of x [{grid.xmin}, {grid.xmax}) "
-        f"y [{grid.ymin}, {grid.ymax}) falls inside the {image_w}-px-wide image with disparity "
-        f"<= max_disp={max_disp} (disparities span {((g[..., 0] + 1) * max_disp / 2).min():.1f}.."
-        f"{((g[..., 0] + 1) * max_disp / 2).max():.1f} px); the stereo table would be empty")
+        f"{cam_txt}: no {where} falls inside the {image_w}-px-wide image with disparity "
+        f"<= max_disp={max_disp} (the cells inside the image have disparities {lo:.3g}..{hi:.3g} "
+        "px); the stereo table would be empty")
+  if hi < FEATURE_STRIDE:
+    raise ValueError(
+        f"{cam_txt}: the cells of the BEV grid inside the image have disparities "
+        f"{lo:.3g}..{hi:.3g} px, all below one disparity level ({FEATURE_STRIDE} px: the cost "
+        f"volume's max_disp/{FEATURE_STRIDE} levels are {FEATURE_STRIDE} px apart), so the "
+        "stereo path cannot resolve depth; it needs f x tx / (xmin - camera_ext_x) >= "
+        f"{FEATURE_STRIDE} px (a longer focal length or baseline, or a nearer BEV range)")
+
+
+def homography_problem(m) -> str | None:
+  """Why the 3x3 IPM homography `m` is unusable (not finite, singular), or None."""
+  m = np.asarray(m, np.float64)
+  if m.shape != (3, 3):
+    return f"has shape {m.shape}, not (3, 3)"
+  if not np.all(np.isfinite(m)):
+    return f"is not finite ({np.round(m, 4).tolist()})"
+  cond = np.linalg.cond(m)
+  if not np.isfinite(cond) or cond > 1e12:
+    return f"is singular (condition number {cond:.3g}): the ground plane maps to a line"
+  return None
 
 
 # --------------------------------------------------------------------------- the reference's slips

@@ -65,8 +65,10 @@ class MetricWriter:
           continue
         if rec.get("step", 0) <= step:
           keep.append(line if line.endswith("\n") else line + "\n")
-    with open(self.path, "w") as f:
+    tmp = self.path + ".tmp"                 # atomic: a kill here loses no record
+    with open(tmp, "w") as f:
       f.writelines(keep)
+    os.replace(tmp, self.path)
 
   def scalars(self, step: int, values: Mapping[str, float]) -> None:
     if not self.enabled:

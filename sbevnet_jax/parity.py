@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import flags
 
-from sbevnet_jax import cli, config_lib, models
+from sbevnet_jax import cli, config_lib, errors, models
 from sbevnet_jax.models import torch_port
 
 FLAGS = flags.FlagValues()
@@ -53,8 +53,8 @@ STAGES = (
 )
 
 
-class FixtureError(ValueError):
-  pass
+class FixtureError(errors.UserInputError):
+  """A parity fixture that is missing or malformed."""
 
 
 def load_fixture(fixture_dir: str):

@@ -1,7 +1,11 @@
 """`predict.py`'s runner: image files and folders in, pictures (and a GIF) out.
 
-`run(checkpoint, pairs, out_dir, ...)` restores the checkpoint, resolves the camera
-(`cameras.spec_from_args`: --camera, --calib or the checkpoint's), predicts every (left, right)
+`run(checkpoint, pairs, out_dir, ...)` first refuses whatever cannot work, before anything is
+restored or compiled (`errors.UserInputError`s naming the culprit): the checkpoint's config
+(`validate.check_config`), the camera (`cameras.spec_from_args`: --camera, --calib or the
+checkpoint's; its setup for every input size, `predictor.make_setup`), and every image pair
+(`check_pairs`: present, decodable, left and right of one size). Then it restores the
+checkpoint (its variables must fit the config's model) and predicts every (left, right)
 pair with one `predictor.Predictor` (one compiled function for all frames of a camera) and
 writes per frame NAME_ids.png (class ids, the authors' orientation), NAME_layout.png (top view,
 field of view, metre scale, legend), NAME_panel.png and optionally NAME_probs.npy; for several
@@ -19,7 +23,7 @@ import numpy as np
 from PIL import Image
 from tqdm.auto import tqdm
 
-from sbevnet_jax import cameras, checkpoints, predictor, viz
+from sbevnet_jax import cameras, checkpoints, errors, predictor, validate, viz
 from sbevnet_jax.data import authors_format
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
@@ -30,12 +34,43 @@ LAYOUT_HEIGHT = 320                  # rows of NAME_layout.png
 def load_rgb(path: str) -> np.ndarray:
   """An image file as uint8 RGB [H, W, 3] (PIL `.convert('RGB')`, as the dataset reader)."""
   if not os.path.exists(path):
-    raise FileNotFoundError(f"{path}: image not found")
+    raise errors.InputFileError(f"{path}: image not found")
   try:
     with Image.open(path) as img:
       return np.asarray(img.convert("RGB"))
   except Exception as e:  # noqa: BLE001  (PIL raises several types for corrupt files)
-    raise ValueError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
+    raise errors.InputFileError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
+
+
+def image_size(path: str) -> tuple[int, int]:
+  """(width, height) of an image file after checking that it decodes (PIL's `verify`: the
+  header and, for PNG, every chunk's checksum); InputFileError naming the file otherwise."""
+  if not os.path.exists(path):
+    raise errors.InputFileError(f"{path}: image not found")
+  if not os.path.isfile(path):
+    raise errors.InputFileError(f"{path}: not a file")
+  try:
+    with Image.open(path) as img:
+      size = img.size
+      img.verify()
+  except Exception as e:  # noqa: BLE001  (PIL raises several types for corrupt files)
+    raise errors.InputFileError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
+  if size[0] < 1 or size[1] < 1:
+    raise errors.InputFileError(f"{path}: empty image ({size[0]}x{size[1]})")
+  return size
+
+
+def check_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[int, int]]:
+  """Every pair's (width, height), after checking both files decode and have one size;
+  InputFileError naming the files otherwise. Run before any work starts."""
+  sizes = []
+  for left, right in pairs:
+    ls, rs = image_size(left), image_size(right)
+    if ls != rs:
+      raise errors.InputFileError(f"{left} is {ls[0]}x{ls[1]} but {right} is {rs[0]}x{rs[1]}: "
+                                  "the two images of a stereo pair must have one size")
+    sizes.append(ls)
+  return sizes
 
 
 def precomputed_ipm(left_path: str):
@@ -55,7 +90,7 @@ def precomputed_ipm(left_path: str):
 def list_images(folder: str) -> list[str]:
   """Image files of a folder, sorted by file name."""
   if not os.path.isdir(folder):
-    raise FileNotFoundError(f"{folder}: not a folder")
+    raise errors.InputFileError(f"{folder}: not a folder")
   return sorted(os.path.join(folder, f) for f in os.listdir(folder)
                 if f.lower().endswith(IMAGE_EXTS))
 
@@ -64,9 +99,10 @@ def pair_folders(left_dir: str, right_dir: str) -> list[tuple[str, str]]:
   """(left, right) pairs matched by sorted file name; an error when the counts differ."""
   left, right = list_images(left_dir), list_images(right_dir)
   if not left:
-    raise ValueError(f"--left_dir {left_dir}: no images ({', '.join(IMAGE_EXTS)})")
+    raise errors.InputFileError(f"--left_dir {left_dir}: no images ({', '.join(IMAGE_EXTS)})")
   if len(left) != len(right):
-    raise ValueError(f"--left_dir {left_dir} has {len(left)} images but --right_dir {right_dir} "
+    raise errors.InputFileError(
+        f"--left_dir {left_dir} has {len(left)} images but --right_dir {right_dir} "
                      f"has {len(right)}; pairs are matched by sorted file name")
   return list(zip(left, right))
 
@@ -119,12 +155,20 @@ def run(checkpoint: str, pairs: Sequence[tuple[str, str]], out_dir: str, *,
   'none'), camera.
   """
   if ipm not in ("auto", "compute"):
-    raise ValueError(f"--ipm={ipm!r}: expected 'auto' or 'compute'")
+    raise errors.UserInputError(f"--ipm={ipm!r}: expected 'auto' or 'compute'")
+  if resize not in ("crop", "stretch"):
+    raise errors.UserInputError(f"--resize={resize!r}: expected 'crop' or 'stretch'")
   if not pairs:
-    raise ValueError("no stereo pair given (--left/--right or --left_dir/--right_dir)")
-  config, variables = checkpoints.restore_for_inference(checkpoint, step)
+    raise errors.UserInputError("no stereo pair given (--left/--right or --left_dir/--right_dir)")
+  # Everything that can be refused is refused here, before the checkpoint is restored.
+  config = checkpoints.load_config(checkpoint)
+  validate.check_config(config)
   spec = cameras.spec_from_args(config, camera=camera, calib=calib, camera_height=camera_height,
                                 pitch_deg=pitch_deg)
+  for w, h in sorted(set(check_pairs(pairs))):
+    predictor.make_setup(config, spec, w, h, resize)     # CameraError: the camera cannot work
+  config, variables = checkpoints.restore_for_inference(checkpoint, step)
+  validate.check_variables(config, variables, checkpoint)
   pred_fn = predictor.Predictor(config, variables, resize=resize)
   os.makedirs(out_dir, exist_ok=True)
   seen, warnings, outputs, panels, times = set(), [], [], [], []
@@ -147,10 +191,10 @@ def run(checkpoint: str, pairs: Sequence[tuple[str, str]], out_dir: str, *,
     try:
       pred = pred_fn(left, right, spec, ipm_rgb=stored[0] if stored else None,
                      ipm_m=stored[1] if stored else None)
-    except cameras.CameraError:
+    except errors.UserInputError:
       raise
     except ValueError as e:                       # name the files of a bad pair
-      raise ValueError(f"{left_path} / {right_path}: {e}") from None
+      raise errors.InputFileError(f"{left_path} / {right_path}: {e}") from None
     stem = os.path.splitext(os.path.basename(left_path))[0]
     paths, pic = write_frame(pred, out_dir, stem, pred_fn.class_ids, pred_fn.palette,
                              save_probs=save_probs)

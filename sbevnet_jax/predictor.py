@@ -230,7 +230,7 @@ def make_setup(config, spec: cameras.CameraSpec | None, in_w: int, in_h: int,
   keys = model_spec.input_keys
   setup = Setup(cfg, cam, spec, resize, fov, warnings, keys, fy=fy)
   if "ipm_m" in keys or "ipm_rgb" in keys:
-    m = geometry.ground_homography(cam, grid, spec.height, pitch_deg=spec.pitch_deg, fy=fy)
+    m = cameras.ipm_homography(cam, grid, spec, fy)      # CameraError: not finite / singular
     if "ipm_m" in keys:
       setup.ipm_m = geometry.ipm_m_vector(m, height_px, width)
     if "ipm_rgb" in keys:

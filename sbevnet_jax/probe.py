@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sbevnet_jax import checkpoints, cli, losses, models
+from sbevnet_jax import checkpoints, cli, errors, losses, models
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.models.disparity import DisparityHead
 from sbevnet_jax.models.layers import BN_MOMENTUM
@@ -102,7 +102,7 @@ def frozen_volume(model: Any, variables: Mapping, batch: Mapping[str, Any]) -> j
   """
   _, aux = model.apply(variables, model_inputs(batch), train=False)
   if "cost_refined" not in aux:
-    raise ValueError(f"model variant {model.spec.variant!r} has no refined cost volume "
+    raise errors.UserInputError(f"model variant {model.spec.variant!r} has no refined cost volume "
                      "(aux['cost_refined']) to probe")
   return jax.lax.stop_gradient(aux["cost_refined"].astype(jnp.float32))
 
@@ -176,7 +176,7 @@ def make_eval_step(model: Any, head: DisparityHead):
 
 def _require_disparity(source: Any, split: str) -> None:
   if not getattr(source, "has_disparity", False):
-    raise ValueError(
+    raise errors.UserInputError(
         f"the disparity probe needs the dataset key 'disparity' (left disparity PNGs), but "
         f"split {split!r} of {getattr(source, 'dataset_json', source)!r} does not list it; "
         "use a dataset that has it (the synthetic generator writes it) or pass "
@@ -213,14 +213,15 @@ def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
     curve ('history'), timings ('seconds_per_100_steps', ...) and the settings.
   """
   if steps < 1:
-    raise ValueError(f"run_probe: steps={steps} must be at least 1")
+    raise errors.UserInputError(f"run_probe: steps={steps} must be at least 1")
   t_start = time.time()
   config, variables = checkpoints.restore_for_inference(run_dir, ckpt_step)
   if dataset_json:
     config.data.dataset_json = dataset_json
   model = models.build_model(config)
   if not model.spec.uses_stereo:
-    raise ValueError(f"{run_dir}: model.variant={model.spec.variant!r} has no cost volume; the "
+    raise errors.UserInputError(
+        f"{run_dir}: model.variant={model.spec.variant!r} has no cost volume; the "
                      "disparity probe needs a stereo variant")
   train_src = pipeline.open_split(config, "train")
   test_src = pipeline.open_split(config, "test")

@@ -20,9 +20,11 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import numpy as np
 
+from sbevnet_jax import errors
 
-class ShardingError(ValueError):
-  """A batch size the devices cannot split."""
+
+class ShardingError(errors.UserInputError):
+  """A batch size the devices cannot split (the message names the nearest ones that work)."""
 
 
 def make_mesh(devices: Sequence[Any] | None = None) -> Mesh:

@@ -45,7 +45,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import ml_collections  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sbevnet_jax import checkpoints, eval_lib, metrics, probe, train_lib  # noqa: E402
+from sbevnet_jax import (checkpoints, errors, eval_lib, metrics, probe,  # noqa: E402
+                         train_lib, validate)
+from sbevnet_jax.data import pipeline  # noqa: E402
 
 CLASSES = metrics.NAMED_ORDER
 RESULTS_FILE = "results.json"
@@ -321,19 +323,22 @@ def make_plan(base, study: str, *, seeds: Sequence[int], variants: Sequence[str]
               studies: Mapping[str, Sequence[Row]] | None = None) -> Plan:
   studies = STUDIES if studies is None else studies
   if study not in studies:
-    raise ValueError(f"--study={study!r} is not one of {sorted(studies)}")
+    raise errors.UserInputError(f"--study={study!r} is not one of {sorted(studies)}")
   rows = list(studies[study])
   if variants:
     names = {r.name for r in rows}
     unknown = [v for v in variants if v not in names]
     if unknown:
-      raise ValueError(f"--variants: {unknown} are not rows of study {study!r} "
+      raise errors.UserInputError(f"--variants: {unknown} are not rows of study {study!r} "
                        f"(rows: {[r.name for r in rows]})")
     rows = [r for r in rows if r.name in variants]
   if not seeds:
-    raise ValueError("--seeds is empty")
+    raise errors.UserInputError("--seeds is empty")
   for r in rows:                      # every override names a real field, before any work
-    apply_overrides(base, r.overrides)
+    try:                              # and every row's config can train (validate.py)
+      validate.check_config(apply_overrides(base, r.overrides), training=True)
+    except errors.ConfigError as e:
+      raise errors.ConfigError(f"study {study!r}, row {r.name!r}: {e}") from e
   name = str(base.name)
   return Plan(study, rows, [int(s) for s in seeds], base,
               runs_root or os.path.join("runs", name, "studies"),
@@ -416,6 +421,19 @@ def _probe_record(task: Task, out: Mapping, chash: str, wall: float | None) -> d
   return rec
 
 
+def check_datasets(configs: Sequence[ml_collections.ConfigDict]) -> None:
+  """Before any run of a study starts: every dataset the runs read opens and lists only
+  present, readable files (`pipeline.open_split`, what each run checks again at its start),
+  so a bad file stops the study before its first run, not in its tenth."""
+  seen = set()
+  for c in configs:
+    key = (str(c.data.dataset_json), bool(c.data.get("allow_outside_paths", False)))
+    if key not in seen:
+      seen.add(key)
+      for split in ("train", "test"):
+        pipeline.open_split(c, split)
+
+
 def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 1000,
             log: Callable[[str], None] = print) -> dict:
   """Runs what is not done (at most `max_runs` new runs), recording after each; then seed
@@ -426,6 +444,8 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 1000,
   t_start = time.time()
   todo = status(plan, results)
   remaining = sum(1 for _, s, _ in todo if s not in ("recorded",))
+  check_datasets([t.config for t, s, _ in todo if s in ("todo", "partial")
+                  and t.row.kind != "probe"])
   for task, state, rec in todo:
     entry = _row_entry(results, task.row.name)
     if state == "recorded":

@@ -38,8 +38,9 @@ import numpy as np
 import optax
 import tqdm
 
-from sbevnet_jax import checkpoints, eval_lib, geometry, losses, metrics, models, sharding, viz
-from sbevnet_jax.data import pipeline
+from sbevnet_jax import (checkpoints, eval_lib, geometry, losses, metrics, models, sharding,
+                         validate, viz)
+from sbevnet_jax.data import authors_format, pipeline
 from sbevnet_jax.metric_writer import MetricWriter
 
 COLLAPSED_FILE = "COLLAPSED.json"
@@ -173,33 +174,24 @@ def restore_or_init(mngr, model: Any, config: ml_collections.ConfigDict, sample:
   """Precedence: resume from this run's checkpoints > `config.init_from` > fresh init.
   Returns (state, how, the resumed checkpoint's meta or {})."""
   state = init_state(model, config, sample, mesh, tx)
-  step = mngr.latest_step()
-  if step is not None:
-    variables, train, meta = checkpoints.restore(mngr, step, variables=state.variables,
-                                                 train=_train_items(state))
+  found = checkpoints.restore_latest_good(mngr, str(os.path.dirname(str(mngr.directory))),
+                                          variables=state.variables, train=_train_items(state))
+  if found is not None:
+    step, variables, train, meta = found
     state = state.replace(params=variables["params"], batch_stats=variables["batch_stats"],
                           opt_state=train["opt_state"], rng=train["rng"], step=train["step"])
     return state, f"resumed from step {step}", meta
   if config.init_from:
     variables, src_step = checkpoints.restore_variables(config.init_from)
-    _check_same_structure(variables["params"], state.params, config.init_from)
+    checkpoints.check_structure(variables["params"], state.params,
+                                f"config.init_from={config.init_from!r}",
+                                f"; check config.model in {config.init_from}/config.json")
     variables = sharding.put_replicated(variables, mesh)
     state = state.replace(params=variables["params"], batch_stats=variables["batch_stats"],
                           opt_state=jax.jit(tx.init, out_shardings=sharding.replicated(mesh))(
                               variables["params"]))
     return state, f"initialised from {config.init_from} (step {src_step})", {}
   return state, f"fresh initialisation (seed {config.seed})", {}
-
-
-def _check_same_structure(got: Any, want: Any, where: str) -> None:
-  got_shapes = {jax.tree_util.keystr(k): np.shape(v)
-                for k, v in jax.tree_util.tree_flatten_with_path(got)[0]}
-  want_shapes = {jax.tree_util.keystr(k): tuple(v.shape)
-                 for k, v in jax.tree_util.tree_flatten_with_path(want)[0]}
-  if got_shapes != want_shapes:
-    diff = sorted(set(got_shapes.items()) ^ set(want_shapes.items()))[:6]
-    raise ValueError(f"config.init_from={where!r}: its params do not fit this model "
-                     f"(first differences: {diff}); check config.model in {where}/config.json")
 
 
 # ----------------------------------------------------------------------------- the run
@@ -233,14 +225,16 @@ class Run:
 def setup_run(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = None,
               sources: tuple[Any, Any] | None = None) -> Run:
   """Model, data, mesh, step function, checkpoint manager and writer of one run; validates
-  the batch size against the data and the devices before anything compiles."""
+  the config (`validate.check_config`: every field, the network, the batch against the
+  devices), then the data (every listed file present) before anything compiles."""
+  mesh = sharding.make_mesh()
+  validate.check_config(config, training=True, model=model is None, mesh=mesh)
   model = models.build_model(config) if model is None else model
   if sources is None:
     sources = (pipeline.open_split(config, "train"), pipeline.open_split(config, "test"))
   train_source, test_source = sources
-  mesh = sharding.make_mesh()
   gb = int(config.optim.batch_size)
-  sharding.check_divisible(gb, mesh, "config.optim.batch_size")
+  validate.check_batch_fits(config, len(train_source))
   indices = pipeline.train_subset(config, len(train_source))
   spe = pipeline.steps_per_epoch(len(indices), gb)
   total = int(config.optim.num_epochs) * spe
@@ -375,6 +369,20 @@ def _raise_if_nonfinite(run: Run, step: int, metrics: Mapping) -> None:
         f"{run.mngr.latest_step()} in {checkpoints.checkpoint_dir(run.run_dir)}")
 
 
+def _stopped_by_data(run: Run, step: int, e: authors_format.DatasetError
+                     ) -> authors_format.DatasetError:
+  """A bad file found mid-run: finish the pending save (the state it holds is good) and say
+  where training stopped and which checkpoint a rerun resumes from. Nothing is saved now."""
+  checkpoints.wait(run.mngr)
+  latest = run.mngr.latest_step()
+  resume = (f"the latest checkpoint is step {latest}, which a rerun resumes from"
+            if latest is not None else "no checkpoint was saved yet")
+  return authors_format.DatasetError(
+      f"{e.reason}; training stopped before step {step + 1} (nothing saved after it; {resume}); "
+      f"fix the file (python -m sbevnet_jax.data.check {run.config.data.dataset_json} lists "
+      "every bad one)", split=e.split, index=e.index, key=e.key, path=e.path)
+
+
 def train_loop(run: Run, state: TrainState, start: int, stop: int) -> tuple[TrainState, dict]:
   """Steps [start, stop): log, checkpoint, evaluate and check for collapse on schedule."""
   c, spe = run.config, run.steps_per_epoch
@@ -384,7 +392,11 @@ def train_loop(run: Run, state: TrainState, start: int, stop: int) -> tuple[Trai
   bar = tqdm.tqdm(total=run.total_steps, initial=start, desc=c.name, dynamic_ncols=True,
                   disable=not sharding.is_main_process())
   for step in range(start, stop):
-    batch = sharding.shard_batch(next(run.data_iter), run.mesh)
+    try:
+      local = next(run.data_iter)
+    except authors_format.DatasetError as e:
+      raise _stopped_by_data(run, step, e) from e
+    batch = sharding.shard_batch(local, run.mesh)
     with jax.transfer_guard(guard):
       state, step_metrics = run.step_fn(state, batch)
     if prev is not None:
@@ -416,18 +428,38 @@ def train_loop(run: Run, state: TrainState, start: int, stop: int) -> tuple[Trai
   return state, eval_metrics
 
 
+def _close(run: Run, quiet: bool) -> None:
+  """Stops the data workers, completes pending saves and closes the logs. `quiet` (an error
+  is already on its way out): a second failure here is logged, not raised over it."""
+  for close in (getattr(run.data_iter, "close", None), run.mngr.close, run.writer.close):
+    if close is None:
+      continue
+    try:
+      close()
+    except Exception as e:  # noqa: BLE001  (only while another error propagates)
+      if not quiet:
+        raise
+      logging.warning("while stopping after an error: %s: %s", type(e).__name__, e)
+
+
 def train_once(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = None,
                sources: tuple[Any, Any] | None = None,
                stop_after_steps: int | None = None) -> dict:
   """One seed: set up, restore or init, train to the end (or `stop_after_steps`), save."""
   t0 = time.time()
   run = setup_run(config, run_dir, model=model, sources=sources)
+  finished = False
   try:
     sample = dict(run.train_source[0])
+    assumed = run.mngr.latest_step() or 0
     state, how, meta = restore_or_init(run.mngr, run.model, config, sample, run.mesh,
                                        make_optimizer(config))
-    compile_step(run, state, sample)
     start = int(jax.device_get(state.step))
+    if start != assumed:          # fell back past an unreadable step: its log records go too
+      run.writer.close()
+      run.writer = MetricWriter(run_dir, resume_step=start, enabled=sharding.is_main_process(),
+                                config=config)
+    compile_step(run, state, sample)
     stop = run.total_steps if stop_after_steps is None else min(run.total_steps,
                                                                  int(stop_after_steps))
     run.data_iter, data_how = pipeline.train_iterator(config, run.train_source,
@@ -442,10 +474,10 @@ def train_once(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = 
       run.save(state, stop)
     if stop == run.total_steps and not result_metrics:
       result_metrics = log_eval(run, stop, state.variables)
-    run.mngr.wait_until_finished()
+    checkpoints.wait(run.mngr, stop)
+    finished = True
   finally:
-    run.mngr.close()
-    run.writer.close()
+    _close(run, quiet=not finished)
   result = dict(result_metrics, step=stop, run_dir=run_dir, wall_s=time.time() - t0, how=how)
   result["state"] = state
   return result

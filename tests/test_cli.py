@@ -34,7 +34,7 @@ def run_tool(module, *args):
   """A tool's main in-process with its own flags parsed (reset after); its exit status."""
   rest = cli.parse_flags(module.FLAGS, ["tool", *args], module.__doc__)
   try:
-    return module.main(rest)
+    return cli.guard(module.main)(rest)          # as cli.run: a refused input is exit 2
   finally:
     module.FLAGS.unparse_flags()
 
@@ -79,10 +79,12 @@ def test_help_text_has_a_one_line_description_and_every_default(capsys):
   assert "--out: output (default: none)" in out
 
 
-def test_a_bad_flag_exits_naming_it():
+def test_a_bad_flag_exits_naming_it(capsys):
   with pytest.raises(SystemExit) as e:
     cli.parse_flags(_flags(), ["e", "--bogus", "1"], "doc")
-  assert "bogus" in str(e.value.code) and "--help" in str(e.value.code)
+  assert e.value.code == 2
+  err = capsys.readouterr().err
+  assert "bogus" in err and "--help" in err and err.startswith("e: error: ")
 
 
 TOOLS = {"predict.py": lambda: predict, "data.check": lambda: check,
@@ -118,7 +120,7 @@ def test_help_runs_as_a_command():
 # ----------------------------------------------------------------------------- config flag
 
 
-def test_config_flag_reads_files_with_args_run_dirs_and_overrides(tmp_path, monkeypatch):
+def test_config_flag_reads_files_with_args_run_dirs_and_overrides(tmp_path, monkeypatch, capsys):
   fv = flags.FlagValues()
   holder = cli.DEFINE_config("config", os.path.join(ROOT, "configs", "carla.py"), "config",
                              flag_values=fv)
@@ -142,7 +144,8 @@ def test_config_flag_reads_files_with_args_run_dirs_and_overrides(tmp_path, monk
   monkeypatch.setattr(sys, "argv", argv)
   with pytest.raises(SystemExit) as e:
     cli.parse_flags(fv, argv, "doc")
-  assert "no/such.py" in str(e.value.code) and "does not exist" in str(e.value.code)
+  err = capsys.readouterr().err
+  assert e.value.code == 2 and "no/such.py" in err and "does not exist" in err
 
 
 # ----------------------------------------------------------------------------- small CLIs

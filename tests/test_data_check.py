@@ -16,7 +16,7 @@ def run_check(*args):
   """The command in-process (its own FlagValues, parsed and reset here); the exit status."""
   rest = cli.parse_flags(check.FLAGS, ["check", *args], check.__doc__)
   try:
-    return check.main(rest)
+    return cli.guard(check.main)(rest)          # as cli.run: a refused input is exit 2
   finally:
     check.FLAGS.unparse_flags()
 
@@ -48,6 +48,8 @@ def test_check_cli_reads_sizes_from_a_config_and_the_size_flag(tiny, tmp_path, c
   cfg.write_text("from sbevnet_jax import config_lib\n\ndef get_config(arg=None):\n"
                  "  c = config_lib.base_config()\n  c.model.n_classes = 2\n"
                  "  c.geometry.image_w, c.geometry.image_h, c.geometry.n_hmap = 64, 48, 16\n"
+                 "  c.geometry.f, c.geometry.cx, c.geometry.cy = 22.4, 32.0, 24.0\n"
+                 "  c.eval.class_ids = {'road': 1}\n"
                  "  return c\n")
   assert run_check(tiny, "--config", str(cfg), "--split", "test") == 1
   assert "(n_classes)" in capsys.readouterr().out

@@ -14,7 +14,8 @@ from PIL import Image
 import fakes
 import predict
 import sbevnet_jax
-from sbevnet_jax import checkpoints, cli, eval_lib, geometry, models, predict_cli, predictor, viz
+from sbevnet_jax import (cameras, checkpoints, cli, eval_lib, geometry, models, predict_cli,
+                         predictor, viz)
 
 
 @pytest.fixture(scope="module")
@@ -137,11 +138,11 @@ def test_impossible_camera_refuses(setup):
   c, _, run_dir, root, split = setup
   left, right = frame(split, 2)
   out = root / "refused"
-  with pytest.raises(SystemExit) as e:
+  with pytest.raises(cameras.CameraError) as e:       # cli.run prints it and exits 2
     run_cli("--checkpoint", run_dir, "--left", left, "--right", right, "--out", str(out),
             "--camera", f"{c.geometry.f},32,16,40")
-  msg = str(e.value.code)
-  assert msg.startswith("refused: ") and "max_disp=16" in msg and "stereo table would be empty" in msg
+  msg = str(e.value)
+  assert "max_disp=16" in msg and "stereo table would be empty" in msg
   assert not any(f.endswith(".png") for f in os.listdir(out)) if out.exists() else True
 
 

@@ -34,13 +34,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import stat
 from typing import Any, Mapping, Sequence
 
 import cv2
 import numpy as np
 from PIL import Image
 
-from sbevnet_jax import geometry
+from sbevnet_jax import errors, geometry
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -51,7 +52,7 @@ OPTIONAL_KEYS = ("top_ipm_m", "confs", "disparity", "rgb_seg")
 SAMPLE_KEYS = ("left", "right", "label", "mask", "ipm_rgb", "ipm_m", "cam", "index")
 
 
-class DatasetError(ValueError):
+class DatasetError(errors.UserInputError):
   """A dataset problem, located: `split[index] key: file: reason`."""
 
   def __init__(self, reason: str, *, split: str | None = None, index: int | None = None,
@@ -162,6 +163,9 @@ def decode_ipm_m(path: str) -> np.ndarray:
     raise ValueError(f"expected 11 values (3x3 homography, height, width), got {a.size}")
   if not np.all(np.isfinite(a)):
     raise ValueError("non-finite values")
+  problem = geometry.homography_problem(a[:9].astype(np.float64).reshape(3, 3))
+  if problem:
+    raise ValueError(f"the IPM homography {problem}")
   return a
 
 
@@ -214,14 +218,32 @@ def decode_seg(path: str, image_w: int, image_h: int) -> np.ndarray:
 # --------------------------------------------------------------------------- the dataset
 
 
-def load_index(dataset_json: str) -> dict:
-  """Reads `dataset.json`; returns {split: {key: [absolute paths]}} after checking list lengths."""
+def resolve_path(root: str, rel: str, *, allow_outside: bool = False) -> str | None:
+  """`rel` (a path listed in dataset.json) resolved against the json's folder `root`, or None
+  when it is absolute or climbs out of `root` ('..') and `allow_outside` is False. The check
+  is on the path's text (normalised), so a folder that is a symlink to another disk is fine."""
+  if os.path.isabs(rel) or (os.name == "nt" and os.path.splitdrive(rel)[0]):
+    return os.path.normpath(rel) if allow_outside else None
+  path = os.path.normpath(os.path.join(root, rel))
+  if not allow_outside and os.path.commonpath([root, path]) != root:
+    return None
+  return path
+
+
+def load_index(dataset_json: str, *, allow_outside_paths: bool = False) -> dict:
+  """Reads `dataset.json`; returns {split: {key: [absolute paths]}} after checking list lengths
+  and that every path stays inside the json's folder (relative, no '..' out of it) unless
+  `allow_outside_paths` (a dataset.json from elsewhere must not make us read /etc/...)."""
   if not os.path.exists(dataset_json):
     raise DatasetError("dataset.json not found", path=dataset_json)
+  if os.path.isdir(dataset_json):
+    raise DatasetError("is a folder; pass the dataset.json inside it", path=dataset_json)
   try:
     with open(dataset_json) as fh:
       raw = json.load(fh)
-  except Exception as e:
+  except OSError as e:
+    raise DatasetError(f"cannot be read ({e.strerror or e})", path=dataset_json) from None
+  except Exception as e:  # noqa: BLE001  (JSONDecodeError, UnicodeDecodeError: a bad file)
     raise DatasetError(f"not valid JSON ({e})", path=dataset_json) from None
   if not isinstance(raw, dict):
     raise DatasetError("top level must be an object with 'train' / 'test' splits", path=dataset_json)
@@ -235,12 +257,41 @@ def load_index(dataset_json: str) -> dict:
     for key, paths in entry.items():
       if not isinstance(paths, list) or not all(isinstance(p, str) for p in paths):
         raise DatasetError("must be a list of path strings", split=split, key=key, path=dataset_json)
-      lists[key] = [os.path.join(root, p) for p in paths]
+      resolved = []
+      for i, rel in enumerate(paths):
+        path = resolve_path(root, rel, allow_outside=allow_outside_paths)
+        if path is None:
+          how = "is absolute" if os.path.isabs(rel) else "climbs out of the dataset folder"
+          raise DatasetError(
+              f"listed path {rel!r} {how} ({root}); dataset.json paths must be relative to "
+              "its folder and stay inside it. If this is intended, pass "
+              "--config.data.allow_outside_paths=True (data.check: --allow_outside_paths)",
+              split=split, index=i, key=key, path=dataset_json)
+        resolved.append(path)
+      lists[key] = resolved
       lengths[key] = len(paths)
     if len(set(lengths.values())) > 1:
       raise DatasetError(f"lists have different lengths: {lengths}", split=split, path=dataset_json)
     out[split] = lists
   return out
+
+
+def file_problem(path: str) -> str | None:
+  """Why a listed file cannot be read (missing, not a file, empty, no permission), or None.
+  One stat (and an access check): cheap enough for every file of a split."""
+  try:
+    st = os.stat(path)
+  except FileNotFoundError:
+    return "file not found"
+  except OSError as e:
+    return e.strerror or str(e)
+  if not stat.S_ISREG(st.st_mode):
+    return "not a regular file"
+  if st.st_size == 0:
+    return "empty file"
+  if not os.access(path, os.R_OK):
+    return "not readable (permission denied)"
+  return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,8 +321,9 @@ class AuthorsDataset:
   can be handed to grain worker processes.
   """
 
-  def __init__(self, dataset_json: str, split: str, spec: ReaderSpec):
-    index = load_index(dataset_json)
+  def __init__(self, dataset_json: str, split: str, spec: ReaderSpec, *,
+               allow_outside_paths: bool = False):
+    index = load_index(dataset_json, allow_outside_paths=allow_outside_paths)
     if split not in index:
       raise DatasetError(f"split not in dataset.json (has {sorted(index)})", split=split,
                          path=dataset_json)
@@ -300,7 +352,36 @@ class AuthorsDataset:
 
   @classmethod
   def from_config(cls, config: Any, split: str) -> "AuthorsDataset":
-    return cls(config.data.dataset_json, split, ReaderSpec.from_config(config))
+    return cls(config.data.dataset_json, split, ReaderSpec.from_config(config),
+               allow_outside_paths=bool(config.data.get("allow_outside_paths", False)))
+
+  def file_problems(self, limit: int | None = None) -> list[DatasetError]:
+    """Every listed file of the split that is missing, empty or unreadable (`file_problem`),
+    as located DatasetErrors in sample order (at most `limit`). No file is decoded: this is
+    the fast pass run before training or evaluation starts; `data.check` decodes everything."""
+    out = []
+    keys = list(self.lists)
+    for i in range(len(self)):
+      for key in keys:
+        reason = file_problem(self.lists[key][i])
+        if reason:
+          out.append(DatasetError(reason, split=self.split, index=i, key=key,
+                                  path=self.lists[key][i]))
+          if limit is not None and len(out) >= limit:
+            return out
+    return out
+
+  def check_files(self) -> None:
+    """Raises the first `file_problems` entry (with the count of the others) as a
+    DatasetError; see `file_problems`."""
+    problems = self.file_problems()
+    if problems:
+      first = problems[0]
+      more = (f" (and {len(problems) - 1} more missing or unreadable files in this split; "
+              f"`python -m sbevnet_jax.data.check {self.dataset_json}` lists them all)"
+              if len(problems) > 1 else "")
+      raise DatasetError(first.reason + more, split=first.split, index=first.index,
+                         key=first.key, path=first.path)
 
   def __len__(self) -> int:
     return len(self.lists["rgb_left"])
@@ -365,16 +446,26 @@ class AuthorsDataset:
 
 
 def spec_from_files(dataset_json: str, split: str = "train", n_classes: int = 25,
-                    camera: Sequence[float] | None = None) -> ReaderSpec:
+                    camera: Sequence[float] | None = None, *,
+                    allow_outside_paths: bool = False) -> ReaderSpec:
   """A ReaderSpec inferred from the first sample's files (native image size, BEV size)."""
-  lists = load_index(dataset_json).get(split)
+  lists = load_index(dataset_json, allow_outside_paths=allow_outside_paths).get(split)
   if not lists or not lists.get("rgb_left"):
     raise DatasetError("split missing or empty", split=split, path=dataset_json)
+  for key in ("rgb_left", "top_seg"):
+    if key not in lists:
+      raise DatasetError(f"missing key {key!r} (has {sorted(lists)})", split=split,
+                         path=dataset_json)
   try:
     w, h = _open_rgb(lists["rgb_left"][0]).size
+  except (OSError, ValueError) as e:
+    raise DatasetError(str(e), split=split, index=0, key="rgb_left",
+                       path=lists["rgb_left"][0]) from None
+  try:
     n = decode_label(lists["top_seg"][0]).shape[0]
   except (OSError, ValueError) as e:
-    raise DatasetError(str(e), split=split, index=0, path=dataset_json) from None
+    raise DatasetError(str(e), split=split, index=0, key="top_seg",
+                       path=lists["top_seg"][0]) from None
   cam = geometry.Camera.from_array(camera) if camera is not None else None
   return ReaderSpec(w, h, n, n_classes, camera=cam)
 

@@ -4,6 +4,7 @@ usage:
   python -m sbevnet_jax.data.check DATASET_JSON [--split S] [--config configs/x.py[:arg]]
       [--size WxH] [--n_classes K] [--camera f,cx,cy,tx]
       [--dump OUT.npz --dump_index I] [--picture OUT.png --picture_indices 0 1 2]
+      [--allow_outside_paths]
 
 Every sample of the split(s) is decoded exactly as the model receives it (files present and
 decodable, sizes consistent, label ids below the class count, masks not empty); then a
@@ -13,7 +14,12 @@ Sizes come from --config (its geometry and model.n_classes), else from the files
 writes one decoded sample (BEV arrays in the network order [Y, X]) to an .npz; `--picture`
 draws samples with the project's palette and BEV pictures (`viz`), one row each. Exit status 0
 when every sample is valid, 1 otherwise (each problem is printed, naming the split, the index,
-the key and the file).
+the key and the file), 2 when the check cannot run (no dataset.json, not JSON, a listed path
+outside the dataset folder, a bad --config or flag: one message on stderr).
+
+It checks what training and evaluation check before they start (the same reader: paths
+inside the dataset folder unless --allow_outside_paths, every listed file present, non-empty
+and readable: `AuthorsDataset.file_problems`), then decodes every sample as they would.
 """
 from __future__ import annotations
 
@@ -26,7 +32,7 @@ import cv2
 import numpy as np
 from absl import flags
 
-from sbevnet_jax import cli, config_lib, geometry, viz
+from sbevnet_jax import cli, config_lib, errors, geometry, validate, viz
 from sbevnet_jax.data import authors_format as af
 
 FLAGS = flags.FlagValues()
@@ -49,14 +55,18 @@ flags.DEFINE_string("picture", None, "write a picture of the samples --picture_i
                     "split (default train) to this PNG", **_F)
 flags.DEFINE_list("picture_indices", ["0"], "samples --picture draws, one row each", **_F)
 flags.DEFINE_integer("picture_height", 192, "rows of each picture tile (px)", **_F)
+flags.DEFINE_boolean("allow_outside_paths", False, "accept dataset.json paths that are "
+                     "absolute or climb out of its folder ('..'); refused by default", **_F)
 
 
-def _spec(dataset_json: str, split: str, config, size, n_classes, camera) -> af.ReaderSpec:
+def _spec(dataset_json: str, split: str, config, size, n_classes, camera,
+          allow_outside_paths: bool = False) -> af.ReaderSpec:
   """The reader spec: the config's (or one from the files), with --size / --n_classes."""
   if config is not None:
     spec = af.ReaderSpec.from_config(config)
   else:
-    spec = af.spec_from_files(dataset_json, split, n_classes, camera=camera)
+    spec = af.spec_from_files(dataset_json, split, n_classes, camera=camera,
+                              allow_outside_paths=allow_outside_paths)
   if size:
     spec = dataclasses.replace(spec, image_w=size[0], image_h=size[1])
   if n_classes is not None:
@@ -66,13 +76,23 @@ def _spec(dataset_json: str, split: str, config, size, n_classes, camera) -> af.
   return spec
 
 
-def check_split(dataset_json: str, split: str, spec: af.ReaderSpec, out=print) -> tuple[dict, list]:
-  """Decodes every sample of `split`. Returns (summary dict, list of error strings)."""
-  src = af.AuthorsDataset(dataset_json, split, spec)
+def check_split(dataset_json: str, split: str, spec: af.ReaderSpec, out=print, *,
+                allow_outside_paths: bool = False) -> tuple[dict, list]:
+  """Lists every missing or unreadable file of `split` (the check training runs before it
+  starts), then decodes every other sample. Returns (summary dict, list of error strings).
+  A dataset.json that cannot be used at all raises its DatasetError."""
+  src = af.AuthorsDataset(dataset_json, split, spec, allow_outside_paths=allow_outside_paths)
   errors = []
   hist, sizes, cams = Counter(), Counter(), []
   visible = []
+  bad = set()
+  for e in src.file_problems():
+    errors.append(str(e))
+    out(f"ERROR {e}")
+    bad.add(e.index)
   for i in range(len(src)):
+    if i in bad:
+      continue
     try:
       s = src[i]
       if not s["mask"].any():
@@ -107,8 +127,9 @@ def check_split(dataset_json: str, split: str, spec: af.ReaderSpec, out=print) -
   return summary, errors
 
 
-def dump(dataset_json: str, split: str, index: int, spec: af.ReaderSpec, path: str) -> dict:
-  s = af.AuthorsDataset(dataset_json, split, spec)[index]
+def dump(dataset_json: str, split: str, index: int, spec: af.ReaderSpec, path: str,
+         allow_outside_paths: bool = False) -> dict:
+  s = af.AuthorsDataset(dataset_json, split, spec, allow_outside_paths=allow_outside_paths)[index]
   np.savez(path, **af.as_mapping(s))
   return {k: [list(v.shape), str(v.dtype)] for k, v in s.items()}
 
@@ -141,14 +162,19 @@ def _size(text: str) -> tuple[int, int]:
   try:
     w, h = (int(v) for v in text.lower().split("x"))
   except ValueError:
-    raise ValueError(f"--size={text!r}: expected WxH, e.g. 192x112") from None
+    raise errors.UserInputError(f"--size={text!r}: expected WxH, e.g. 192x112") from None
+  if w < 1 or h < 1:
+    raise errors.UserInputError(f"--size={text!r}: width and height must be positive")
   return w, h
 
 
 def _camera(text: str) -> list[float]:
-  vals = [float(v) for v in text.split(",")]
+  try:
+    vals = [float(v) for v in text.split(",")]
+  except ValueError:
+    vals = []
   if len(vals) != 4:
-    raise ValueError(f"--camera={text!r}: expected four numbers f,cx,cy,tx")
+    raise errors.UserInputError(f"--camera={text!r}: expected four numbers f,cx,cy,tx")
   return vals
 
 
@@ -169,31 +195,33 @@ def main(argv) -> int:
     print(f"expected one DATASET_JSON argument, got {argv[1:]} (see --help)", file=sys.stderr)
     return 2
   dataset_json = argv[1]
-  try:
-    config = config_lib.load_config(FLAGS.config) if FLAGS.config else None
-    size = _size(FLAGS.size) if FLAGS.size else None
-    camera = _camera(FLAGS.camera) if FLAGS.camera else None
-  except ValueError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+  # A bad flag value, config or dataset.json raises an errors.UserInputError: cli.run prints
+  # it as one message and exits 2.
+  config = config_lib.load_config(FLAGS.config) if FLAGS.config else None
+  size = _size(FLAGS.size) if FLAGS.size else None
+  camera = _camera(FLAGS.camera) if FLAGS.camera else None
+  if config is not None:
+    validate.check_config(config, model=False)    # sizes, camera, classes (ConfigError: 2)
   n_classes = FLAGS.n_classes if FLAGS.n_classes is not None or config else 25
-  spec = lambda split: _spec(dataset_json, split, config, size, n_classes, camera)
+  outside = bool(FLAGS.allow_outside_paths)
+  spec = lambda split: _spec(dataset_json, split, config, size, n_classes, camera, outside)
+  af.load_index(dataset_json, allow_outside_paths=outside)   # unusable json: DatasetError, 2
   splits = [FLAGS.split] if FLAGS.split else list(af.SPLITS)
   n_err = 0
   try:
     for split in splits:
-      summary, errors = check_split(dataset_json, split, spec(split))
+      summary, errors = check_split(dataset_json, split, spec(split), allow_outside_paths=outside)
       n_err += len(errors)
       print(f"[{split}]")
       for k, v in summary.items():
         print(f"  {k}: {json.dumps(v)}")
     split = FLAGS.split or "train"
     if FLAGS.dump:
-      keys = dump(dataset_json, split, FLAGS.dump_index, spec(split), FLAGS.dump)
+      keys = dump(dataset_json, split, FLAGS.dump_index, spec(split), FLAGS.dump, outside)
       print(json.dumps({"dumped": FLAGS.dump, "split": split, "index": FLAGS.dump_index,
                         "arrays": keys}))
     if FLAGS.picture:
-      src = af.AuthorsDataset(dataset_json, split, spec(split))
+      src = af.AuthorsDataset(dataset_json, split, spec(split), allow_outside_paths=outside)
       class_ids, grid = _picture_grid(config, dataset_json)
       indices = [int(i) for i in FLAGS.picture_indices]
       rows = [picture(src[i], class_ids, grid, height=FLAGS.picture_height) for i in indices]

@@ -42,7 +42,7 @@ import grain
 import jax
 import numpy as np
 
-from sbevnet_jax import sharding
+from sbevnet_jax import errors, sharding
 from sbevnet_jax.data import authors_format
 from sbevnet_jax.data.synthetic import writer
 
@@ -55,14 +55,14 @@ def ensure_dataset(config: Any) -> str:
   `data.generate_if_missing` is set (process 0 renders, the others wait)."""
   path = config.data.dataset_json
   if not path:
-    raise FileNotFoundError("config.data.dataset_json is empty: pass "
-                            "--config.data.dataset_json=PATH/dataset.json")
+    raise errors.ConfigError("config.data.dataset_json is empty: pass "
+                             "--config.data.dataset_json=PATH/dataset.json")
   if config.data.get("generate_if_missing", False):
     if sharding.is_main_process():
       writer.ensure_dataset(config)
     sharding.barrier("dataset")
   if not os.path.exists(path):
-    raise FileNotFoundError(
+    raise errors.InputFileError(
         f"config.data.dataset_json={path!r} does not exist. Download the authors' data "
         "(https://huggingface.co/datasets/divamgupta/sbevnet_data) and unzip it so that this "
         f"file exists (e.g. datasets/{config.name}/dataset.json), or pass "
@@ -71,9 +71,13 @@ def ensure_dataset(config: Any) -> str:
 
 
 def open_split(config: Any, split: str) -> authors_format.AuthorsDataset:
-  """The configured dataset's split as a random-access source (sample dicts)."""
+  """The configured dataset's split as a random-access source (sample dicts), after the fast
+  pass over every file it lists (`AuthorsDataset.check_files`: present, non-empty, readable),
+  so a missing file stops a run before it starts (a DatasetError naming it)."""
   ensure_dataset(config)
-  return authors_format.AuthorsDataset.from_config(config, split)
+  source = authors_format.AuthorsDataset.from_config(config, split)
+  source.check_files()
+  return source
 
 
 class Subset:
@@ -96,7 +100,7 @@ def subset_indices(n: int, fraction: float, seed: int = 0) -> np.ndarray:
   1.0 is the whole split in order.
   """
   if not 0.0 < fraction <= 1.0:
-    raise ValueError(f"config.train_fraction={fraction}: must be in (0, 1]")
+    raise errors.ConfigError(f"config.train_fraction={fraction}: must be in (0, 1]")
   k = max(1, int(round(fraction * n)))
   return np.sort(np.random.default_rng(seed).permutation(n)[:k])
 
@@ -194,13 +198,13 @@ def _process(process_index: int | None, process_count: int | None) -> tuple[int,
 def steps_per_epoch(n_samples: int, global_batch: int) -> int:
   """Full global batches per epoch of `n_samples` (the remainder is dropped)."""
   if global_batch <= 0:
-    raise ValueError(f"config.optim.batch_size={global_batch}: must be a positive number of "
-                     "samples")
+    raise errors.ConfigError(f"config.optim.batch_size={global_batch}: must be a positive "
+                             "number of samples")
   steps = n_samples // global_batch
   if steps == 0:
-    raise ValueError(f"{n_samples} training samples make no batch of "
-                     f"config.optim.batch_size={global_batch}; lower the batch size or raise "
-                     "config.train_fraction")
+    raise errors.ConfigError(f"{n_samples} training samples make no batch of "
+                             f"config.optim.batch_size={global_batch}; lower the batch size or "
+                             "raise config.train_fraction")
   return steps
 
 

@@ -35,6 +35,7 @@ from flax import linen as nn
 from flax import traverse_util
 
 from sbevnet_jax import geometry
+from sbevnet_jax.errors import ConfigError
 from sbevnet_jax.models.bev import StereoBEVReduce, make_tail_plan, warp_to_bev
 from sbevnet_jax.models.cost_volume import CostVolumeRefine, build_cost_volume
 from sbevnet_jax.models.disparity import DisparityHead
@@ -45,6 +46,7 @@ from sbevnet_jax.models.unet import BEVSegHead
 SBEVNET_VARIANTS = ("stereo", "stereo+rgb_ipm", "stereo+feat_ipm", "full", "cmd", "ipm_unet")
 VARIANTS = SBEVNET_VARIANTS + pseudo_lidar.PSEUDO_LIDAR_VARIANTS
 INPUT_KEYS = ("left", "right", "ipm_rgb", "ipm_m", "cam")   # every input a variant may read
+UNET_MIN_CELLS = 16   # the BEV U-Net's four 2x2 max pools need n_hmap >= 16
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
@@ -123,10 +125,14 @@ class ModelSpec:
 def spec_from_config(config) -> ModelSpec:
   """Builds and validates a ModelSpec from a full config (sections `geometry` and `model`)."""
   g, m = config.geometry, config.model
+  try:
+    grid = geometry.BEVGrid.from_config(g)
+  except ValueError as e:
+    raise ConfigError(f"geometry: {e}") from None
   spec = ModelSpec(
       variant=str(m.variant), n_classes=int(m.n_classes), image_h=int(g.image_h),
       image_w=int(g.image_w), max_disp=int(g.max_disp), camera=geometry.Camera.from_config(g),
-      grid=geometry.BEVGrid.from_config(g), fixed_cam=bool(g.fixed_cam),
+      grid=grid, fixed_cam=bool(g.fixed_cam),
       backbone_widths=tuple(int(v) for v in m.backbone_widths),
       backbone_blocks=tuple(int(v) for v in m.backbone_blocks),
       spp_pools=tuple(int(v) for v in m.spp_pools), spp_channels=int(m.spp_channels),
@@ -147,32 +153,54 @@ def spec_from_config(config) -> ModelSpec:
 
 
 def validate_spec(s: ModelSpec) -> None:
-  """Raises ValueError naming the offending config field, before anything is compiled."""
+  """Raises errors.ConfigError (a ValueError) naming the offending config field, its value and
+  what would work, before anything is compiled."""
   if s.variant not in VARIANTS:
-    raise ValueError(f"model.variant={s.variant!r} is not one of {VARIANTS}")
+    raise ConfigError(f"model.variant={s.variant!r} is not one of {VARIANTS}")
   if s.dtype not in _DTYPES:
-    raise ValueError(f"model.dtype={s.dtype!r} is not one of {tuple(_DTYPES)}")
+    raise ConfigError(f"model.dtype={s.dtype!r} is not one of {tuple(_DTYPES)}")
   for name, v in (("geometry.image_h", s.image_h), ("geometry.image_w", s.image_w),
                   ("geometry.max_disp", s.max_disp)):
     if v <= 0 or v % 4:
-      raise ValueError(f"{name}={v} must be a positive multiple of 4 (the network works at 1/4 "
-                       "resolution)")
+      near = " or ".join(str(x) for x in (v // 4 * 4, v // 4 * 4 + 4) if x > 0)
+      raise ConfigError(f"{name}={v} must be a positive multiple of 4 (the network works at 1/4 "
+                        f"resolution); e.g. {near}")
+  if s.n < UNET_MIN_CELLS:
+    raise ConfigError(f"geometry.n_hmap={s.n}: the BEV U-Net halves the grid 4 times, so it "
+                      f"needs n_hmap >= {UNET_MIN_CELLS}")
   if s.reduce_mode not in ("concat", "sum"):
-    raise ValueError(f"model.reduce_mode={s.reduce_mode!r} is not 'concat' or 'sum'")
+    raise ConfigError(f"model.reduce_mode={s.reduce_mode!r} is not 'concat' or 'sum'")
   if len(s.backbone_widths) != 5 or len(s.backbone_blocks) != 4 or len(s.unet_widths) != 5:
-    raise ValueError("model.backbone_widths needs 5 values, model.backbone_blocks 4, "
-                     "model.unet_widths 5")
+    raise ConfigError("model.backbone_widths needs 5 values, model.backbone_blocks 4, "
+                      f"model.unet_widths 5 (got {len(s.backbone_widths)}, "
+                      f"{len(s.backbone_blocks)}, {len(s.unet_widths)})")
+  for name, vals in (("model.backbone_widths", s.backbone_widths),
+                     ("model.backbone_blocks", s.backbone_blocks),
+                     ("model.unet_widths", s.unet_widths)):
+    if any(int(v) < 1 for v in vals):
+      raise ConfigError(f"{name}={tuple(vals)}: every value must be >= 1")
+  for name, v in (("model.feat_channels", s.feat_channels), ("model.bev_channels", s.bev_channels),
+                  ("model.refine_channels", s.refine_channels),
+                  ("model.spp_channels", s.spp_channels),
+                  ("model.lastconv_channels", s.lastconv_channels)):
+    if v < 1:
+      raise ConfigError(f"{name}={v}: must be >= 1")
   if s.variant == "cmd":
     if s.cmd_k == 0 or s.cmd_k < -1 or s.k > min(s.feat_channels, s.bev_channels):
-      raise ValueError(
+      raise ConfigError(
           f"model.cmd_k={s.cmd_k}: the CMD L1 compares the first K channels of R_ipm_feat "
           f"({s.feat_channels} channels) and R_stereo ({s.bev_channels}); K must be in "
           f"1..{min(s.feat_channels, s.bev_channels)}, or -1 for all IPM feature channels")
-  if s.is_pseudo_lidar:
-    pseudo_lidar.validate(s)
-  if s.uses_stereo:
-    geometry.check_geometry(s.camera, s.grid, s.image_w, s.image_h, s.max_disp,
-                            s.exact_geometry)
+  try:
+    if s.is_pseudo_lidar:
+      pseudo_lidar.validate(s)
+    if s.uses_stereo:
+      geometry.check_geometry(s.camera, s.grid, s.image_w, s.image_h, s.max_disp,
+                              s.exact_geometry)
+  except ConfigError:
+    raise
+  except ValueError as e:
+    raise ConfigError(f"geometry: {e}") from None
 
 
 class SBEVNet(nn.Module):

@@ -278,8 +278,8 @@ def ensure_dataset(config: Any) -> str:
   missing and config.data.generate_if_missing is set.
 
   The dataset is generated with `geometry=config.geometry` and `**config.data.synthetic`.
-  An existing synthetic dataset whose recorded geometry differs from the config's raises a
-  ValueError (regenerate it, or point dataset_json elsewhere).
+  An existing synthetic dataset whose recorded geometry differs from the config's raises an
+  errors.ConfigError (a ValueError; regenerate it, or point dataset_json elsewhere).
   """
   path = config.data.dataset_json
   if not os.path.exists(path):
@@ -297,7 +297,7 @@ def ensure_dataset(config: Any) -> str:
 
 
 def check_options_match(dataset_json: str, options: Mapping) -> None:
-  """Raises ValueError when a synthetic dataset was rendered with other generator options
+  """Raises errors.ConfigError when a synthetic dataset was rendered with other generator options
   (seed, texture, noise_std, ...) than the config asks for (sample counts may differ)."""
   meta_path = os.path.join(os.path.dirname(dataset_json), "synthetic.json")
   if not os.path.exists(meta_path):
@@ -308,13 +308,14 @@ def check_options_match(dataset_json: str, options: Mapping) -> None:
           if k in rec and k not in ("workers", "progress") and rec[k] != v
           and not (isinstance(v, (int, float)) and abs(float(rec[k]) - float(v)) < 1e-9)}
   if diff:
-    raise ValueError(f"{dataset_json} was rendered with other generator options (dataset vs "
+    raise errors.ConfigError(
+        f"{dataset_json} was rendered with other generator options (dataset vs "
                      f"config.data.synthetic: {diff}); regenerate it (--overwrite) or point "
                      "config.data.dataset_json elsewhere")
 
 
 def check_geometry_matches(dataset_json: str, geometry_cfg: Any, tol: float = 1e-4) -> None:
-  """Raises ValueError when a synthetic dataset was rendered for another geometry."""
+  """Raises errors.ConfigError when a synthetic dataset was rendered for another geometry."""
   meta_path = os.path.join(os.path.dirname(dataset_json), "synthetic.json")
   if not os.path.exists(meta_path):
     return
