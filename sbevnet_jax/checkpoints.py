@@ -31,7 +31,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import glob
-import json
 import logging as std_logging
 import os
 import shutil
@@ -46,13 +45,13 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-from sbevnet_jax import errors
+from sbevnet_jax import config_lib, errors
 
-CONFIG_FILE = "config.json"
+CONFIG_FILE = config_lib.RUN_CONFIG_FILE
 CKPT_SUBDIR = "checkpoints"
 ITEMS = ("variables", "train", "meta")
 CORRUPT_SUBDIR = "corrupt_checkpoints"   # unreadable steps that resume moved aside
-CONFIG_SECTIONS = ("data", "geometry", "model", "optim", "train", "eval")
+CONFIG_SECTIONS = config_lib.RUN_CONFIG_SECTIONS
 _READ_ERRORS = (ValueError, KeyError, OSError)   # what Orbax / tensorstore raise on bad files
 
 
@@ -68,14 +67,6 @@ def checkpoint_dir(run_dir: str) -> str:
   return os.path.join(os.path.abspath(run_dir), CKPT_SUBDIR)
 
 
-def _lists_to_tuples(x: Any) -> Any:
-  if isinstance(x, dict):
-    return {k: _lists_to_tuples(v) for k, v in x.items()}
-  if isinstance(x, list):
-    return tuple(_lists_to_tuples(v) for v in x)
-  return x
-
-
 def save_config(run_dir: str, config: ml_collections.ConfigDict) -> str:
   """Writes `run_dir/config.json` atomically (temp file + rename) and returns its path."""
   os.makedirs(run_dir, exist_ok=True)
@@ -88,40 +79,14 @@ def save_config(run_dir: str, config: ml_collections.ConfigDict) -> str:
 
 
 def load_config(run_dir: str) -> ml_collections.ConfigDict:
-  """The resolved config saved in `run_dir/config.json` (JSON lists turned back into tuples).
+  """The resolved config saved in `run_dir/config.json` (`config_lib.load_run_config`): JSON
+  lists turned back into tuples, and the fields the file lacks (a run saved before they were
+  added to `config_lib.base_config()`) at their current defaults, every saved value winning,
+  so that old checkpoints keep loading.
 
   A missing directory or config.json, an empty, truncated or unparsable file, or a JSON file
   that is not a config of this project raise `errors.CheckpointError` naming the path."""
-  if not os.path.exists(run_dir):
-    raise errors.CheckpointNotFoundError(f"{run_dir}: no such run directory")
-  if not os.path.isdir(run_dir):
-    raise errors.CheckpointError(f"{run_dir}: not a directory (a run directory holds "
-                                 f"{CONFIG_FILE} and {CKPT_SUBDIR}/)")
-  path = os.path.join(run_dir, CONFIG_FILE)
-  if not os.path.exists(path):
-    raise errors.CheckpointNotFoundError(
-        f"{path}: no config.json; is {run_dir!r} a run directory written by train.py or "
-        "checkpoints.save_for_inference?")
-  try:
-    with open(path, "rb") as f:
-      text = f.read()
-  except OSError as e:
-    raise errors.CheckpointError(f"{path}: cannot be read ({e.strerror or e})") from e
-  if not text.strip():
-    raise errors.CheckpointError(f"{path}: the file is empty (truncated by a crash or a full "
-                                 "disk?); restore it or train again into a new run directory")
-  try:
-    raw = json.loads(text.decode("utf-8"))
-  except (UnicodeDecodeError, json.JSONDecodeError) as e:
-    raise errors.CheckpointError(f"{path}: not valid JSON ({e}); the file is truncated or "
-                                 "corrupt") from e
-  missing = [k for k in CONFIG_SECTIONS if not isinstance(raw, dict) or
-             not isinstance(raw.get(k), dict)]
-  if missing:
-    raise errors.CheckpointError(f"{path}: not a config of this project (no section(s) "
-                                 f"{', '.join(missing)}); is {run_dir!r} a run directory of "
-                                 "sbevnet-jax?")
-  return ml_collections.ConfigDict(_lists_to_tuples(raw))
+  return config_lib.load_run_config(run_dir)
 
 
 def step_dir(run_dir: str, step: int) -> str:

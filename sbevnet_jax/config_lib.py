@@ -9,6 +9,7 @@ installed package can load any config file by path without `configs/` on `sys.pa
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import sys
 
@@ -197,12 +198,84 @@ def _load_file(path: str, arg: str | None) -> ml_collections.ConfigDict:
   return config
 
 
+# ----------------------------------------------------------------------------- run configs
+
+RUN_CONFIG_FILE = "config.json"    # a run directory's resolved config (checkpoints.CONFIG_FILE)
+RUN_CONFIG_SECTIONS = ("data", "geometry", "model", "optim", "train", "eval")
+# Fields whose value is one mapping chosen as a whole, not a section of fields: a saved value
+# replaces the default entirely (a run's own class ids gain none of CARLA's).
+WHOLE_VALUE_FIELDS = ("eval.class_ids", "data.synthetic")
+
+
+def _lists_to_tuples(x):
+  if isinstance(x, dict):
+    return {k: _lists_to_tuples(v) for k, v in x.items()}
+  if isinstance(x, list):
+    return tuple(_lists_to_tuples(v) for v in x)
+  return x
+
+
+def with_base_defaults(saved: dict, base: dict | None = None, prefix: str = "") -> dict:
+  """`saved` (a config as plain dicts) with every field it lacks taken from `base` (default:
+  `base_config()`), recursively: a config saved before a field was added to the skeleton gets
+  that field's current default. Every saved value wins, fields `base` lacks are kept, and the
+  `WHOLE_VALUE_FIELDS` are taken from `saved` whole (never merged)."""
+  base = base_config().to_dict() if base is None else base
+  out = dict(saved)
+  for key, default in base.items():
+    name = prefix + key
+    if key not in out:
+      out[key] = default
+    elif (isinstance(out[key], dict) and isinstance(default, dict)
+          and name not in WHOLE_VALUE_FIELDS):
+      out[key] = with_base_defaults(out[key], default, name + ".")
+  return out
+
+
+def load_run_config(run_dir: str) -> ml_collections.ConfigDict:
+  """The resolved config saved in `run_dir/config.json` (`checkpoints.load_config`): JSON
+  lists turned back into tuples, the fields it lacks at the current `base_config()` defaults
+  (`with_base_defaults`: a run saved before they were added keeps loading; saved values win).
+
+  A missing directory or config.json, an empty, truncated or unparsable file, or a JSON file
+  that is not a config of this project raise `errors.CheckpointError` naming the path."""
+  if not os.path.exists(run_dir):
+    raise errors.CheckpointNotFoundError(f"{run_dir}: no such run directory")
+  if not os.path.isdir(run_dir):
+    raise errors.CheckpointError(f"{run_dir}: not a directory (a run directory holds "
+                                 f"{RUN_CONFIG_FILE} and checkpoints/)")
+  path = os.path.join(run_dir, RUN_CONFIG_FILE)
+  if not os.path.exists(path):
+    raise errors.CheckpointNotFoundError(
+        f"{path}: no config.json; is {run_dir!r} a run directory written by train.py or "
+        "checkpoints.save_for_inference?")
+  try:
+    with open(path, "rb") as f:
+      text = f.read()
+  except OSError as e:
+    raise errors.CheckpointError(f"{path}: cannot be read ({e.strerror or e})") from e
+  if not text.strip():
+    raise errors.CheckpointError(f"{path}: the file is empty (truncated by a crash or a full "
+                                 "disk?); restore it or train again into a new run directory")
+  try:
+    raw = json.loads(text.decode("utf-8"))
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise errors.CheckpointError(f"{path}: not valid JSON ({e}); the file is truncated or "
+                                 "corrupt") from e
+  missing = [k for k in RUN_CONFIG_SECTIONS if not isinstance(raw, dict) or
+             not isinstance(raw.get(k), dict)]
+  if missing:
+    raise errors.CheckpointError(f"{path}: not a config of this project (no section(s) "
+                                 f"{', '.join(missing)}); is {run_dir!r} a run directory of "
+                                 "sbevnet-jax?")
+  return ml_collections.ConfigDict(_lists_to_tuples(with_base_defaults(raw)))
+
+
 def load_config(spec: str) -> ml_collections.ConfigDict:
   """A config from `path/to/config.py[:ARG]` (as `--config=`), or from a run directory or a
-  `config.json` (the resolved config a run saved)."""
+  `config.json` (the resolved config a run saved, `load_run_config`)."""
   if os.path.isdir(spec) or spec.endswith(".json"):
-    from sbevnet_jax import checkpoints   # checkpoints imports this module
     run_dir = spec if os.path.isdir(spec) else os.path.dirname(spec) or "."
-    return checkpoints.load_config(run_dir)
+    return load_run_config(run_dir)
   path, _, arg = spec.partition(":")
   return _load_file(path, arg or None)

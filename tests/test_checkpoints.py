@@ -126,3 +126,78 @@ def test_config_json_is_plain_json(tmp_path):
   with open(tmp_path / "config.json") as f:
     raw = json.load(f)
   assert raw["geometry"]["n_hmap"] == 100
+
+
+def _save_then_edit(run_dir, config, edit):
+  """Saves `config` as a run's config.json, then rewrites the JSON with `edit(raw)` (what a run
+  saved by an older version of the code looks like)."""
+  path = checkpoints.save_config(str(run_dir), config)
+  with open(path) as f:
+    raw = json.load(f)
+  edit(raw)
+  with open(path, "w") as f:
+    json.dump(raw, f)
+  return str(run_dir)
+
+
+def test_an_old_config_gets_the_fields_added_since_at_their_defaults(tmp_path):
+  c = common.base_config()
+  c.model.n_classes = 9
+  c.model.unet_widths = (8, 16, 16, 32, 32)
+  c.eval.class_ids = {"road": 2, "car": 5, "tree": 4}      # a dataset's own ids, not CARLA's
+  c.data.synthetic = {"num_test": 3}
+
+  def older(raw):                                 # fields added after this run was saved
+    del raw["model"]["exact_geometry"], raw["eval"]["parallax_control"], raw["loss"]
+    del raw["train"]["transfer_guard"], raw["init_from"]
+    raw["model"]["legacy_knob"] = 7               # a field the skeleton no longer has
+
+  run = _save_then_edit(tmp_path, c, older)
+  back = checkpoints.load_config(run)
+  base = common.base_config()
+  # the missing fields (a leaf, a whole section, a top-level field) at the current defaults
+  assert back.model.exact_geometry is base.model.exact_geometry is False
+  assert back.eval.parallax_control == base.eval.parallax_control
+  assert back.loss.to_dict() == base.loss.to_dict()
+  assert back.train.transfer_guard == base.train.transfer_guard and back.init_from == ""
+  # every saved value wins; a mapping value is the saved one whole; unknown fields are kept
+  assert back.model.n_classes == 9 and back.model.unet_widths == (8, 16, 16, 32, 32)
+  assert back.eval.class_ids.to_dict() == {"road": 2, "car": 5, "tree": 4}
+  assert back.data.synthetic.to_dict() == {"num_test": 3}
+  assert back.model.legacy_knob == 7
+  # the same through the config flag's loader (`--config=RUN_DIR`)
+  assert common.load_config(run).to_dict() == back.to_dict()
+  # nothing else changed: with the fields put back it is the saved config plus the extra one
+  full = c.to_dict()
+  full["model"]["legacy_knob"] = 7
+  assert back.to_dict() == full
+
+
+def test_a_shipped_checkpoint_with_an_old_config_still_restores_and_builds(tmp_path):
+  """The model is rebuilt from a config.json that lacks fields the model code reads."""
+  from sbevnet_jax import models
+  c = common.base_config()
+  common.tiny_model(c)
+  c.geometry.image_w, c.geometry.image_h, c.geometry.n_hmap, c.geometry.max_disp = 64, 32, 16, 16
+  v = models.init_variables(models.build_model(c), jax.random.key(0), c)
+  run = checkpoints.save_for_inference(str(tmp_path / "run"), c, v)
+
+  def older(raw):
+    del raw["model"]["exact_geometry"], raw["model"]["pl_height_edges"]
+    del raw["eval"]["distance_bins_m"], raw["loss"]
+    raw["data"].pop("allow_outside_paths", None)
+
+  _save_then_edit(run, c, older)
+  config, back = checkpoints.restore_for_inference(run)
+  assert config.to_dict() == c.to_dict()
+  assert models.spec_from_config(config) == models.spec_from_config(c)
+  _assert_tree_equal(back, v)
+
+
+def test_with_base_defaults_merges_sections_not_values():
+  base = {"a": 1, "sec": {"x": 1, "y": (1, 2)}, "eval": {"class_ids": {"road": 7, "car": 10}}}
+  saved = {"sec": {"x": 5}, "eval": {"class_ids": {"tree": 4}}, "extra": True}
+  out = common.with_base_defaults(saved, base)
+  assert out == {"a": 1, "sec": {"x": 5, "y": (1, 2)}, "eval": {"class_ids": {"tree": 4}},
+                 "extra": True}
+  assert saved == {"sec": {"x": 5}, "eval": {"class_ids": {"tree": 4}}, "extra": True}  # a copy
