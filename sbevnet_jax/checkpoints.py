@@ -132,7 +132,8 @@ def make_manager(run_dir: str, *, keep: int | None = None,
   options = ocp.CheckpointManagerOptions(
       max_to_keep=keep, create=not read_only, read_only=read_only,
       cleanup_tmp_directories=not read_only)
-  return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options, item_names=ITEMS)
+  with quiet_orbax():              # it reads every step's metadata (a bad one: resume says so)
+    return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options, item_names=ITEMS)
 
 
 # ----------------------------------------------------------------------------- faults
@@ -177,11 +178,17 @@ def save_failed(mngr: ocp.CheckpointManager, step: int | None,
   is intact: Orbax commits a step by renaming its temporary folder, and deletes old steps
   only after a commit). The failed step's temporary folders are removed (disk space)."""
   root = str(mngr.directory)
+  try:                    # an earlier step still being written completes (or fails) first
+    mngr.wait_until_finished()
+  except Exception:  # noqa: BLE001  (it failed too: it is then not listed below)
+    pass
   if step is not None:
-    for tmp in glob.glob(os.path.join(root, f"{int(step)}.orbax-checkpoint-tmp-*")):
+    for tmp in glob.glob(os.path.join(root, f"{int(step)}.orbax-checkpoint-tmp*")):
       shutil.rmtree(tmp, ignore_errors=True)
   try:
-    good = [s for s in mngr.all_steps(read=True) if s != step]
+    with quiet_orbax():
+      mngr.reload()
+      good = [s for s in mngr.all_steps() if s != step]
   except Exception:  # noqa: BLE001  (listing a directory on a failing disk: report without it)
     good = []
   reason = (f"[Errno {e.errno}] {e.strerror}" if isinstance(e, OSError) and e.strerror
