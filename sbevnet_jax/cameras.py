@@ -199,7 +199,7 @@ def camera_at_input(spec: CameraSpec, in_w: int, in_h: int) -> geometry.Camera:
     cam = spec.camera.scaled(in_w / w, in_h / h)
   if not (0 <= cam.cx <= in_w and 0 <= cam.cy <= in_h):
     raise CameraError(f"camera ({spec.source}): principal point (cx, cy) = ({cam.cx:g}, "
-                      f"{cam.cy:g}) px lies outside the {in_w}x{in_h} images (cx must be in "
+                      f"{cam.cy:g}) px lies outside the image ({in_w}x{in_h}: cx must be in "
                       f"[0, {in_w}], cy in [0, {in_h}]); the intrinsics are in the given images' "
                       "pixels")
   return cam

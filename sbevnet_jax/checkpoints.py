@@ -33,8 +33,10 @@ import errno
 import glob
 import logging as std_logging
 import os
+import re
 import shutil
 import signal
+import sys
 import time
 from typing import Any, Callable, Mapping
 
@@ -93,9 +95,43 @@ def step_dir(run_dir: str, step: int) -> str:
   return os.path.join(checkpoint_dir(run_dir), str(int(step)))
 
 
-def _short(e: BaseException, limit: int = 400) -> str:
+def _short(e: BaseException, limit: int = 500) -> str:
+  """`Type: message` on one line (tensorstore's spec dump dropped); a long one keeps its start
+  and its end (the cause)."""
   text = " ".join(f"{type(e).__name__}: {e}".split())
-  return text if len(text) <= limit else text[:limit - 3] + "..."
+  text = re.sub(r"\s*\[tensorstore_spec=.*\]\s*$", "", text)
+  half = (limit - 5) // 2
+  return text if len(text) <= limit else f"{text[:half]} ... {text[-half:]}"
+
+
+def _is_closed_loop_noise(args) -> bool:
+  tb = args.exc_traceback
+  while tb is not None and tb.tb_next is not None:
+    tb = tb.tb_next
+  return (args.exc_type is RuntimeError and str(args.exc_value) == "Event loop is closed"
+          and tb is not None and tb.tb_frame.f_code.co_filename.endswith(
+              os.path.join("asyncio", "base_events.py")))
+
+
+def _silence_aborted_reads() -> None:
+  """After Orbax gives up on a step, tensorstore still completes the reads it had started
+  and calls back into Orbax's event loop, which is closed by then: each callback reports
+  'RuntimeError: Event loop is closed' through sys.unraisablehook, a traceback on stderr
+  long after our message, and asyncio reports the reads nobody awaits any more ('Future
+  exception was never retrieved'). Those (and only those) are dropped; the hook chains to
+  the previous one for everything else."""
+  prev = sys.unraisablehook
+  if getattr(prev, "_sbevnet_quiet", False):
+    return
+  std_logging.getLogger("asyncio").addFilter(
+      lambda r: "exception was never retrieved" not in r.getMessage())
+
+  def hook(args):
+    if not _is_closed_loop_noise(args):
+      prev(args)
+
+  hook._sbevnet_quiet = True
+  sys.unraisablehook = hook
 
 
 def read_error(path: str, e: BaseException, hint: str = "") -> errors.CheckpointError:
@@ -113,7 +149,9 @@ class _DropOrbaxLogs(std_logging.Filter):
 def quiet_orbax():
   """Drops Orbax's own log lines (below CRITICAL) while we read a checkpoint: its warnings
   about read-only managers and its errors about a file it cannot parse. A failure becomes
-  one `errors.CheckpointError` that carries the reason; the rest is noise on stderr."""
+  one `errors.CheckpointError` that carries the reason; the rest is noise on stderr. Also
+  installs `_silence_aborted_reads` (once)."""
+  _silence_aborted_reads()
   f = _DropOrbaxLogs()
   logger = std_logging.getLogger("absl")
   logger.addFilter(f)

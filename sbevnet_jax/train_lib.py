@@ -226,7 +226,8 @@ def setup_run(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = N
               sources: tuple[Any, Any] | None = None) -> Run:
   """Model, data, mesh, step function, checkpoint manager and writer of one run; validates
   the config (`validate.check_config`: every field, the network, the batch against the
-  devices), then the data (every listed file present) before anything compiles."""
+  devices), then the data (every listed file present, the first sample of each split
+  decodes) before anything is written or compiled."""
   mesh = sharding.make_mesh()
   validate.check_config(config, training=True, model=model is None, mesh=mesh)
   model = models.build_model(config) if model is None else model
@@ -235,6 +236,12 @@ def setup_run(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = N
   train_source, test_source = sources
   gb = int(config.optim.batch_size)
   validate.check_batch_fits(config, len(train_source))
+  for split, source in (("train", train_source), ("test", test_source)):
+    if len(source) == 0:
+      raise authors_format.DatasetError("the split has no samples", split=split,
+                                        path=config.data.get("dataset_json") or None)
+    source[0]             # the first sample decodes (sizes, label ids): before anything is written
+
   indices = pipeline.train_subset(config, len(train_source))
   spe = pipeline.steps_per_epoch(len(indices), gb)
   total = int(config.optim.num_epochs) * spe

@@ -63,7 +63,6 @@ def run_case(case: dict) -> dict:
   env = case.get("env", {}) or {}
   old_env = {k: os.environ.get(k) for k in env}
   old_cwd, old_argv = os.getcwd(), sys.argv
-  hooks = (sys.excepthook, sys.unraisablehook)
   code, t0 = None, time.time()
   with _captured() as out:
     try:
@@ -94,7 +93,6 @@ def run_case(case: dict) -> dict:
     finally:
       sys.argv = old_argv
       os.chdir(old_cwd)
-      sys.excepthook, sys.unraisablehook = hooks
       for k, v in old_env.items():
         if v is None:
           os.environ.pop(k, None)

@@ -12,6 +12,7 @@ as a separate `python train.py`, as does one case that checks the in-process run
 real separate process.
 """
 import argparse
+import glob
 import json
 import os
 import shutil
@@ -118,6 +119,8 @@ def fx(tmp_path_factory):
   f["absolute"] = _copy_dataset(data, str(root / "absolute"), edit=lambda ix: ix["test"][
       "rgb_right"].__setitem__(1, "/etc/hostname"))
   f["no_mask"] = _copy_dataset(data, str(root / "no_mask"), edit=lambda ix: ix["test"].pop("mask"))
+  f["singular_ipm"] = _copy_dataset(data, str(root / "singular_ipm"), files=lambda d: np.save(
+      os.path.join(d, writer.rel_path("train", "top_ipm_m", 0)), np.zeros(11, np.float32)))
   f["bad_png"] = _copy_dataset(data, str(root / "bad_png"), files=lambda d: _write(
       os.path.join(d, writer.rel_path("test", "top_seg", 0)), b"\x89PNG garbage", "wb"))
 
@@ -131,6 +134,15 @@ def fx(tmp_path_factory):
   shutil.copytree(f["run"], trunc)
   _truncate_all(os.path.join(trunc, "checkpoints"))
   f["truncated"], f["truncated_step"] = trunc, os.path.join(trunc, "checkpoints", "0")
+  flipped = str(root / "runs" / "flipped")
+  shutil.copytree(f["run"], flipped)
+  for p in glob.glob(os.path.join(flipped, "checkpoints", "0", "variables", "d", "*")):
+    data_bytes = bytearray(open(p, "rb").read())
+    for i in range(len(data_bytes) // 2, len(data_bytes) // 2 + 16):
+      data_bytes[i] ^= 0xFF                        # bit rot in the middle of the array data
+    with open(p, "wb") as fh:
+      fh.write(bytes(data_bytes))
+  f["flipped"], f["flipped_step"] = flipped, os.path.join(flipped, "checkpoints", "0")
   bad_cfg = str(root / "runs" / "bad_config_json")
   shutil.copytree(f["run"], bad_cfg)
   with open(os.path.join(bad_cfg, "config.json"), "r+") as fh:
@@ -206,6 +218,11 @@ def _cases(f):
        ["train[0] rgb_left", "../../../../etc/passwd", "climbs out", "allow_outside_paths"]),
       ("absolute path (data.check)", "sbevnet_jax.data.check", [f["absolute"]],
        ["test[1] rgb_right", "/etc/hostname", "is absolute", "--allow_outside_paths"]),
+      ("singular stored IPM homography", "train.py", train(data("singular_ipm")),
+       ["train[0] top_ipm_m", "000000.npy", "homography is singular"]),
+      ("undecodable label PNG", "evaluate.py",
+       ev("--ensemble", f["run"], f"--dataset_json={f['bad_png']}"),
+       ["test[0] top_seg", "000000.png", "unreadable image"]),
       ("split without a mask key", "evaluate.py",
        ev("--ensemble", f["run"], f"--dataset_json={f['no_mask']}"),
        ["test", "missing keys ['mask']"]),
@@ -231,6 +248,9 @@ def _cases(f):
        ["geometry.image_w=62", "multiple of 4", "60 or 64"]),
       ("n_hmap too small for the U-Net", "train.py", train("--config.geometry.n_hmap=8"),
        ["geometry.n_hmap=8", "n_hmap >= 16"]),
+      ("images too small for the feature maps", "train.py",
+       train("--config.geometry.image_h=4", "--config.geometry.cy=2"),
+       ["geometry.image_h=4", "image_h >= 8"]),
       ("max_disp not a multiple of 4", "train.py", train("--config.geometry.max_disp=6"),
        ["geometry.max_disp=6", "multiple of 4"]),
       ("checkpoint_every 0", "train.py", train("--config.train.checkpoint_every=0"),
@@ -253,6 +273,8 @@ def _cases(f):
        [f["empty_run"], "no config.json"]),
       ("truncated checkpoint files", "evaluate.py", ev("--ensemble", f["truncated"]),
        [f["truncated_step"], "cannot be read"]),
+      ("corrupted checkpoint data", "evaluate.py", ev("--ensemble", f["flipped"]),
+       [f["flipped_step"], "cannot be read", "checksum"]),
       ("truncated config.json", "evaluate.py", ev("--ensemble", f["bad_config_json"]),
        [os.path.join(f["bad_config_json"], "config.json"), "not valid JSON"]),
       ("foreign run dir", "evaluate.py", ev("--ensemble", f["foreign"]),

@@ -168,8 +168,9 @@ def test_a_pair_of_two_sizes_is_an_error_naming_the_files(setup, tmp_path):
   _, _, run_dir, _, split = setup
   right = str(tmp_path / "small_right.png")
   Image.open(frame(split, 0)[1]).resize((32, 16)).save(right)
-  with pytest.raises(ValueError, match=r"000000\.png / .*small_right\.png: left image is 64x32, "
-                     r"right image is 32x16"):
+  # refused before the checkpoint is restored (predict_cli.check_pairs)
+  with pytest.raises(ValueError, match=r"000000\.png is 64x32 but .*small_right\.png is 32x16: "
+                     r"the two images of a stereo pair must have one size"):
     run_cli("--checkpoint", run_dir, "--left", frame(split, 0)[0], "--right", right,
             "--out", str(tmp_path / "out"))
 

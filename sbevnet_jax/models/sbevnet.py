@@ -165,6 +165,11 @@ def validate_spec(s: ModelSpec) -> None:
       near = " or ".join(str(x) for x in (v // 4 * 4, v // 4 * 4 + 4) if x > 0)
       raise ConfigError(f"{name}={v} must be a positive multiple of 4 (the network works at 1/4 "
                         f"resolution); e.g. {near}")
+  for name, v in (("geometry.image_h", s.image_h), ("geometry.image_w", s.image_w)):
+    if v < 8:
+      raise ConfigError(f"{name}={v}: the 1/4-resolution feature maps need at least 2 pixels "
+                        f"per side (the IPM and stereo warps interpolate between them), so "
+                        f"{name} >= 8")
   if s.n < UNET_MIN_CELLS:
     raise ConfigError(f"geometry.n_hmap={s.n}: the BEV U-Net halves the grid 4 times, so it "
                       f"needs n_hmap >= {UNET_MIN_CELLS}")
