@@ -287,3 +287,24 @@ def test_options_of_an_existing_dataset_must_match(tmp_path):
   writer.check_options_match(path, {"texture": 0.5, "num_train": 99})   # counts may differ
   with pytest.raises(ValueError, match=r"other generator options .*'texture': \(0.5, 2.0\)"):
     writer.check_options_match(path, {"texture": 2.0})
+
+
+def test_bounce_moves_the_horizon_and_height_but_no_disparity():
+  base = writer.sample_view(_opts(), None)
+  assert writer.bounce(base, _opts(), np.random.default_rng(0)) is base     # off by default
+  opts = _opts(pitch_jitter=0.05, height_jitter=0.1)
+  views = [writer.bounce(base, opts, np.random.default_rng(i)) for i in range(20)]
+  dv = np.array([v.cam.cy - base.cam.cy for v in views])
+  dh = np.array([v.height - base.height for v in views])
+  assert np.abs(dv).max() <= 0.05 * base.image_h and np.abs(dv).max() > 0.02 * base.image_h
+  assert np.abs(dh).max() <= 0.1 and np.abs(dh).max() > 0.04
+  assert all(v.cam.f == base.cam.f and v.cam.tx == base.cam.tx for v in views)
+  # a sample keeps its exact disparity (f tx / depth) and stores its own camera
+  scene = sc.sample_scene(np.random.default_rng(3), sc.TRAIN_TOWNS[0])
+  s = writer.render_sample(scene, views[0], _grid(), opts, np.random.default_rng(0))
+  _, t = render.render_view(scene, views[0], False, 1)
+  np.testing.assert_allclose(s["disparity"], render.disparity_from_depth(t, views[0]))
+  assert s["cam"][2] == pytest.approx(views[0].cam.cy)
+  a = writer.make_sample(opts, "train", 5)[1]
+  b = writer.make_sample(opts, "train", 5)[1]
+  assert a == b and a.cam.cy != base.cam.cy                  # deterministic per sample

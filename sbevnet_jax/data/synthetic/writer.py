@@ -89,6 +89,8 @@ class Options:
   noise_std: float = 1.0            # sensor noise (0..255 units), independent per camera
   object_depth_m: float = 5.0       # visibility: how far behind a seen face an object counts
   texture: float = 1.0              # surface-noise amplitude (0 = flat colours)
+  pitch_jitter: float = 0.0         # horizon (cy) shift, uniform +- this fraction of the height
+  height_jitter: float = 0.0        # camera height, uniform +- this many metres
 
 
 def sample_view(opts: Options, rng: np.random.Generator | None) -> render.View:
@@ -144,11 +146,27 @@ def render_sample(scene: sc.Scene, view: render.View, grid: geometry.BEVGrid, op
               cam=view.cam.as_array(), owner=owner)
 
 
+def bounce(view: render.View, opts: Options, rng: np.random.Generator) -> render.View:
+  """The vehicle's pitch and bounce: the horizon (cy) moves by up to `pitch_jitter` of the
+  image height (a small pitch rotation, to first order) and the camera height by up to
+  `height_jitter` metres. Neither changes a disparity (f tx / depth), so stereo depth is
+  unaffected while depth read from the image row alone (the ground-plane cue) is not; the
+  stored camera (`confs`) and homography (`top_ipm_m`) are the sample's true ones."""
+  if opts.pitch_jitter <= 0 and opts.height_jitter <= 0:
+    return view
+  dv = rng.uniform(-1, 1) * opts.pitch_jitter * view.image_h
+  dh = rng.uniform(-1, 1) * opts.height_jitter
+  cam = geometry.Camera(view.cam.f, view.cam.cx, view.cam.cy + dv, view.cam.tx)
+  return dataclasses.replace(view, cam=cam, height=view.height + dh)
+
+
 def make_sample(opts: Options, split: str, index: int):
   """(scene, view, sample dict) of sample `index` of `split`, deterministic in (seed, split, index)."""
   rs, rj, rn = _rngs(opts, split, index)
   scene = sc.sample_scene(rs, town_of(split, index))
   view = sample_view(opts, rj if opts.jitter_camera else None)
+  view = bounce(view, opts, np.random.default_rng([opts.seed, 0 if split == "train" else 1,
+                                                   index, 3]))
   return scene, view, render_sample(scene, view, grid_of(opts.geometry), opts, rn)
 
 
@@ -196,6 +214,7 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
              image_w: int | None = None, image_h: int | None = None, n_hmap: int | None = None,
              seed: int = 0, jitter_camera: bool = False, supersample: int = 2,
              noise_std: float = 1.0, object_depth_m: float = 5.0, texture: float = 1.0,
+             pitch_jitter: float = 0.0, height_jitter: float = 0.0,
              geometry: Any = None,
              workers: int | None = None, progress: bool = True, overwrite: bool = False) -> str:
   """Renders a synthetic dataset into `out_dir` in the authors' layout; returns dataset.json's path.
@@ -211,6 +230,8 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
     noise_std: sensor noise std in 0..255 units (independent per camera).
     object_depth_m: see `render.visibility_mask`.
     texture: amplitude of the procedural surface noise (1 = default, 0 = flat colours).
+    pitch_jitter, height_jitter: per-sample horizon shift (fraction of the image height) and
+      camera height change (m), uniform +-; see `bounce`.
     geometry: a ConfigDict / dict with the configs/common.py geometry fields.
     workers: processes (default: all cores); 0 or 1 renders in this process.
   """
@@ -219,7 +240,8 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
     raise FileExistsError(f"{json_path} exists (pass overwrite=True / --overwrite)")
   g = resolve_geometry(geometry, image_w, image_h, n_hmap)
   opts = Options(g, int(seed), bool(jitter_camera), int(supersample), float(noise_std),
-                 float(object_depth_m), float(texture))
+                 float(object_depth_m), float(texture), float(pitch_jitter),
+                 float(height_jitter))
   counts = {"train": int(num_train), "test": int(num_test)}
   for split in counts:
     for key in KEYS:
@@ -244,7 +266,8 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
   meta = dict(generator="sbevnet_jax.data.synthetic", geometry=g,
               options=dict(seed=opts.seed, jitter_camera=opts.jitter_camera,
                            supersample=opts.supersample, noise_std=opts.noise_std,
-                           object_depth_m=opts.object_depth_m, texture=opts.texture),
+                           object_depth_m=opts.object_depth_m, texture=opts.texture,
+                           pitch_jitter=opts.pitch_jitter, height_jitter=opts.height_jitter),
               counts=counts, towns={"train": [t.name for t in sc.TRAIN_TOWNS],
                                     "test": [sc.TEST_TOWN.name]},
               seconds=round(time.time() - t0, 2), workers=workers)
