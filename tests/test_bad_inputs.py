@@ -428,3 +428,30 @@ def test_two_devices_and_batch_3_is_one_line_with_the_batches_that_work(fx):
   assert line == ("train.py: error: config.optim.batch_size=3 is not divisible by the 2 devices "
                   "of the data mesh; use 2 or 4 (or fewer devices)")
   assert not os.path.exists(os.path.join(fx["out"], "work_2dev", "checkpoints"))
+
+
+def test_outside_paths_are_read_only_when_allowed(fx):
+  from sbevnet_jax.data import authors_format as af
+  with pytest.raises(af.DatasetError, match="is absolute"):
+    af.load_index(fx["absolute"])
+  index = af.load_index(fx["absolute"], allow_outside_paths=True)
+  assert index["test"]["rgb_right"][1] == "/etc/hostname"
+  assert index["test"]["rgb_right"][0].startswith(os.path.dirname(fx["absolute"]) + os.sep)
+  climbs = af.load_index(fx["climbs"], allow_outside_paths=True)["train"]["rgb_left"][0]
+  assert climbs == os.path.normpath(os.path.join(os.path.dirname(fx["climbs"]),
+                                                 "../../../../etc/passwd"))  # the json's folder
+
+
+def test_trust_pickle_loads_what_the_safe_loader_refuses(fx, tmp_path):
+  if not fx["pickle_pth"]:
+    pytest.skip("torch is not installed")
+  import torch
+  from sbevnet_jax import convert_torch, errors
+  safe = str(tmp_path / "safe.pth")
+  torch.save({"state_dict": {"w": torch.arange(3.0)}}, safe)
+  got = convert_torch.load_state_dict(safe)                 # tensors only: weights_only=True
+  np.testing.assert_array_equal(got["state_dict"]["w"], [0.0, 1.0, 2.0])
+  with pytest.raises(errors.InputFileError, match="argparse.Namespace.*--trust_pickle"):
+    convert_torch.load_state_dict(fx["pickle_pth"])
+  trusted = convert_torch.load_state_dict(fx["pickle_pth"], trust_pickle=True)
+  assert trusted["args"].lr == 0.1 and trusted["state_dict"]["w"].shape == (2,)
