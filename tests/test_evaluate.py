@@ -8,7 +8,7 @@ from PIL import Image
 
 import evaluate
 from sbevnet_jax.data import pipeline
-from sbevnet_jax import checkpoints, eval_lib, models, viz
+from sbevnet_jax import checkpoints, cli, eval_lib, models, viz
 import fakes
 
 
@@ -30,10 +30,10 @@ def setup(tmp_path_factory):
 def test_normalise_argv():
   argv = ["evaluate.py", "--ensemble", "a/ckpt_0", "a/ckpt_1", "--split", "test",
           "--save-predictions", "--out=o"]
-  assert evaluate.normalise_argv(argv) == [
+  assert cli.normalise_argv(argv, evaluate.FLAGS) == [
       "evaluate.py", "--ensemble=a/ckpt_0,a/ckpt_1", "--split", "test", "--save_predictions",
       "--out=o"]
-  assert evaluate.normalise_argv(["e", "--ensemble=x,y"]) == ["e", "--ensemble=x,y"]
+  assert cli.normalise_argv(["e", "--ensemble=x,y"], evaluate.FLAGS) == ["e", "--ensemble=x,y"]
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +41,8 @@ def cli_run(setup):
   """`python evaluate.py --ensemble ckpt_0 ckpt_1 --save-predictions` (in-process)."""
   c, model, variables, dirs, root = setup
   out = str(root / "out")
-  argv = evaluate.normalise_argv(["evaluate.py", "--ensemble", *dirs, "--out", out,
-                                  "--save-predictions", "--num_panels", "2"])
+  argv = cli.normalise_argv(["evaluate.py", "--ensemble", *dirs, "--out", out,
+                             "--save-predictions", "--num_panels", "2"], evaluate.FLAGS)
   evaluate.FLAGS.unparse_flags()
   evaluate.FLAGS(argv)
   try:
