@@ -3,14 +3,19 @@
 Run:    python train.py                      (= --config=configs/synthetic.py)
 Smoke:  python train.py --config=configs/synthetic.py:smoke   (tiny model, 12 samples at 96x56,
         4 steps; well under a minute plus a few seconds of rendering)
-Data:   rendered by `sbevnet_jax.data.synthetic.generate` into `data/synthetic/` (CARLA's camera
-        scaled to 192x112, max_disp 32, 48x48 BEV cells over CARLA's range and label ids; 600
-        train / 100 test samples) the first time the config runs; later runs reuse it.
+Data:   rendered by `sbevnet_jax.data.synthetic` into `data/synthetic/` the first time the config
+        runs (CARLA's field of view at 192x112, max_disp 32, 48x48 BEV cells over CARLA's range
+        and label ids; 600 train / 100 test samples); later runs reuse it.
+Rig:    a 0.8 m stereo baseline, and a disparity loss on the cost volume
+        (loss.disparity_weight = 1, the synthetic data's exact disparity). At CARLA's 0.2 m and
+        without that loss the trained network ignores the right image at this scale (the
+        stereo gain, mIoU with parallax minus with right = left, is about 0); with both, the
+        stereo-only variant gains several mIoU from parallax. Measured in
+        `python reproduce.py --study=parallax` (README, docs/studies.md). Paper-faithful
+        training: --config.loss.disparity_weight=0.
 Model:  the SBEVNet architecture ("full": stereo + RGB IPM + feature IPM) at reduced widths,
-        between `common.tiny_model` and the reference (~1.8M parameters instead of ~36M).
-Result: 3 epochs (600 steps of batch 3): test mIoU 0.49 (road 0.71, sidewalk 0.44, car 0.52,
-        building 0.56, vegetation 0.23); 24.7 min wall on a 2-core CPU shared with other jobs
-        (about half of that uncontended); details in docs/training.md.
+        between `config_lib.tiny_model` and the reference (~1.8M parameters instead of ~36M).
+Result: 3 epochs (600 steps of batch 3); the README's results table has the seeds and times.
 """
 import ml_collections
 
@@ -39,7 +44,9 @@ def get_config(arg=None) -> ml_collections.ConfigDict:
   # Data
   c.data.dataset_json = "data/synthetic/dataset.json"
   c.data.generate_if_missing = True
-  c.data.synthetic = ml_collections.ConfigDict(dict(num_train=600, num_test=100, seed=0))
+  c.data.synthetic = ml_collections.ConfigDict(dict(num_train=600, num_test=100, seed=0,
+                                                    texture=1.0, pitch_jitter=0.0,
+                                                    height_jitter=0.0))
   # Geometry: CARLA's camera and BEV range, images scaled by 192/512 (cy: 112/288).
   g = c.geometry
   g.image_w, g.image_h = 192, 112
@@ -47,8 +54,11 @@ def get_config(arg=None) -> ml_collections.ConfigDict:
   g.cx, g.cy = 96.0, 56.0
   g.max_disp = 32
   g.n_hmap = 48
+  g.tx = 0.8                        # a wide-baseline rig (CARLA's is 0.2 m; see the docstring)
   # Model
   small_model(c)
+  # Loss: the disparity loss on the cost volume (the data has exact disparity; 0 = the paper)
+  c.loss.disparity_weight = 1.0
   # Optim: the authors' Adam, batch 3.
   c.optim.batch_size = 3
   c.optim.num_epochs = 3

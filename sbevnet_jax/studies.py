@@ -8,7 +8,9 @@ every row is trained and evaluated once per seed. The studies:
   data_amount  `full` at train_fraction 0.1, 0.25, 0.5, 1.0
   geometry     faithful vs `model.exact_geometry` (full and stereo), with distance curves
   probe        the disparity probe (`probe.run_probe`) of the ablation's stereo and cmd runs
-  parallax     what makes the stereo branch use parallax (issue 18's levers)
+  parallax     what makes the stereo branch use parallax: the stereo gain (IoU with parallax
+               minus with right = left) against baseline, schedule, image size, disparity
+               levels, texture, geometry, the disparity loss (`levers`)
 
 Run identity. A run is its resolved config minus the seed and the fields that do not change
 training (`_NEUTRAL`): it lives in `<runs_root>/<variant>-<hash of that config>/ckpt_<seed>`,
@@ -75,6 +77,63 @@ def _variant(v: str, **more) -> dict:
   return {"model.variant": v, **more}
 
 
+# The rendering and training levers of the embedded default (configs/synthetic.py; a test
+# checks they agree): a 0.8 m baseline and the disparity loss on the cost volume.
+DEFAULT_LEVERS = dict(tx=0.8, max_disp=32, width=192, epochs=3, exact=False,
+                      disparity_weight=1.0, texture=1.0, pitch_jitter=0.0)
+
+
+def levers(variant: str = "stereo", **changes) -> dict:
+  """Absolute overrides of everything the parallax study varies, `DEFAULT_LEVERS` with
+  `changes` (so a row does not depend on the base config's values of them): the synthetic
+  rig's baseline `tx` (m), the disparity range `max_disp` (px: max_disp/4 cost-volume
+  levels), the image `width` (CARLA's field of view, the camera scaled, height 112/192 of
+  it), the schedule (`epochs`), `exact` geometry, the `disparity_weight` of the disparity
+  loss, the `texture` amplitude of the rendered towns and the vehicle's `pitch_jitter`
+  (horizon shift, with 0.1 m of bounce). Each distinct rendering gets its own dataset folder;
+  the default's is data/synthetic."""
+  unknown = set(changes) - set(DEFAULT_LEVERS)
+  if unknown:
+    raise KeyError(f"levers: unknown {sorted(unknown)}; known {sorted(DEFAULT_LEVERS)}")
+  v = dict(DEFAULT_LEVERS, **changes)
+  width = int(v["width"])
+  height = int(round(width * 112 / 192 / 4)) * 4
+  s = width / 512
+  render_keys = ("tx", "max_disp", "width", "texture", "pitch_jitter")
+  data = "data/synthetic"
+  if any(v[k] != DEFAULT_LEVERS[k] for k in render_keys):
+    data = (f"data/synthetic_tx{v['tx']:g}_d{v['max_disp']}_w{width}_tex{v['texture']:g}"
+            + (f"_pitch{v['pitch_jitter']:g}" if v["pitch_jitter"] else ""))
+  return {"model.variant": variant, "geometry.tx": float(v["tx"]),
+          "geometry.max_disp": int(v["max_disp"]), "geometry.image_w": width,
+          "geometry.image_h": height, "geometry.f": 179.2531 * s, "geometry.cx": width / 2,
+          "geometry.cy": height / 2, "optim.num_epochs": int(v["epochs"]),
+          "model.exact_geometry": bool(v["exact"]),
+          "loss.disparity_weight": float(v["disparity_weight"]),
+          "data.synthetic.texture": float(v["texture"]),
+          "data.synthetic.pitch_jitter": float(v["pitch_jitter"]),
+          "data.synthetic.height_jitter": 0.1 if v["pitch_jitter"] else 0.0,
+          "data.dataset_json": f"{data}/dataset.json"}
+
+
+FIRST = dict(tx=0.2, disparity_weight=0.0)      # the first embedded default (no stereo gain)
+PARALLAX = (
+    Row("stereo, first default (0.2 m, no disparity loss)", levers(**FIRST)),
+    Row("full, first default", levers("full", **FIRST)),
+    Row("stereo, first default, 10 epochs", levers(**FIRST, epochs=10)),
+    Row("stereo, first default, 320 px images", levers(**FIRST, width=320)),
+    Row("stereo, first default, 16 disparity levels", levers(**FIRST, max_disp=64)),
+    Row("stereo, first default, texture x2", levers(**FIRST, texture=2.0)),
+    Row("stereo, first default, exact geometry", levers(**FIRST, exact=True)),
+    Row("stereo, first default, disparity loss", levers(tx=0.2)),
+    Row("stereo, 0.8 m baseline", levers(disparity_weight=0.0)),
+    Row("stereo, 1.0 m baseline, 16 levels", levers(tx=1.0, max_disp=64, disparity_weight=0.0)),
+    Row("stereo, 0.8 m, pitch and bounce", levers(disparity_weight=0.0, pitch_jitter=0.03)),
+    Row("stereo, default (0.8 m + disparity loss)", levers()),
+    Row("full, default (0.8 m + disparity loss)", levers("full")),
+)
+
+
 STUDIES: dict[str, tuple[Row, ...]] = {
     "ablation": tuple(Row(v, _variant(v)) for v in ABLATION_VARIANTS),
     "data_amount": tuple(Row(f"full, {int(f * 100)}% of the data",
@@ -84,7 +143,12 @@ STUDIES: dict[str, tuple[Row, ...]] = {
                  Row("full", _variant("full")),
                  Row("full + exact geometry", _variant("full", **{"model.exact_geometry": True}))),
     "probe": (Row("stereo", _variant("stereo"), kind="probe"),
-              Row("cmd", _variant("cmd"), kind="probe")),
+              Row("cmd", _variant("cmd"), kind="probe"),
+              Row("stereo, no disparity loss", _variant("stereo", **{"loss.disparity_weight": 0.0}),
+                  kind="probe"),
+              Row("cmd, no disparity loss", _variant("cmd", **{"loss.disparity_weight": 0.0}),
+                  kind="probe")),
+    "parallax": PARALLAX,
 }
 
 # The paper's numbers (percent): CARLA (Table 1) and KITTI (Table 2), disparity probe 3-px
@@ -662,7 +726,8 @@ def _probe_table(results: Mapping) -> str:
     m, s = r.get("mean") or {}, r.get("std") or {}
     n = sum(1 for x in r.get("seeds", {}).values() if "bad3_pct" in x)
     cell = lambda k: f"{m[k]:.2f} ± {s.get(k, 0):.2f}" if k in m else "–"
-    p = PAPER.get(r["name"], {}).get("probe_carla_bad3_pct")
+    variant = r.get("overrides", {}).get("model.variant", r["name"])
+    p = PAPER.get(variant, {}).get("probe_carla_bad3_pct")
     lines.append(f"| {r['name']} | {n} | {cell('epe')} | {cell('bad3_pct')} | {cell('d1_pct')} "
                  f"| {p if p is not None else '–'} |")
   return "\n".join(lines) + "\n"

@@ -159,3 +159,20 @@ def test_cli_dry_run_on_a_clean_output_folder(tmp_path):
   assert out.returncode == 0, out.stderr[-2000:]
   assert "0 done, 12 remaining: no estimate" in out.stdout
   assert "full, 10% of the data" in out.stdout
+
+
+def test_parallax_levers_match_the_embedded_default():
+  c = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
+  default = studies.apply_overrides(c, studies.levers("full"))
+  assert studies.config_hash(default) == studies.config_hash(c)   # levers() of the default
+  first = studies.apply_overrides(c, studies.levers(tx=0.2, disparity_weight=0.0))
+  assert first.geometry.tx == 0.2 and first.loss.disparity_weight == 0.0
+  assert first.data.dataset_json != c.data.dataset_json          # its own rendering
+  wide = studies.levers(width=320)
+  assert wide["geometry.image_h"] % 4 == 0 and wide["geometry.cx"] == 160.0
+  with pytest.raises(KeyError, match="unknown"):
+    studies.levers(baseline=1.0)
+  rows = {r.name for r in studies.STUDIES["parallax"]}
+  assert len(rows) == len(studies.STUDIES["parallax"])             # unique row names
+  plan = studies.make_plan(c, "parallax", seeds=[0])              # every override is a field
+  assert len(studies.tasks(plan)) == len(rows)
