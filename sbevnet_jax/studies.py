@@ -434,12 +434,13 @@ class Task:
 
 
 def tasks(plan: Plan) -> list[Task]:
+  """Every (row, seed), seed by seed (all rows of the first seed first, so a partial study
+  already covers every row)."""
+  configs = [(row, plan.row_config(row)) for row in plan.rows]
   out = []
-  for row in plan.rows:
-    rc = plan.row_config(row)
-    chash = config_hash(rc)
-    for s in plan.seeds:
-      out.append(Task(row, s, with_seed(rc, s), run_dir(plan.runs_root, rc, s), chash))
+  for s in plan.seeds:
+    for row, rc in configs:
+      out.append(Task(row, s, with_seed(rc, s), run_dir(plan.runs_root, rc, s), config_hash(rc)))
   return out
 
 

@@ -103,6 +103,8 @@ def test_first_invocation_stops_after_max_runs(study):
   plan, first, done, logs, t = study
   got = [(r["name"], s) for r in first["rows"] for s in r["seeds"]]
   assert got == [("stereo", "0")]
+  order = [(t.row.name, t.seed) for t in studies.tasks(plan)]
+  assert order == [("stereo", 0), ("ipm_unet", 0), ("stereo", 1), ("ipm_unet", 1)]
 
 
 def test_results_schema(study):
