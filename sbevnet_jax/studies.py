@@ -129,6 +129,7 @@ PARALLAX = (
     Row("stereo, 0.8 m baseline", levers(disparity_weight=0.0)),
     Row("stereo, 1.0 m baseline, 16 levels", levers(tx=1.0, max_disp=64, disparity_weight=0.0)),
     Row("stereo, 0.8 m, pitch and bounce", levers(disparity_weight=0.0, pitch_jitter=0.03)),
+    Row("stereo, 0.8 m, pitch and bounce, disparity loss", levers(pitch_jitter=0.03)),
     Row("stereo, default (0.8 m + disparity loss)", levers()),
     Row("full, default (0.8 m + disparity loss)", levers("full")),
 )
