@@ -10,6 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from sbevnet_jax import config_lib as common
+from sbevnet_jax.data import authors_format as af
+from sbevnet_jax.data.synthetic import writer
 
 CLASSES = (1, 7, 8)  # building, road, sidewalk (CARLA ids)
 
@@ -124,3 +126,18 @@ class fast_compile:
 
   def __exit__(self, *exc):
     jax.config.update("jax_disable_most_optimizations", self.old)
+
+
+def rendered_batch(c, n=2):
+  """n synthetic training samples rendered in config `c`'s geometry, decoded as the reader
+  does (normalised images, BEV arrays in network order, disparity, front-view `seg`), stacked
+  into a numpy batch."""
+  opts = writer.Options(writer.resolve_geometry(c.geometry), supersample=1)
+  out = []
+  for i in range(n):
+    _, _, s = writer.make_sample(opts, "train", i)
+    out.append(dict(left=af.normalize_rgb(s["left"]), right=af.normalize_rgb(s["right"]),
+                    ipm_rgb=af.normalize_rgb(s["ipm_file"]).transpose(1, 0, 2),
+                    ipm_m=s["ipm_m"], cam=s["cam"], label=s["label"], mask=s["mask"],
+                    disparity=s["disparity"].astype(np.float32), seg=s["seg"].astype(np.int32)))
+  return {k: np.stack([o[k] for o in out]) for k in out[0]}

@@ -5,10 +5,10 @@ import numpy as np
 import optax
 import pytest
 
+import fakes
+
 from sbevnet_jax import config_lib as common
 from sbevnet_jax import losses, models
-from sbevnet_jax.data import authors_format as af
-from sbevnet_jax.data.synthetic import writer
 from sbevnet_jax.models import disparity
 
 
@@ -63,17 +63,6 @@ def tiny_config(weight=1.0, variant="full"):
   return c
 
 
-def rendered_batch(c, n=2):
-  """n synthetic samples in the config's geometry, as the reader decodes them."""
-  opts = writer.Options(writer.resolve_geometry(c.geometry), supersample=1)
-  out = []
-  for i in range(n):
-    _, _, s = writer.make_sample(opts, "train", i)
-    out.append(dict(left=af.normalize_rgb(s["left"]), right=af.normalize_rgb(s["right"]),
-                    ipm_rgb=af.normalize_rgb(s["ipm_file"]).transpose(1, 0, 2),
-                    ipm_m=s["ipm_m"], cam=s["cam"], label=s["label"], mask=s["mask"],
-                    disparity=s["disparity"].astype(np.float32)))
-  return {k: np.stack([o[k] for o in out]) for k in out[0]}
 
 
 def test_head_is_its_own_subtree_only_when_the_weight_is_positive():
@@ -91,7 +80,7 @@ def test_model_returns_full_resolution_disparity():
   c = tiny_config(1.0)
   m = models.build_model(c)
   v = models.init_variables(m, jax.random.key(0), c)
-  b = rendered_batch(c, 1)
+  b = fakes.rendered_batch(c, 1)
   _, aux = jax.eval_shape(lambda v, b: m.apply(v, b, train=False), v, b)
   assert aux["disparity"].shape == (1, 32, 64)
   assert aux["disparity_cost"].shape == (1, 16, 32, 64)
@@ -101,7 +90,7 @@ def test_batch_without_disparity_is_refused_at_trace_time():
   c = tiny_config(0.5)
   m = models.build_model(c)
   v = models.variable_shapes(m)
-  b = rendered_batch(c, 1)
+  b = fakes.rendered_batch(c, 1)
   del b["disparity"]
 
   def loss(v, b):
@@ -116,7 +105,7 @@ def test_a_few_train_steps_reduce_the_disparity_loss():
   c = tiny_config(1.0, "stereo")
   m = models.build_model(c)
   v = models.init_variables(m, jax.random.key(0), c)
-  batch = jax.tree.map(jnp.asarray, rendered_batch(c, 2))
+  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, 2))
   assert float(losses.known_disparity(batch["disparity"], 16).mean()) > 0.3
   tx = optax.adam(3e-3)
 

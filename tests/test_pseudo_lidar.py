@@ -6,10 +6,10 @@ import numpy as np
 import optax
 import pytest
 
+import fakes
+
 from configs import synthetic
 from sbevnet_jax import geometry, losses, models
-from sbevnet_jax.data import authors_format as af
-from sbevnet_jax.data.synthetic import writer
 from sbevnet_jax.models import pseudo_lidar as pl
 
 # 1 m x 1 m cells: x 1..39 (X), y -19..19 (Y), camera at (0.9, -0.1), 1.5 m high
@@ -76,16 +76,6 @@ def smoke_config(variant):
   return c
 
 
-def rendered_batch(c, n=2):
-  opts = writer.Options(writer.resolve_geometry(c.geometry), supersample=1)
-  out = []
-  for i in range(n):
-    _, _, s = writer.make_sample(opts, "train", i)
-    out.append(dict(left=af.normalize_rgb(s["left"]), right=af.normalize_rgb(s["right"]),
-                    ipm_rgb=af.normalize_rgb(s["ipm_file"]).transpose(1, 0, 2),
-                    ipm_m=s["ipm_m"], cam=s["cam"], label=s["label"], mask=s["mask"],
-                    disparity=s["disparity"].astype(np.float32), seg=s["seg"].astype(np.int32)))
-  return {k: jnp.asarray(np.stack([o[k] for o in out])) for k in out[0]}
 
 
 @pytest.mark.parametrize("variant", pl.PSEUDO_LIDAR_VARIANTS)
@@ -97,7 +87,7 @@ def test_variant_trains_with_finite_decreasing_loss(variant):
   assert {"feature_extraction", "cost_vol_refine", "disparity_head"} <= set(p)
   assert ("bev_seg_head" in p) == (variant == "pseudo_lidar_unet")
   assert ({"fv_seg_head", "empty_cell"} <= set(p)) == (variant == "pseudo_lidar_seg")
-  batch = rendered_batch(c)
+  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c))
   n, h, w = c.geometry.n_hmap, c.geometry.image_h, c.geometry.image_w
   lp, aux = jax.jit(lambda v, b: m.apply(v, b, train=False))(v, batch)
   assert lp.shape == (2, n, n, 11) and aux["disparity"].shape == (2, h, w)
@@ -133,7 +123,7 @@ def test_lifting_takes_no_gradient_to_the_depth_network():
   c.loss.pseudo_lidar_disparity_weight = 0.0             # the BEV CE alone
   m = models.build_model(c)
   v = models.init_variables(m, jax.random.key(1), c)
-  batch = rendered_batch(c, 1)
+  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, 1))
 
   def ce(params):
     (lp, aux), _ = m.apply({"params": params, "batch_stats": v["batch_stats"]}, batch,
@@ -150,7 +140,7 @@ def test_seg_variant_refuses_data_without_rgb_seg():
   c = smoke_config("pseudo_lidar_seg")
   m = models.build_model(c)
   v = models.variable_shapes(m)
-  batch = rendered_batch(c, 1)
+  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, 1))
   del batch["seg"]
 
   def loss(v, b):
