@@ -742,12 +742,125 @@ def write_outputs(plan: Plan, results: Mapping) -> dict:
            "table": os.path.join(plan.out_dir, "table.md")}
   with open(paths["table"], "w") as f:
     f.write(markdown_table(results))
+  text = claims_table(results)
+  if text:
+    paths["claims"] = os.path.join(plan.out_dir, "claims.md")
+    with open(paths["claims"], "w") as f:
+      f.write(text)
   if plan.study in PLOTS:
     for name, fn in PLOTS[plan.study].items():
       path = os.path.join(plan.out_dir, name)
       if fn(results, path):
         paths[name] = path
   return paths
+
+
+# ----------------------------------------------------------------------------- claims
+
+
+def _row(results: Mapping, name: str) -> Mapping | None:
+  r = _row_entry(results, name)
+  return r if r and any("miou" in s for s in r.get("seeds", {}).values()) else None
+
+
+def _pair_claim(results, claim: str, low: str, high: str, paper: str) -> dict | None:
+  """'`high` above `low`': ours (difference of seed means, SE, verdict) and the paper's."""
+  a, b = _row(results, low), _row(results, high)
+  if a is None or b is None:
+    return None
+  c = compare(a, b)
+  verdict = {"higher": "supports", "lower": "contradicts"}.get(c["verdict"], "cannot resolve")
+  return {"claim": claim, "ours": c, "paper": paper, "verdict": verdict}
+
+
+def _ensemble_claim(results) -> dict | None:
+  r = _row(results, "full")
+  if r is None or not r.get("ensemble"):
+    return None
+  seeds = [s["miou"] for s in r["seeds"].values() if "miou" in s]
+  gain = r["ensemble"]["gain_over_mean"]
+  sd = float(np.std(seeds, ddof=1)) if len(seeds) > 1 else None
+  # an ensemble gain is resolved when it exceeds the standard error of the seed mean twice
+  se = sd / math.sqrt(len(seeds)) if sd else None
+  verdict = ("cannot resolve" if se is None else "supports" if gain > 2 * se else
+             "contradicts" if gain < -2 * se else "cannot resolve")
+  return {"claim": "an ensemble of seeds beats the seed mean (full)",
+          "ours": {"diff": gain, "se": se, "n": [len(seeds)]},
+          "paper": "+3.56 (CARLA, 8 seeds), +2.49 (KITTI)", "verdict": verdict}
+
+
+def _distance_claim(results, name: str = "full") -> dict | None:
+  r = _row(results, name)
+  if r is None:
+    return None
+  curves = [s["distance"] for s in r["seeds"].values() if "distance" in s]
+  if not curves:
+    return None
+  near = [c["within"][0] for c in curves if c["within"][0] is not None]
+  far = [c["beyond"][-1] for c in curves if c["beyond"][-1] is not None]
+  if not near or not far:
+    return None
+  d0, d1 = curves[0]["d"][0], curves[0]["d"][-1]
+  diff = float(np.mean(far) - np.mean(near))
+  sd = np.sqrt(np.var(near, ddof=1) / len(near) + np.var(far, ddof=1) / len(far)) if min(
+      len(near), len(far)) > 1 else None
+  verdict = ("cannot resolve" if sd is None else "supports" if diff < -2 * sd else
+             "contradicts" if diff > 2 * sd else "cannot resolve")
+  return {"claim": f"IoU falls with distance ({name}: cells beyond {d1:g} m vs within {d0:g} m)",
+          "ours": {"diff": diff, "se": None if sd is None else float(sd), "n": [len(near)]},
+          "paper": "falls for every method (Sec. 4.6.1)", "verdict": verdict}
+
+
+def claims(results: Mapping) -> list[dict]:
+  """The paper's comparative claims this study's results can speak to, each with our
+  difference of seed means, its standard error and a verdict (`compare`: resolved when the
+  difference exceeds two standard errors)."""
+  study = results.get("study")
+  out = []
+  if study == "ablation":
+    pairs = [("stereo + RGB IPM above stereo only", "stereo", "stereo+rgb_ipm", "+3.67 CARLA, -0.45 KITTI"),
+             ("stereo + feature IPM above stereo only", "stereo", "stereo+feat_ipm", "+6.19 CARLA, +0.59 KITTI"),
+             ("full above stereo + RGB IPM", "stereo+rgb_ipm", "full", "+4.59 CARLA, +1.80 KITTI"),
+             ("full above stereo + feature IPM", "stereo+feat_ipm", "full", "+2.07 CARLA, +0.76 KITTI"),
+             ("full above stereo only", "stereo", "full", "+8.26 CARLA, +1.35 KITTI"),
+             ("CMD above stereo only", "stereo", "cmd", "+4.00 CARLA, +0.72 KITTI"),
+             ("full above CMD", "cmd", "full", "+4.26 CARLA, +0.63 KITTI"),
+             ("full above IPM + BEV U-Net", "ipm_unet", "full", "+12.06 CARLA, +16.43 KITTI"),
+             ("stereo only above IPM + BEV U-Net", "ipm_unet", "stereo", "+3.80 CARLA, +15.08 KITTI"),
+             ("full above Pseudo-LiDAR + BEV U-Net", "pseudo_lidar_unet", "full", "+7.75 CARLA, +22.39 KITTI"),
+             ("Pseudo-LiDAR + BEV U-Net above Pseudo-LiDAR + segmentation", "pseudo_lidar_seg",
+              "pseudo_lidar_unet", "+10.98 CARLA, +10.28 KITTI")]
+    out += [c for c in (_pair_claim(results, *p) for p in pairs) if c]
+    out += [c for c in (_ensemble_claim(results), _distance_claim(results, "full"),
+                        _distance_claim(results, "stereo")) if c]
+  elif study == "data_amount":
+    c = _pair_claim(results, "100% of the data above 10%", "full, 10% of the data",
+                    "full, 100% of the data", "+18.26 CARLA (26.10 -> 44.36)")
+    out += [c] if c else []
+  elif study == "geometry":
+    out += [c for c in (
+        _pair_claim(results, "exact geometry above faithful (full)", "full",
+                    "full + exact geometry", "not in the paper"),
+        _pair_claim(results, "exact geometry above faithful (stereo)", "stereo",
+                    "stereo + exact geometry", "not in the paper")) if c]
+  return out
+
+
+def claims_table(results: Mapping) -> str:
+  rows = claims(results)
+  if not rows:
+    return ""
+  lines = ["| claim (paper) | paper | ours: difference ± SE (mIoU points) | seeds | verdict |",
+           "|---|---|---|---|---|"]
+  for c in rows:
+    o = c["ours"]
+    se = "" if o.get("se") is None else f" ± {100 * o['se']:.2f}"
+    lines.append(f"| {c['claim']} | {c['paper']} | {100 * o['diff']:+.2f}{se} | "
+                 f"{'/'.join(str(n) for n in o.get('n', []))} | {c['verdict']} |")
+  lines.append("")
+  lines.append("A verdict is *supports* / *contradicts* when our difference exceeds two standard "
+               "errors (from the seed spreads, Welch), else *cannot resolve*.")
+  return "\n".join(lines) + "\n"
 
 
 def _done_rows(results):

@@ -178,3 +178,30 @@ def test_parallax_levers_match_the_embedded_default():
   assert len(rows) == len(studies.STUDIES["parallax"])             # unique row names
   plan = studies.make_plan(c, "parallax", seeds=[0])              # every override is a field
   assert len(studies.tasks(plan)) == len(rows)
+
+
+def test_claims_verdicts_from_seed_spreads():
+  def row(name, vals, ens=None):
+    r = {"name": name, "seeds": {str(i): {"miou": v, "iou": dict.fromkeys(CLASSES, v),
+                                          "distance": {"d": [5, 35], "within": [v + .1, v],
+                                                       "beyond": [v, v - .1]}}
+                                 for i, v in enumerate(vals)}}
+    r["ensemble"] = ens
+    return r
+  res = {"study": "ablation", "rows": [
+      row("stereo", [0.30, 0.31, 0.29]), row("stereo+rgb_ipm", [0.30, 0.33, 0.28]),
+      row("full", [0.40, 0.41, 0.39], ens={"gain_over_mean": 0.03})]}
+  got = {c["claim"]: c for c in studies.claims(res)}
+  assert got["full above stereo only"]["verdict"] == "supports"
+  assert got["full above stereo only"]["ours"]["diff"] == pytest.approx(0.10)
+  assert got["stereo + RGB IPM above stereo only"]["verdict"] == "cannot resolve"
+  assert got["full above stereo + RGB IPM"]["verdict"] == "supports"
+  assert "CMD above stereo only" not in got                       # no cmd row: no claim
+  assert got["an ensemble of seeds beats the seed mean (full)"]["verdict"] == "supports"
+  fall = next(c for k, c in got.items() if k.startswith("IoU falls with distance (full"))
+  assert fall["verdict"] == "supports" and fall["ours"]["diff"] == pytest.approx(-0.2)
+  res["rows"][0] = row("stereo", [0.50, 0.51, 0.49])
+  assert {c["claim"]: c for c in studies.claims(res)}["full above stereo only"]["verdict"] == \
+      "contradicts"
+  table = studies.claims_table(res)
+  assert "| full above stereo only | +8.26 CARLA, +1.35 KITTI | -10.00 ± " in table
