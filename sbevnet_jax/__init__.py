@@ -13,6 +13,7 @@ __version__ = "0.1.0"
 
 def __getattr__(name):
   if name == "make_predict_fn":
+    # Lazy: `import sbevnet_jax` must stay light (it runs before jax, to set the XLA flags).
     from sbevnet_jax.inference import make_predict_fn
     return make_predict_fn
   raise AttributeError(f"module 'sbevnet_jax' has no attribute {name!r}")

@@ -29,6 +29,7 @@ from typing import Any, Mapping
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from sbevnet_jax import errors, geometry
 from sbevnet_jax.data.synthetic import render
@@ -292,7 +293,6 @@ class _NoBar:
 def _progress(total, enabled):
   if not enabled:
     return _NoBar()
-  from tqdm import tqdm
   return tqdm(total=total, desc="rendering", unit="sample", smoothing=0.1)
 
 
