@@ -39,7 +39,7 @@ def main(argv):
       parallax_control=FLAGS.parallax_control)
   print(eval_lib.markdown_table(rep))
   print(f"{rep['frames']} frames in {rep['seconds']:.1f} s: {rep['frames_per_s']:.2f} frames/s "
-        f"({len(rep['members'])} model(s), compile excluded)")
+        f"({len(rep['members'])} model(s) on {rep['devices']} device(s), compile excluded)")
   for key, path in rep["outputs"].items():
     if not isinstance(path, str):                 # the list of panels
       path = ", ".join(path[:2]) + (f" (+{len(path) - 2} more)" if len(path) > 2 else "")

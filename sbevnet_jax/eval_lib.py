@@ -159,6 +159,7 @@ class EvalResult:
   seconds: float
   frames_per_s: float
   controls: dict[str, str] = dataclasses.field(default_factory=dict)
+  devices: int = 1                      # devices each batch was sharded over
 
   def split_confusion(self, i: int | str) -> np.ndarray:
     """[C+1, C] confusion of model i (or of that name) over the whole split (all rings)."""
@@ -236,7 +237,8 @@ def run_evaluation(models_: Sequence[Any], variables: Sequence[Any], batches: It
   steady = t_end - t_first
   fps = ((frames - first_frames) / steady if frames > first_frames and steady > 0
          else frames / max(t_end - t0, 1e-9))
-  return EvalResult(all_names, host, edges, class_ids, frames, t_end - t0, fps, controls)
+  return EvalResult(all_names, host, edges, class_ids, frames, t_end - t0, fps, controls,
+                    mesh.size)
 
 
 def evaluate_source(models_: Sequence[Any], variables: Sequence[Any], config, source, *,
@@ -265,6 +267,7 @@ def report(res: EvalResult) -> dict:
   members = [n for n in res.names if n != "ensemble" and not n.endswith(NO_PARALLAX)]
   out = {"class_ids": dict(res.class_ids), "models": rows, "members": members,
          "frames": res.frames, "seconds": res.seconds, "frames_per_s": res.frames_per_s,
+         "devices": res.devices,
          "protocol": "argmax over all classes; cells inside the mask; TP/FP/FN summed over the "
                      "split; IoU=TP/(TP+FP+FN); mIoU = mean over the named classes; metrics "
                      "are fractions"}

@@ -1,6 +1,8 @@
 """evaluate.py end to end: a tiny real model saved as run dirs, a tiny synthetic split on disk."""
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -116,3 +118,23 @@ def test_members_with_another_grid_are_refused(setup):
   bad = checkpoints.save_for_inference(str(root / "runs" / "ckpt_9"), other, variables)
   with pytest.raises(ValueError, match="geometry.n_hmap=16, ckpt_9 has geometry.n_hmap=32"):
     eval_lib.evaluate_run_dirs([dirs[0], bad], out_dir=str(root / "bad"), progress=False)
+
+
+def test_two_devices_give_the_one_device_counts(setup, cli_run, tmp_path):
+  """evaluate.py shards each batch over every local device (2 forced host devices here) and
+  counts exactly what one device counts (the last batch of the 3-sample split is padded)."""
+  c, model, variables, dirs, root = setup
+  out1, rep1 = cli_run
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+             JAX_PLATFORMS="cpu")
+  out2 = str(tmp_path / "two")
+  r = subprocess.run([sys.executable, "evaluate.py", "--ensemble", *dirs, "--out", out2,
+                      "--batch_size", "1"], cwd=os.path.dirname(os.path.dirname(__file__)),
+                     env=env, capture_output=True, text=True, timeout=600)
+  assert r.returncode == 0, r.stderr[-2000:]
+  rep2 = json.load(open(os.path.join(out2, "metrics.json")))
+  assert rep2["frames"] == rep1["frames"] == 3
+  assert rep2["devices"] == 2 and rep1["devices"] == 1
+  for name in ("ckpt_0", "ckpt_1", "ensemble"):
+    for k in ("tp", "fp", "fn"):
+      assert rep2["models"][name][k] == rep1["models"][name][k], (name, k)
