@@ -723,7 +723,20 @@ def markdown_table(results: Mapping) -> str:
             (f"{pe['kitti_ensemble']['miou'] - pe['kitti']['miou']:+.2f} over the model"
              if "kitti_ensemble" in pe else "–")]
         lines.append("| " + " | ".join(cells) + " |")
+  failed = [f"{r['name']} seed {k}" for r in rows for k, v in r.get("seeds", {}).items()
+            if "failed" in v]
+  lines += ["", _wall_line(results)] + ([f"Failed (left out): {', '.join(failed)}."]
+                                         if failed else [])
   return "\n".join(lines) + "\n"
+
+
+def _wall_line(results: Mapping) -> str:
+  walls = [v["wall_s"] for r in results["rows"] for v in r.get("seeds", {}).values()
+           if isinstance(v, Mapping) and v.get("wall_s")]
+  if not walls:
+    return "No run time recorded."
+  return (f"{len(walls)} runs, {sum(walls) / 3600:.1f} h of training and evaluation in all "
+          f"({np.median(walls) / 60:.1f} min median per run) on the machine that ran them.")
 
 
 def _probe_table(results: Mapping) -> str:
@@ -737,6 +750,7 @@ def _probe_table(results: Mapping) -> str:
     p = PAPER.get(variant, {}).get("probe_carla_bad3_pct")
     lines.append(f"| {r['name']} | {n} | {cell('epe')} | {cell('bad3_pct')} | {cell('d1_pct')} "
                  f"| {p if p is not None else '–'} |")
+  lines += ["", "Probe wall times: " + _wall_line(results)]
   return "\n".join(lines) + "\n"
 
 
