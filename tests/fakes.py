@@ -4,12 +4,16 @@ FakeSBEVNet reads `ipm_rgb` (and `left`, pooled) through a conv + BatchNorm, so 
 and batch_stats and trains in a few steps; FakeSource makes samples whose label is a function of
 `ipm_rgb` (learnable) with a random visibility mask.
 """
+import functools
+
 import flax.linen as nn
+import ml_collections
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from sbevnet_jax import config_lib as common
+from sbevnet_jax import train_lib
 from sbevnet_jax.data import authors_format as af
 from sbevnet_jax.data.synthetic import writer
 
@@ -141,3 +145,18 @@ def rendered_batch(c, n=2):
                     ipm_m=s["ipm_m"], cam=s["cam"], label=s["label"], mask=s["mask"],
                     disparity=s["disparity"].astype(np.float32), seg=s["seg"].astype(np.int32)))
   return {k: np.stack([o[k] for o in out]) for k in out[0]}
+
+
+def train_steps(model, config, variables, batch, steps: int, lr: float) -> list[dict]:
+  """`steps` of the real train step (`train_lib.train_step`, Adam at `lr`) on one batch;
+  returns each step's metrics as floats (loss parts, loss, grad norm, ...)."""
+  config = ml_collections.ConfigDict(config.to_dict())
+  config.optim.lr = lr
+  tx = train_lib.make_optimizer(config)
+  state = train_lib.create_train_state(variables, tx, jax.random.key(0))
+  step = jax.jit(functools.partial(train_lib.train_step, model=model, config=config))
+  hist = []
+  for _ in range(steps):
+    state, metrics = step(state, batch)
+    hist.append({k: float(v) for k, v in jax.device_get(metrics).items()})
+  return hist

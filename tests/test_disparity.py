@@ -2,7 +2,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 import fakes
@@ -107,23 +106,6 @@ def test_a_few_train_steps_reduce_the_disparity_loss():
   v = models.init_variables(m, jax.random.key(0), c)
   batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, 2))
   assert float(losses.known_disparity(batch["disparity"], 16).mean()) > 0.3
-  tx = optax.adam(3e-3)
-
-  @jax.jit
-  def step(params, bstats, opt, b):
-    def loss_fn(p):
-      (lp, aux), new = m.apply({"params": p, "batch_stats": bstats}, b, train=True,
-                               mutable=["batch_stats"])
-      total, parts = losses.sbevnet_loss(lp, aux, b, c)
-      return total, (parts, new["batch_stats"])
-    (_, (parts, bstats)), g = jax.value_and_grad(loss_fn, has_aux=True)(params)
-    upd, opt = tx.update(g, opt, params)
-    return optax.apply_updates(params, upd), bstats, opt, parts
-
-  params, bstats, opt = v["params"], v["batch_stats"], tx.init(v["params"])
-  hist = []
-  for _ in range(8):
-    params, bstats, opt, parts = step(params, bstats, opt, batch)
-    hist.append({k: float(x) for k, x in parts.items()})
+  hist = fakes.train_steps(m, c, v, batch, 8, 3e-3)
   assert all(np.isfinite(h["disp_l1"]) and np.isfinite(h["disp_epe"]) for h in hist)
   assert hist[-1]["disp_l1"] < 0.8 * hist[0]["disp_l1"], [h["disp_l1"] for h in hist]

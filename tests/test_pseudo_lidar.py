@@ -3,7 +3,6 @@ and the refusal of data without front-view labels."""
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 import fakes
@@ -92,24 +91,7 @@ def test_variant_trains_with_finite_decreasing_loss(variant):
   lp, aux = jax.jit(lambda v, b: m.apply(v, b, train=False))(v, batch)
   assert lp.shape == (2, n, n, 11) and aux["disparity"].shape == (2, h, w)
   np.testing.assert_allclose(np.exp(lp).sum(-1), 1.0, atol=1e-5)
-  tx = optax.adam(2e-3)
-
-  @jax.jit
-  def step(params, bstats, opt, b):
-    def loss_fn(p):
-      (lp, aux), new = m.apply({"params": p, "batch_stats": bstats}, b, train=True,
-                               mutable=["batch_stats"])
-      total, parts = losses.sbevnet_loss(lp, aux, b, c)
-      return total, (parts, new["batch_stats"])
-    (total, (parts, bstats)), g = jax.value_and_grad(loss_fn, has_aux=True)(params)
-    upd, opt = tx.update(g, opt, params)
-    return optax.apply_updates(params, upd), bstats, opt, dict(parts, loss=total)
-
-  params, bstats, opt = v["params"], v["batch_stats"], tx.init(v["params"])
-  hist = []
-  for _ in range(6):
-    params, bstats, opt, parts = step(params, bstats, opt, batch)
-    hist.append({k: float(x) for k, x in parts.items()})
+  hist = fakes.train_steps(m, c, v, batch, 6, 2e-3)
   assert all(np.isfinite(list(h.values())).all() for h in hist), hist
   assert {"ce", "disp_l1", "disp_epe"} <= set(hist[0])
   assert ("fv_ce" in hist[0]) == (variant == "pseudo_lidar_seg")
