@@ -674,12 +674,13 @@ def _pct(x) -> str:
   return "–" if x is None else f"{100 * x:.2f}"
 
 
-def _pm(mean, std, key=None) -> str:
+def _pm(mean, std, key=None, n: int = 2) -> str:
+  """mean ± std in percent; the bare value for one seed (a spread of one run is not 0)."""
   if mean is None:
     return "–"
   m = mean["miou"] if key is None else mean["iou"].get(key)
   s = std["miou"] if key is None else std["iou"].get(key)
-  return f"{100 * m:.2f} ± {100 * s:.2f}"
+  return f"{100 * m:.2f}" if n < 2 else f"{100 * m:.2f} ± {100 * s:.2f}"
 
 
 def markdown_table(results: Mapping) -> str:
@@ -697,15 +698,17 @@ def markdown_table(results: Mapping) -> str:
   for r in rows:
     mean, std = r.get("mean"), r.get("std")
     n = sum(1 for s in r.get("seeds", {}).values() if "miou" in s)
-    gain = (f"{100 * r['stereo_gain_mean']:+.2f} ± {100 * r['stereo_gain_std']:.2f}"
-            if "stereo_gain_mean" in r else "–")
+    n_gain = sum(1 for s in r.get("seeds", {}).values() if "stereo_gain" in s)
+    gain = ("–" if "stereo_gain_mean" not in r else
+            f"{100 * r['stereo_gain_mean']:+.2f}" if n_gain < 2 else
+            f"{100 * r['stereo_gain_mean']:+.2f} ± {100 * r['stereo_gain_std']:.2f}")
     delta = (f"{100 * (mean['miou'] - base['mean']['miou']):+.2f}"
              if base is not None and mean is not None and r is not base else "–")
     pc, pk = paper.get(r["name"], {}).get("carla"), paper.get(r["name"], {}).get("kitti")
     dc = (f"{pc['miou'] - p_st['carla']['miou']:+.2f}" if pc and r["name"] != "stereo"
           and "carla" in p_st and "iou" in pc else "–")
     dk = (f"{pk['miou'] - p_st['kitti']['miou']:+.2f}" if pk and r["name"] != "stereo" else "–")
-    cells = [r["name"], str(n), _pm(mean, std)] + [_pm(mean, std, c) for c in CLASSES] + [
+    cells = [r["name"], str(n), _pm(mean, std, n=n)] + [_pm(mean, std, c, n) for c in CLASSES] + [
         gain, delta, f"{pc['miou']:.2f}" if pc else "–", dc, f"{pk['miou']:.2f}" if pk else "–",
         dk]
     lines.append("| " + " | ".join(cells) + " |")
@@ -723,6 +726,8 @@ def markdown_table(results: Mapping) -> str:
             (f"{pe['kitti_ensemble']['miou'] - pe['kitti']['miou']:+.2f} over the model"
              if "kitti_ensemble" in pe else "–")]
         lines.append("| " + " | ".join(cells) + " |")
+  if not any(r["name"] in paper for r in rows):   # a study the paper has no rows of
+    lines = ["|".join(line.split("|")[:-5]) + "|" for line in lines]
   failed = [f"{r['name']} seed {k}" for r in rows for k, v in r.get("seeds", {}).items()
             if "failed" in v]
   lines += ["", _wall_line(results)] + ([f"Failed (left out): {', '.join(failed)}."]
@@ -745,7 +750,8 @@ def _probe_table(results: Mapping) -> str:
   for r in results["rows"]:
     m, s = r.get("mean") or {}, r.get("std") or {}
     n = sum(1 for x in r.get("seeds", {}).values() if "bad3_pct" in x)
-    cell = lambda k: f"{m[k]:.2f} ± {s.get(k, 0):.2f}" if k in m else "–"
+    cell = lambda k: ("–" if k not in m else f"{m[k]:.2f}" if n < 2 else
+                      f"{m[k]:.2f} ± {s.get(k, 0):.2f}")
     variant = r.get("overrides", {}).get("model.variant", r["name"])
     p = PAPER.get(variant, {}).get("probe_carla_bad3_pct")
     lines.append(f"| {r['name']} | {n} | {cell('epe')} | {cell('bad3_pct')} | {cell('d1_pct')} "

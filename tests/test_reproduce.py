@@ -205,3 +205,24 @@ def test_claims_verdicts_from_seed_spreads():
       "contradicts"
   table = studies.claims_table(res)
   assert "| full above stereo only | +8.26 CARLA, +1.35 KITTI | -10.00 ± " in table
+
+
+def test_table_shows_spreads_only_for_several_seeds_and_paper_columns_only_for_paper_rows():
+  def row(name, vals):
+    return {"name": name, "ensemble": None, "seeds": {
+        str(i): {"miou": v, "iou": dict.fromkeys(CLASSES, v)} for i, v in enumerate(vals)}}
+  res = {"study": "ablation", "rows": [row("stereo", [0.30]), row("full", [0.40, 0.42])],
+         "paper": {k: studies.PAPER[k] for k in ("stereo", "full")}}
+  for r in res["rows"]:
+    r["mean"], r["std"] = studies.summarise(r["seeds"])
+  lines = studies.markdown_table(res).splitlines()
+  stereo = next(line for line in lines if line.startswith("| stereo |"))
+  full = next(line for line in lines if line.startswith("| full |"))
+  assert "30.00 |" in stereo and "±" not in stereo                # one seed: no spread
+  assert "41.00 ± 1.41" in full and "44.36" in full               # seeds' std; the paper's row
+  res["rows"] = [dict(r, name=f"{r['name']}, a lever") for r in res["rows"]]
+  res["paper"] = {}
+  table = studies.markdown_table(res)
+  assert "paper CARLA" not in table and "| Δ vs stereo |" in table.splitlines()[0]
+  assert all(line.count("|") == table.splitlines()[0].count("|")
+             for line in table.splitlines()[:4])
