@@ -879,12 +879,14 @@ def claims_table(results: Mapping) -> str:
            "|---|---|---|---|---|"]
   for c in rows:
     o = c["ours"]
-    se = "" if o.get("se") is None else f" ± {100 * o['se']:.2f}"
+    one_seed = min(o.get("n", [1]) or [1]) < 2       # no spread to estimate an SE from
+    se = "" if o.get("se") is None or one_seed else f" ± {100 * o['se']:.2f}"
     lines.append(f"| {c['claim']} | {c['paper']} | {100 * o['diff']:+.2f}{se} | "
                  f"{'/'.join(str(n) for n in o.get('n', []))} | {c['verdict']} |")
   lines.append("")
   lines.append("A verdict is *supports* / *contradicts* when our difference exceeds two standard "
-               "errors (from the seed spreads, Welch), else *cannot resolve*.")
+               "errors (from the seed spreads, Welch), else *cannot resolve*; a row with one "
+               "seed on either side has no standard error and cannot resolve.")
   return "\n".join(lines) + "\n"
 
 

@@ -226,3 +226,7 @@ def test_table_shows_spreads_only_for_several_seeds_and_paper_columns_only_for_p
   assert "paper CARLA" not in table and "| Δ vs stereo |" in table.splitlines()[0]
   assert all(line.count("|") == table.splitlines()[0].count("|")
              for line in table.splitlines()[:4])
+  res["rows"] = [row("stereo", [0.30]), row("full", [0.40])]
+  claim = next(line for line in studies.claims_table(res).splitlines()
+               if line.startswith("| full above stereo only"))
+  assert "+10.00 |" in claim and "±" not in claim and "cannot resolve" in claim
