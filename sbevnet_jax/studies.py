@@ -919,8 +919,10 @@ def plot_rows(results: Mapping, path: str, title: str | None = None) -> bool:
       ax.scatter(*zip(*pts), marker=marker, color=color, zorder=5, label=f"paper, {key.upper()}")
   ax.set_xticks(x, [r["name"] for r in rows], rotation=25, ha="right")
   ax.set_ylabel("mIoU (%)")
-  n = max(len(r["seeds"]) for r in rows)
-  ax.set_title(title or f"{results['study']}: synthetic test town, {n} seeds")
+  counts = sorted({sum(1 for v in r["seeds"].values() if "miou" in v) for r in rows})
+  n = (f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}")
+  ax.set_title(title or f"{results['study']}: synthetic test town, {n} "
+               f"seed{'s' if counts[-1] > 1 else ''} per row")
   ax.legend(fontsize=8, loc="best")
   ax.grid(axis="y", alpha=0.3)
   fig.tight_layout()
