@@ -948,7 +948,7 @@ def plot_distance(results: Mapping, path: str, names: Sequence[str] = ("stereo",
       vals = np.array([[np.nan if v is None else 100 * v for v in c[side]] for c in curves])
       m, s = np.nanmean(vals, 0), (np.nanstd(vals, 0, ddof=1) if len(vals) > 1
                                    else np.zeros(vals.shape[1]))
-      line = ax.plot(d, m, marker="o", label=f"{name} ({len(curves)} seeds)")[0]
+      line = ax.plot(d, m, marker="o", label=f"{name} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")[0]
       ax.fill_between(d, m - s, m + s, alpha=0.2, color=line.get_color())
       ens = r.get("ensemble")
       if ens and "distance" in ens:
