@@ -363,10 +363,10 @@ def compare(a: Mapping, b: Mapping, key: str = "miou") -> dict:
   diff = float(vb.mean() - va.mean())
   var = (va.var(ddof=1) / len(va) if len(va) > 1 else 0.0) + (
       vb.var(ddof=1) / len(vb) if len(vb) > 1 else 0.0)
-  se = float(math.sqrt(var))
-  if len(va) < 2 or len(vb) < 2:
-    verdict = "unresolved"
+  if len(va) < 2 or len(vb) < 2:           # one run has no spread: no standard error
+    se, verdict = None, "unresolved"
   else:
+    se = float(math.sqrt(var))
     verdict = "higher" if diff > 2 * se else "lower" if diff < -2 * se else "unresolved"
   return {"diff": diff, "se": se, "verdict": verdict, "n": [len(va), len(vb)]}
 
@@ -442,11 +442,11 @@ class Task:
 def tasks(plan: Plan) -> list[Task]:
   """Every (row, seed), seed by seed (all rows of the first seed first, so a partial study
   already covers every row)."""
-  configs = [(row, plan.row_config(row)) for row in plan.rows]
+  configs = [(row, rc, config_hash(rc)) for row in plan.rows for rc in [plan.row_config(row)]]
   out = []
   for s in plan.seeds:
-    for row, rc in configs:
-      out.append(Task(row, s, with_seed(rc, s), run_dir(plan.runs_root, rc, s), config_hash(rc)))
+    for row, rc, chash in configs:
+      out.append(Task(row, s, with_seed(rc, s), run_dir(plan.runs_root, rc, s), chash))
   return out
 
 
@@ -788,12 +788,20 @@ def _row(results: Mapping, name: str) -> Mapping | None:
   return r if r and any("miou" in s for s in r.get("seeds", {}).values()) else None
 
 
-def _pair_claim(results, claim: str, low: str, high: str, paper: str) -> dict | None:
+def _paper_delta(low: str, high: str) -> str:
+  """The paper's mIoU of `high` minus `low` on each dataset it reports both for (`PAPER`)."""
+  out = [f"{PAPER[high][k]['miou'] - PAPER[low][k]['miou']:+.2f} {k.upper()}"
+         for k in ("carla", "kitti") if k in PAPER.get(low, {}) and k in PAPER.get(high, {})]
+  return ", ".join(out) or "not in the paper"
+
+
+def _pair_claim(results, claim: str, low: str, high: str) -> dict | None:
   """'`high` above `low`': ours (difference of seed means, SE, verdict) and the paper's."""
   a, b = _row(results, low), _row(results, high)
   if a is None or b is None:
     return None
   c = compare(a, b)
+  paper = _paper_delta(low, high)
   verdict = {"higher": "supports", "lower": "contradicts"}.get(c["verdict"], "cannot resolve")
   return {"claim": claim, "ours": c, "paper": paper, "verdict": verdict}
 
@@ -843,31 +851,31 @@ def claims(results: Mapping) -> list[dict]:
   study = results.get("study")
   out = []
   if study == "ablation":
-    pairs = [("stereo + RGB IPM above stereo only", "stereo", "stereo+rgb_ipm", "+3.67 CARLA, -0.45 KITTI"),
-             ("stereo + feature IPM above stereo only", "stereo", "stereo+feat_ipm", "+6.19 CARLA, +0.59 KITTI"),
-             ("full above stereo + RGB IPM", "stereo+rgb_ipm", "full", "+4.59 CARLA, +1.80 KITTI"),
-             ("full above stereo + feature IPM", "stereo+feat_ipm", "full", "+2.07 CARLA, +0.76 KITTI"),
-             ("full above stereo only", "stereo", "full", "+8.26 CARLA, +1.35 KITTI"),
-             ("CMD above stereo only", "stereo", "cmd", "+4.00 CARLA, +0.72 KITTI"),
-             ("full above CMD", "cmd", "full", "+4.26 CARLA, +0.63 KITTI"),
-             ("full above IPM + BEV U-Net", "ipm_unet", "full", "+12.06 CARLA, +16.43 KITTI"),
-             ("stereo only above IPM + BEV U-Net", "ipm_unet", "stereo", "+3.80 CARLA, +15.08 KITTI"),
-             ("full above Pseudo-LiDAR + BEV U-Net", "pseudo_lidar_unet", "full", "+7.75 CARLA, +22.39 KITTI"),
+    pairs = [("stereo + RGB IPM above stereo only", "stereo", "stereo+rgb_ipm"),
+             ("stereo + feature IPM above stereo only", "stereo", "stereo+feat_ipm"),
+             ("full above stereo + RGB IPM", "stereo+rgb_ipm", "full"),
+             ("full above stereo + feature IPM", "stereo+feat_ipm", "full"),
+             ("full above stereo only", "stereo", "full"),
+             ("CMD above stereo only", "stereo", "cmd"),
+             ("full above CMD", "cmd", "full"),
+             ("full above IPM + BEV U-Net", "ipm_unet", "full"),
+             ("stereo only above IPM + BEV U-Net", "ipm_unet", "stereo"),
+             ("full above Pseudo-LiDAR + BEV U-Net", "pseudo_lidar_unet", "full"),
              ("Pseudo-LiDAR + BEV U-Net above Pseudo-LiDAR + segmentation", "pseudo_lidar_seg",
-              "pseudo_lidar_unet", "+10.98 CARLA, +10.28 KITTI")]
+              "pseudo_lidar_unet")]
     out += [c for c in (_pair_claim(results, *p) for p in pairs) if c]
     out += [c for c in (_ensemble_claim(results), _distance_claim(results, "full"),
                         _distance_claim(results, "stereo")) if c]
   elif study == "data_amount":
     c = _pair_claim(results, "100% of the data above 10%", "full, 10% of the data",
-                    "full, 100% of the data", "+18.26 CARLA (26.10 -> 44.36)")
+                    "full, 100% of the data")
     out += [c] if c else []
   elif study == "geometry":
     out += [c for c in (
         _pair_claim(results, "exact geometry above faithful (full)", "full",
-                    "full + exact geometry", "not in the paper"),
+                    "full + exact geometry"),
         _pair_claim(results, "exact geometry above faithful (stereo)", "stereo",
-                    "stereo + exact geometry", "not in the paper")) if c]
+                    "stereo + exact geometry")) if c]
   return out
 
 
@@ -879,8 +887,7 @@ def claims_table(results: Mapping) -> str:
            "|---|---|---|---|---|"]
   for c in rows:
     o = c["ours"]
-    one_seed = min(o.get("n", [1]) or [1]) < 2       # no spread to estimate an SE from
-    se = "" if o.get("se") is None or one_seed else f" ± {100 * o['se']:.2f}"
+    se = "" if o.get("se") is None else f" ± {100 * o['se']:.2f}"
     lines.append(f"| {c['claim']} | {c['paper']} | {100 * o['diff']:+.2f}{se} | "
                  f"{'/'.join(str(n) for n in o.get('n', []))} | {c['verdict']} |")
   lines.append("")

@@ -230,3 +230,5 @@ def test_table_shows_spreads_only_for_several_seeds_and_paper_columns_only_for_p
   claim = next(line for line in studies.claims_table(res).splitlines()
                if line.startswith("| full above stereo only"))
   assert "+10.00 |" in claim and "±" not in claim and "cannot resolve" in claim
+  one = studies.compare(res["rows"][0], row("full", [0.40, 0.42]))
+  assert one["se"] is None and one["verdict"] == "unresolved" and one["n"] == [1, 2]
