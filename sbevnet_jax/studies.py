@@ -457,11 +457,36 @@ def _recorded(results: Mapping, task: Task) -> dict | None:
   return None
 
 
+def recorded_elsewhere(plan: Plan) -> dict[tuple[str, str], dict]:
+  """(config hash, seed) -> the trained run's record in the other studies' results next to
+  this study's output folder (the same run under another row name: the data-amount 1.0 row
+  is the ablation's `full`; the geometry study's faithful rows are the ablation's). Probe
+  records are not runs and are never borrowed."""
+  parent = os.path.dirname(os.path.abspath(plan.out_dir))
+  own = os.path.abspath(plan.out_dir)
+  out = {}
+  if not os.path.isdir(parent):
+    return out
+  for name in sorted(os.listdir(parent)):
+    d = os.path.join(parent, name)
+    if d == own or not os.path.isfile(os.path.join(d, RESULTS_FILE)):
+      continue
+    for row in load_results(d).get("rows", []):
+      for seed, rec in row.get("seeds", {}).items():
+        if isinstance(rec, Mapping) and "miou" in rec and rec.get("config_hash"):
+          out.setdefault((rec["config_hash"], seed), {**rec, "recorded_in": name})
+  return out
+
+
 def status(plan: Plan, results: Mapping) -> list[tuple[Task, str, dict | None]]:
-  """(task, 'recorded' | 'finished' | 'partial' | 'todo', record or None) per task."""
+  """(task, 'recorded' | 'finished' | 'partial' | 'todo', record or None) per task; a run
+  recorded by another study (same configuration and seed) counts as recorded."""
   out = []
+  elsewhere = recorded_elsewhere(plan)
   for t in tasks(plan):
     rec = _recorded(results, t)
+    if rec is None and t.row.kind != "probe":
+      rec = elsewhere.get((t.chash, str(t.seed)))
     if rec is not None:
       out.append((t, "recorded", rec))
     elif t.row.kind == "probe":
@@ -520,6 +545,10 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 1000,
   for task, state, rec in todo:
     entry = _row_entry(results, task.row.name)
     if state == "recorded":
+      if "recorded_in" in rec and str(task.seed) not in entry.get("seeds", {}):
+        entry.setdefault("seeds", {})[str(task.seed)] = dict(rec)
+        log(f"[{plan.study}] {task.row.name} seed {task.seed}: the same run as in "
+            f"{rec['recorded_in']}, mIoU {100 * rec['miou']:.2f}")
       continue
     if task.row.kind == "probe":
       record = _do_probe(task, state, probe_steps, plan, log)
@@ -640,19 +669,22 @@ def finalize(plan: Plan, results: dict, *, log=print) -> dict:
 
 
 def _ensemble(plan: Plan, row: dict, log) -> None:
-  """Evaluates the seed ensemble of a row when its seed set changed and the runs are here."""
+  """Evaluates the seed ensemble of a row over the recorded seeds whose run directories are
+  here, when that is more seeds than the recorded ensemble has (a clean clone has no run
+  directories and keeps the committed ensemble; a checkout that lost some keeps the larger
+  one). The ensemble's gain is over the mean of its own seeds."""
   ok = {s: r for s, r in row.get("seeds", {}).items() if "miou" in r}
   row.setdefault("ensemble", None)
   if len(ok) < 2:
     row["ensemble"] = None
     return
-  seeds = sorted(ok, key=int)
   prev = row.get("ensemble")
-  if prev and prev.get("seeds") == seeds:
+  if prev and not set(prev.get("seeds", ())) <= set(ok):
+    prev = row["ensemble"] = None         # a seed it averaged is no longer recorded
+  seeds = sorted((s for s in ok if os.path.exists(ok[s]["run_dir"])), key=int)
+  if len(seeds) < 2 or (prev and len(prev["seeds"]) >= len(seeds)):
     return
   dirs = [ok[s]["run_dir"] for s in seeds]
-  if not all(os.path.exists(d) for d in dirs):
-    return                    # keep the recorded ensemble (a clean clone has no run dirs)
   out_dir = os.path.join(os.path.dirname(os.path.dirname(dirs[0])),
                          f"ensemble_{os.path.basename(os.path.dirname(dirs[0]))}")
   config = checkpoints.load_config(dirs[0])
@@ -715,7 +747,9 @@ def markdown_table(results: Mapping) -> str:
     ens = r.get("ensemble")
     if ens:
         pe = paper.get(r["name"], {})
-        cells = [f"{r['name']} ensemble", str(len(ens["seeds"])), _pct(ens["miou"])] + [
+        subset = ("" if len(ens["seeds"]) == n else
+                  f" (seeds {','.join(ens['seeds'])})")     # the others' runs were not here
+        cells = [f"{r['name']} ensemble{subset}", str(len(ens["seeds"])), _pct(ens["miou"])] + [
             _pct(ens["iou"].get(c)) for c in CLASSES] + [
             f"{100 * ens['stereo_gain']['miou']:+.2f}" if "stereo_gain" in ens else "–",
             f"{100 * ens['gain_over_mean']:+.2f} over its seeds",
@@ -1027,6 +1061,8 @@ def describe(plan: Plan, results: Mapping) -> str:
       score = f" 3-px error {rec['bad3_pct']:.2f}%"
     elif rec and "failed" in rec:
       score = f" FAILED: {rec['failed'][:80]}"
+    if rec and "recorded_in" in rec and _recorded(results, t) is None:
+      score += f" (recorded in {rec['recorded_in']})"
     lines.append(f"  {t.row.name:28s} seed {t.seed}: {s:9s}{score}  ({t.run_dir})")
   n_todo = sum(1 for _, s, _ in st if s in ("todo", "partial"))
   n_done = len(st) - n_todo

@@ -153,6 +153,52 @@ def test_done_from_results_alone_and_dry_run(study, tmp_path):
   assert "4 done, 2 remaining: about" in studies.describe(more, json.loads(done))
 
 
+def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
+  plan, first, done, logs, t = study
+  # another study next to the ablation's output folder, one row with the same run as
+  # `stereo` (as the data-amount 1.0 row is the ablation's `full`) and one probe row
+  other = {"other": [studies.Row("same as stereo", {"model.variant": "stereo"}),
+                     studies.Row("probe of stereo", {"model.variant": "stereo"}, kind="probe")]}
+  out_dir = os.path.join(os.path.dirname(plan.out_dir), "other")
+  p2 = studies.make_plan(plan.base, "other", seeds=[0, 1], runs_root=str(tmp_path / "none"),
+                         out_dir=out_dir, studies=other)
+  st = {(x.row.name, x.seed): (s, rec) for x, s, rec in studies.status(p2, {})}
+  ref = next(r for r in json.loads(done)["rows"] if r["name"] == "stereo")["seeds"]
+  for seed in (0, 1):
+    state, rec = st[("same as stereo", seed)]
+    assert state == "recorded" and rec["miou"] == ref[str(seed)]["miou"]
+    assert rec["recorded_in"] == os.path.basename(plan.out_dir)
+    assert st[("probe of stereo", seed)][0] == "todo"     # a probe is not the run's record
+  assert "(recorded in out)" in studies.describe(p2, {})
+  p3 = studies.Plan("other", other["other"][:1], [0, 1], plan.base, str(tmp_path / "none"),
+                    out_dir)
+  log = []
+  res = studies.execute(p3, log=log.append)
+  assert not any("training in" in line for line in log)
+  assert {s: r["miou"] for s, r in res["rows"][0]["seeds"].items()} == {
+      s: ref[s]["miou"] for s in ("0", "1")}
+
+
+def test_ensemble_over_the_seeds_whose_runs_are_here(study, tmp_path):
+  plan, first, done, logs, t = study
+  row = next(r for r in json.loads(done)["rows"] if r["name"] == "stereo")
+  kept = dict(row["ensemble"])
+  row["seeds"]["2"] = dict(row["seeds"]["0"], run_dir=str(tmp_path / "gone"), miou=0.9)
+  p2 = studies.Plan(plan.study, plan.rows, plan.seeds, plan.base, plan.runs_root,
+                    str(tmp_path / "o"))
+  studies._ensemble(p2, row, print)           # seeds 0,1 here, 2 gone: the recorded one stays
+  assert row["ensemble"] == kept
+  row["ensemble"] = None                      # none recorded: the two seeds that are here
+  studies._ensemble(p2, row, print)
+  ens = row["ensemble"]
+  assert ens["seeds"] == ["0", "1"] and ens["miou"] == pytest.approx(kept["miou"])
+  assert ens["gain_over_mean"] == pytest.approx(
+      ens["miou"] - np.mean([row["seeds"][s]["miou"] for s in ("0", "1")]))
+  line = next(x for x in studies.markdown_table({"rows": [row]}).splitlines()
+              if "ensemble" in x)
+  assert line.startswith("| stereo ensemble (seeds 0,1) | 2 |")
+
+
 def test_cli_dry_run_on_a_clean_output_folder(tmp_path):
   out = subprocess.run([sys.executable, "reproduce.py", "--config=configs/synthetic.py:smoke",
                         "--study=data_amount", "--seeds=0,1,2", f"--out={tmp_path / 'o'}",
