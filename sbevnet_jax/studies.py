@@ -545,7 +545,7 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 1000,
   for task, state, rec in todo:
     entry = _row_entry(results, task.row.name)
     if state == "recorded":
-      if "recorded_in" in rec and str(task.seed) not in entry.get("seeds", {}):
+      if _recorded(results, task) is None:          # another study's record of this run
         entry.setdefault("seeds", {})[str(task.seed)] = dict(rec)
         log(f"[{plan.study}] {task.row.name} seed {task.seed}: the same run as in "
             f"{rec['recorded_in']}, mIoU {100 * rec['miou']:.2f}")
@@ -679,7 +679,7 @@ def _ensemble(plan: Plan, row: dict, log) -> None:
     row["ensemble"] = None
     return
   prev = row.get("ensemble")
-  if prev and not set(prev.get("seeds", ())) <= set(ok):
+  if prev and not set(prev["seeds"]) <= set(ok):
     prev = row["ensemble"] = None         # a seed it averaged is no longer recorded
   seeds = sorted((s for s in ok if os.path.exists(ok[s]["run_dir"])), key=int)
   if len(seeds) < 2 or (prev and len(prev["seeds"]) >= len(seeds)):

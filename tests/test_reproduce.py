@@ -177,21 +177,28 @@ def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
   assert not any("training in" in line for line in log)
   assert {s: r["miou"] for s, r in res["rows"][0]["seeds"].items()} == {
       s: ref[s]["miou"] for s in ("0", "1")}
+  # a stale record of this row (another config) gives way to the other study's record
+  stale = studies.load_results(out_dir)
+  stale["rows"][0]["seeds"]["0"].update(config_hash="stale", miou=0.5)
+  studies._save(p3, stale)
+  res = studies.execute(p3, log=log.append)
+  assert res["rows"][0]["seeds"]["0"]["miou"] == ref["0"]["miou"]
 
 
 def test_ensemble_over_the_seeds_whose_runs_are_here(study, tmp_path):
   plan, first, done, logs, t = study
   row = next(r for r in json.loads(done)["rows"] if r["name"] == "stereo")
-  kept = dict(row["ensemble"])
+  orig = row["ensemble"]["miou"]
+  kept = row["ensemble"] = dict(row["ensemble"], miou=0.123)   # a marker a re-evaluation loses
   row["seeds"]["2"] = dict(row["seeds"]["0"], run_dir=str(tmp_path / "gone"), miou=0.9)
   p2 = studies.Plan(plan.study, plan.rows, plan.seeds, plan.base, plan.runs_root,
                     str(tmp_path / "o"))
   studies._ensemble(p2, row, print)           # seeds 0,1 here, 2 gone: the recorded one stays
   assert row["ensemble"] == kept
-  row["ensemble"] = None                      # none recorded: the two seeds that are here
-  studies._ensemble(p2, row, print)
+  row["ensemble"] = dict(kept, seeds=["0", "7"])   # it averaged a seed no longer recorded:
+  studies._ensemble(p2, row, print)                 # dropped, and the two seeds here evaluated
   ens = row["ensemble"]
-  assert ens["seeds"] == ["0", "1"] and ens["miou"] == pytest.approx(kept["miou"])
+  assert ens["seeds"] == ["0", "1"] and ens["miou"] == pytest.approx(orig) != 0.123
   assert ens["gain_over_mean"] == pytest.approx(
       ens["miou"] - np.mean([row["seeds"][s]["miou"] for s in ("0", "1")]))
   line = next(x for x in studies.markdown_table({"rows": [row]}).splitlines()
