@@ -344,14 +344,19 @@ def summarise(seeds: Mapping[str, Mapping]) -> tuple[dict | None, dict | None]:
   return _unvec(vals.mean(0)), _unvec(std)
 
 
-def compare(a: Mapping, b: Mapping, key: str = "miou") -> dict:
+def compare(a: Mapping, b: Mapping, key: str = "miou", beyond: float | None = None) -> dict:
   """`b - a` on the seed means of two rows, its standard error (Welch, from the seed spreads)
   and a verdict: 'higher' / 'lower' when |diff| > 2 SE (about 95% with few seeds), else
-  'unresolved'. Rows are results.json rows."""
+  'unresolved'. Rows are results.json rows. `beyond=d` compares the mIoU of the cells beyond
+  d metres (a distance of the seeds' `distance` curves) instead of the whole grid's."""
   def values(row):
     out = []
     for r in row["seeds"].values():
-      if key == "miou" and "miou" in r:
+      if beyond is not None:
+        c = r.get("distance")
+        if c and beyond in c["d"] and c["beyond"][c["d"].index(beyond)] is not None:
+          out.append(c["beyond"][c["d"].index(beyond)])
+      elif key == "miou" and "miou" in r:
         out.append(r["miou"])
       elif key == "stereo_gain" and "stereo_gain" in r:
         out.append(r["stereo_gain"]["miou"])
@@ -829,12 +834,16 @@ def _paper_delta(low: str, high: str) -> str:
   return ", ".join(out) or "not in the paper"
 
 
-def _pair_claim(results, claim: str, low: str, high: str) -> dict | None:
-  """'`high` above `low`': ours (difference of seed means, SE, verdict) and the paper's."""
+def _pair_claim(results, claim: str, low: str, high: str,
+                beyond: float | None = None) -> dict | None:
+  """'`high` above `low`': ours (difference of seed means, SE, verdict) and the paper's;
+  `beyond=d`: on the cells beyond d metres only."""
   a, b = _row(results, low), _row(results, high)
   if a is None or b is None:
     return None
-  c = compare(a, b)
+  c = compare(a, b, beyond=beyond)
+  if c["diff"] is None:
+    return None
   paper = _paper_delta(low, high)
   verdict = {"higher": "supports", "lower": "contradicts"}.get(c["verdict"], "cannot resolve")
   return {"claim": claim, "ours": c, "paper": paper, "verdict": verdict}
@@ -909,7 +918,11 @@ def claims(results: Mapping) -> list[dict]:
         _pair_claim(results, "exact geometry above faithful (full)", "full",
                     "full + exact geometry"),
         _pair_claim(results, "exact geometry above faithful (stereo)", "stereo",
-                    "stereo + exact geometry")) if c]
+                    "stereo + exact geometry"),
+        _pair_claim(results, "exact geometry above faithful beyond 20 m (full)", "full",
+                    "full + exact geometry", beyond=20.0),
+        _pair_claim(results, "exact geometry above faithful beyond 20 m (stereo)", "stereo",
+                    "stereo + exact geometry", beyond=20.0)) if c]
   return out
 
 

@@ -1,6 +1,7 @@
 """The study runner (reproduce.py / sbevnet_jax.studies): run identity, results schema, skip and
 resume, a second invocation that trains nothing, dry runs, the statistics."""
 import json
+import math
 import os
 import subprocess
 import sys
@@ -258,6 +259,28 @@ def test_claims_verdicts_from_seed_spreads():
       "contradicts"
   table = studies.claims_table(res)
   assert "| full above stereo only | +8.26 CARLA, +1.35 KITTI | -10.00 ± " in table
+
+
+def test_geometry_claims_on_the_whole_grid_and_beyond_20_m():
+  def row(name, whole, far):                    # far: mIoU of the cells beyond 20 m per seed
+    return {"name": name, "ensemble": None, "seeds": {
+        str(i): {"miou": w, "iou": dict.fromkeys(CLASSES, w),
+                 "distance": {"d": [5.0, 20.0, 35.0], "within": [w, w, w],
+                              "beyond": [w, f, f - 0.05]}}
+        for i, (w, f) in enumerate(zip(whole, far))}}
+  res = {"study": "geometry", "rows": [
+      row("full", [0.50, 0.52, 0.48], [0.30, 0.31, 0.29]),
+      row("full + exact geometry", [0.50, 0.53, 0.47], [0.36, 0.37, 0.35]),
+      row("stereo", [0.38, 0.39, 0.37], [0.20, 0.25, 0.15])]}
+  got = {c["claim"]: c for c in studies.claims(res)}
+  whole, far = (got["exact geometry above faithful (full)"],
+                got["exact geometry above faithful beyond 20 m (full)"])
+  assert whole["verdict"] == "cannot resolve" and whole["ours"]["diff"] == pytest.approx(0.0)
+  assert far["verdict"] == "supports" and far["ours"]["diff"] == pytest.approx(0.06)
+  assert far["ours"]["se"] == pytest.approx(math.sqrt(2 * 0.01 ** 2 / 3))
+  assert not any("(stereo)" in k for k in got)           # no exact stereo row: no claims
+  res["rows"][1]["seeds"]["0"]["distance"]["d"] = [5.0, 25.0, 35.0]   # 20 m missing in seed 0
+  assert studies.claims(res)[1]["ours"]["n"] == [3, 2]
 
 
 def test_table_shows_spreads_only_for_several_seeds_and_paper_columns_only_for_paper_rows():
