@@ -10,10 +10,13 @@ sys.path.insert(0, os.path.join(ROOT, "tools"))
 import readme_tables  # noqa: E402
 
 
-def test_the_readme_tables_equal_the_committed_results():
-  text = open(os.path.join(ROOT, "README.md")).read()
-  new, changed = readme_tables.rewrite(text, os.path.join(ROOT, "results", "synthetic"))
-  assert changed == [], f"run python tools/readme_tables.py: {changed} differ"
+@pytest.mark.parametrize("path", ["README.md", *readme_tables.DOC_SECTIONS])
+def test_the_result_tables_equal_the_committed_results(path):
+  text = open(os.path.join(ROOT, path)).read()
+  sections = readme_tables.DOC_SECTIONS.get(path, readme_tables.SECTIONS)
+  new, changed = readme_tables.rewrite(text, os.path.join(ROOT, "results", "synthetic"),
+                                       sections)
+  assert changed == [], f"run python tools/readme_tables.py: {path} {changed} differ"
   assert new == text
 
 

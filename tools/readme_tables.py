@@ -1,11 +1,11 @@
-"""Copies the committed study tables into the README, so its result tables are the runner's.
+"""Copies the committed study tables into the README and docs, so their result tables are the runner's.
 
-  python tools/readme_tables.py            # rewrite README.md's result tables in place
+  python tools/readme_tables.py            # rewrite the result tables in place
   python tools/readme_tables.py --check    # exit 1 (naming the sections) if any differs
 
-Each README section below (found by its heading) holds one markdown table that is a column
+Each section below (a file and a heading) holds one markdown table that is a column
 selection of `results/synthetic/<study>/table.md` (rows of a study that no seed has reached
-are left out), followed by the study's wall-time line. Nothing else in the README is touched.
+are left out), followed by the study's wall-time line. Nothing else in the files is touched.
 """
 from __future__ import annotations
 
@@ -24,6 +24,10 @@ SECTIONS = (
     ("### Data amount", "data_amount", tuple(range(9)) + (10,)),
     ("## Beyond the paper: exact geometry", "geometry", tuple(range(9))),
 )
+# the same for the docs: file (from the repository root) -> its sections
+DOC_SECTIONS = {
+    "docs/geometry.md": (("## What the correction is worth", "geometry", (0, 1, 2, 5, 8)),),
+}
 WALL = re.compile(r"^(\d+ runs, |Probe wall times: )")
 
 
@@ -49,11 +53,11 @@ def study_block(results_dir: str, study: str, columns) -> list[str]:
   return out + ([""] + wall[:1] if wall else [])
 
 
-def rewrite(readme: str, results_dir: str) -> tuple[str, list[str]]:
+def rewrite(readme: str, results_dir: str, sections=SECTIONS) -> tuple[str, list[str]]:
   """`readme` with every section's table block replaced; the names of the sections changed."""
   lines = readme.split("\n")
   changed = []
-  for heading, study, columns in SECTIONS:
+  for heading, study, columns in sections:
     start = next((i for i, ln in enumerate(lines) if ln.startswith(heading)), None)
     if start is None:
       raise SystemExit(f"readme_tables: README has no section starting {heading!r}")
@@ -84,16 +88,21 @@ def main(argv=None) -> int:
   ap.add_argument("--results", default=os.path.join(ROOT, "results", "synthetic"),
                   help="the folder of the studies' results")
   args = ap.parse_args(argv)
-  text = open(args.readme).read()
-  new, changed = rewrite(text, args.results)
-  if args.check:
-    for h in changed:
-      print(f"{args.readme}: the table under {h!r} differs from the committed results")
-    return 1 if changed else 0
-  if changed:
-    open(args.readme, "w").write(new)
-  print(f"{len(changed)} table(s) rewritten" + (f": {', '.join(changed)}" if changed else ""))
-  return 0
+  files = [(args.readme, SECTIONS)] + [(os.path.join(ROOT, f), s) for f, s in DOC_SECTIONS.items()]
+  differ = 0
+  for path, sections in files:
+    text = open(path).read()
+    new, changed = rewrite(text, args.results, sections)
+    differ += len(changed)
+    if args.check:
+      for h in changed:
+        print(f"{path}: the table under {h!r} differs from the committed results")
+      continue
+    if changed:
+      open(path, "w").write(new)
+    print(f"{os.path.relpath(path, ROOT)}: {len(changed)} table(s) rewritten"
+          + (f" ({', '.join(changed)})" if changed else ""))
+  return 1 if args.check and differ else 0
 
 
 if __name__ == "__main__":
