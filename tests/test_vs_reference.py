@@ -219,6 +219,11 @@ def test_summary_ratios_and_table_from_records():
   assert (s["theirs"]["rounds_ok"], s["theirs"]["rounds_failed"]) == (2, 1)
   table = vr.markdown([s], {"forward": 1, "train": 3}, 2)
   row = [l for l in table.splitlines() if l.startswith("| train_bf16")][0]
-  assert row.startswith("| train_bf16 (0/1 failed) | 3 | 2.000 s | 3.000 s | **0.667** | "
-                        "0.500, 0.750 |")
+  assert row.startswith("| train_bf16 (failed rounds: ours 0, theirs 1) | 3 | 2.000 s | "
+                        "3.000 s | **0.667** | 0.500, 0.750 |")
   assert "2 thread(s) per side" in table
+  # a side with no finished round shows dashes, not a unit without a value
+  none = vr.summarize("forward_bf16", ours, [{"error": "exit timeout", "log_tail": ""}] * 3)
+  row = vr.markdown([none], {"forward": 1, "train": 3}, 2).splitlines()[2]
+  assert row.startswith("| forward_bf16 (failed rounds: ours 0, theirs 3) | 1 | 2.000 s | – | "
+                        "**–** | – |") and row.endswith("| 2.10 GB | – | – |")
