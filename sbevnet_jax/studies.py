@@ -354,8 +354,9 @@ def compare(a: Mapping, b: Mapping, key: str = "miou", beyond: float | None = No
     for r in row["seeds"].values():
       if beyond is not None:
         c = r.get("distance")
-        if c and beyond in c["d"] and c["beyond"][c["d"].index(beyond)] is not None:
-          out.append(c["beyond"][c["d"].index(beyond)])
+        v = c["beyond"][c["d"].index(beyond)] if c and beyond in c["d"] else None
+        if v is not None:
+          out.append(v)
       elif key == "miou" and "miou" in r:
         out.append(r["miou"])
       elif key == "stereo_gain" and "stereo_gain" in r:

@@ -9,13 +9,14 @@ sys.path.insert(0, os.path.join(ROOT, "tools"))
 
 import readme_tables  # noqa: E402
 
+SECTIONS = readme_tables.FILES["README.md"]
 
-@pytest.mark.parametrize("path", ["README.md", *readme_tables.DOC_SECTIONS])
+
+@pytest.mark.parametrize("path", list(readme_tables.FILES))
 def test_the_result_tables_equal_the_committed_results(path):
   text = open(os.path.join(ROOT, path)).read()
-  sections = readme_tables.DOC_SECTIONS.get(path, readme_tables.SECTIONS)
   new, changed = readme_tables.rewrite(text, os.path.join(ROOT, "results", "synthetic"),
-                                       sections)
+                                       readme_tables.FILES[path], path)
   assert changed == [], f"run python tools/readme_tables.py: {path} {changed} differ"
   assert new == text
 
@@ -62,7 +63,7 @@ text after
 
 
 def test_rewrite_selects_columns_drops_unreached_rows_and_replaces_the_wall_line(tmp_path):
-  new, changed = readme_tables.rewrite(README, str(_results(tmp_path)))
+  new, changed = readme_tables.rewrite(README, str(_results(tmp_path)), SECTIONS)
   assert len(changed) == 5
   lines = new.split("\n")
   i = lines.index("text before")
@@ -76,17 +77,18 @@ def test_rewrite_selects_columns_drops_unreached_rows_and_replaces_the_wall_line
   assert lines[i + 7:i + 9] == ["", "text after"]
   assert "3 runs, 0.5 h" not in new
   assert "| geometry | 1 | 7 |" in new and "| untouched | table |" in new
-  again, changed = readme_tables.rewrite(new, str(tmp_path))
+  again, changed = readme_tables.rewrite(new, str(tmp_path), SECTIONS)
   assert changed == [] and again == new
 
 
 def test_a_missing_section_or_table_is_named(tmp_path):
   res = str(_results(tmp_path))
   with pytest.raises(SystemExit, match="no section starting '### Data amount'"):
-    readme_tables.rewrite(README.replace("### Data amount", "### Amounts"), res)
-  with pytest.raises(SystemExit, match="exact geometry' of the README has no table"):
+    readme_tables.rewrite(README.replace("### Data amount", "### Amounts"), res, SECTIONS)
+  with pytest.raises(SystemExit, match="exact geometry' of README.md has no table"):
     readme_tables.rewrite(README.replace("## Beyond the paper: exact geometry\n| old |",
-                                         "## Beyond the paper: exact geometry\nno table"), res)
+                                         "## Beyond the paper: exact geometry\nno table"), res,
+                          SECTIONS)
   os.remove(tmp_path / "probe" / "table.md")
   with pytest.raises(SystemExit, match="probe/table.md does not exist"):
-    readme_tables.rewrite(README, res)
+    readme_tables.rewrite(README, res, SECTIONS)

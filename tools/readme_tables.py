@@ -16,17 +16,17 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# README heading (prefix) -> (study, the table.md columns it shows, None = all)
-SECTIONS = (
-    ("### The paper's ablation", "ablation", tuple(range(12))),
-    ("### Does the stereo branch use parallax?", "parallax", tuple(range(9))),
-    ("### The disparity probe", "probe", None),
-    ("### Data amount", "data_amount", tuple(range(9)) + (10,)),
-    ("## Beyond the paper: exact geometry", "geometry", tuple(range(9))),
-)
-# the same for the docs: file (from the repository root) -> its sections
-DOC_SECTIONS = {
-    "docs/geometry.md": (("## What the correction is worth", "geometry", (0, 1, 2, 5, 8)),),
+# file (from the repository root) -> its sections: (heading prefix, study, the table.md
+# columns it shows, None = all)
+FILES = {
+    "README.md": (
+        ("### The paper's ablation", "ablation", tuple(range(12))),
+        ("### Does the stereo branch use parallax?", "parallax", tuple(range(9))),
+        ("### The disparity probe", "probe", None),
+        ("### Data amount", "data_amount", tuple(range(9)) + (10,)),
+        ("## Beyond the paper: exact geometry", "geometry", tuple(range(9)))),
+    "docs/geometry.md": (
+        ("## What the correction is worth", "geometry", (0, 1, 2, 5, 8)),),
 }
 WALL = re.compile(r"^(\d+ runs, |Probe wall times: )")
 
@@ -53,19 +53,21 @@ def study_block(results_dir: str, study: str, columns) -> list[str]:
   return out + ([""] + wall[:1] if wall else [])
 
 
-def rewrite(readme: str, results_dir: str, sections=SECTIONS) -> tuple[str, list[str]]:
-  """`readme` with every section's table block replaced; the names of the sections changed."""
-  lines = readme.split("\n")
+def rewrite(text: str, results_dir: str, sections, name: str = "README.md"
+            ) -> tuple[str, list[str]]:
+  """`text` (the file `name`) with every section's table block replaced; the headings of the
+  sections changed."""
+  lines = text.split("\n")
   changed = []
   for heading, study, columns in sections:
     start = next((i for i, ln in enumerate(lines) if ln.startswith(heading)), None)
     if start is None:
-      raise SystemExit(f"readme_tables: README has no section starting {heading!r}")
+      raise SystemExit(f"readme_tables: {name} has no section starting {heading!r}")
     end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("#")
                 and not lines[i].startswith("#!")), len(lines))
     first = next((i for i in range(start, end) if lines[i].startswith("|")), None)
     if first is None:
-      raise SystemExit(f"readme_tables: section {heading!r} of the README has no table")
+      raise SystemExit(f"readme_tables: section {heading!r} of {name} has no table")
     last = first
     while last + 1 < end and lines[last + 1].startswith("|"):
       last += 1
@@ -84,23 +86,22 @@ def rewrite(readme: str, results_dir: str, sections=SECTIONS) -> tuple[str, list
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--check", action="store_true", help="report differences, change nothing")
-  ap.add_argument("--readme", default=os.path.join(ROOT, "README.md"), help="the README")
   ap.add_argument("--results", default=os.path.join(ROOT, "results", "synthetic"),
                   help="the folder of the studies' results")
   args = ap.parse_args(argv)
-  files = [(args.readme, SECTIONS)] + [(os.path.join(ROOT, f), s) for f, s in DOC_SECTIONS.items()]
   differ = 0
-  for path, sections in files:
+  for name, sections in FILES.items():
+    path = os.path.join(ROOT, name)
     text = open(path).read()
-    new, changed = rewrite(text, args.results, sections)
+    new, changed = rewrite(text, args.results, sections, name)
     differ += len(changed)
     if args.check:
       for h in changed:
-        print(f"{path}: the table under {h!r} differs from the committed results")
+        print(f"{name}: the table under {h!r} differs from the committed results")
       continue
     if changed:
       open(path, "w").write(new)
-    print(f"{os.path.relpath(path, ROOT)}: {len(changed)} table(s) rewritten"
+    print(f"{name}: {len(changed)} table(s) rewritten"
           + (f" ({', '.join(changed)})" if changed else ""))
   return 1 if args.check and differ else 0
 
