@@ -178,7 +178,7 @@ def test_a_pair_of_two_sizes_is_an_error_naming_the_files(setup, tmp_path):
 def test_cmd_predicts_from_the_stereo_branch_without_any_ipm(setup, capsys):
   """SBEVNet-CMD at inference: no IPM is computed or read; the probabilities are the stereo
   head's, as make_predict_fn gives them on a batch that holds every input."""
-  c, _, _, root, split = setup
+  c, _, full_run, root, split = setup
   cmd = copy.deepcopy(c)
   cmd.model.variant = "cmd"
   with fakes.fast_compile():
@@ -196,7 +196,10 @@ def test_cmd_predicts_from_the_stereo_branch_without_any_ipm(setup, capsys):
     run_cli("--checkpoint", run_dir, "--left", frame(split, 0)[0], "--right", frame(split, 0)[1],
             "--out", str(root / "pred_cmd"))
   assert "IPM {'none': 1}" in capsys.readouterr().out
-  with_ipm = Image.open(str(root / "pred_one" / "000000_panel.png")).size
+  # the full variant's panel, written here (xdist may run the other tests on another worker)
+  run_cli("--checkpoint", full_run, "--left", frame(split, 0)[0], "--right", frame(split, 0)[1],
+          "--out", str(root / "pred_full"))
+  with_ipm = Image.open(str(root / "pred_full" / "000000_panel.png")).size
   without = Image.open(str(root / "pred_cmd" / "000000_panel.png")).size
   assert without[0] < with_ipm[0] and without[1] == with_ipm[1]        # no IPM tile
 

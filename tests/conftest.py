@@ -1,0 +1,25 @@
+"""One XLA compilation cache for the whole test session.
+
+Most of the suite's time is XLA compiling the same tiny programs again: every training run of
+a test builds the same train step, every evaluation the same forward. JAX's persistent
+compilation cache, in a directory shared by this session's xdist workers and by the
+subprocesses the CLI tests start (it is set through the environment, before jax is imported),
+compiles each distinct program once. A cache hit gives the same executable, so no result can
+change; the directory is new for every session, so no test sees another session's programs.
+"""
+import os
+import shutil
+import tempfile
+
+# The first process to load this file (pytest's controller, before it starts the xdist workers,
+# which inherit its environment) makes the directory and is the one that removes it.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="sbevnet-jax-test-xla-cache-")
+  os.environ["SBEVNET_TEST_CACHE_OWNER"] = str(os.getpid())
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+
+def pytest_unconfigure(config):
+  if os.environ.get("SBEVNET_TEST_CACHE_OWNER") == str(os.getpid()):
+    shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
