@@ -1,7 +1,9 @@
-"""Times each SBEVNet stage alone (its own jit, random inputs) next to the whole forward pass.
+"""Times each SBEVNet stage alone (its own jit, random inputs) next to the whole forward pass,
+or with --train each stage's forward + backward next to the whole train step.
 
 usage:
   python bench/stage_times.py [--config=configs/carla.py] [--runs 3] [--json OUT.json]
+  python bench/stage_times.py --train [--batch 3] ...    # forward + backward, train-mode BN
 
 XLA's CPU convolutions run asynchronously on the Eigen thread pool, so a profiler trace
 (bench/profile_ops.py) sees their dispatch, not their work; this times each stage as its own
@@ -9,6 +11,10 @@ jitted function on inputs of the right shape instead (inference mode, float32 or
 dtype; the stereo-BEV stage as inference runs it, with the sparse tail for a fixed camera).
 Stage FLOPs come from XLA's cost analysis of each stage, so GFLOP/s says how close a stage runs
 to the machine's float32 matmul rate (measured in the same run unless --nomatmul).
+With --train each stage runs as training runs it (batch statistics, the dense stereo-BEV
+tail) and is differentiated with respect to its parameters and to the inputs that carry a
+gradient in the network (not the images), one VJP with a cotangent of ones; the whole row is
+`train_lib.compile_train_step`, the step train.py runs (loss, gradients, Adam, statistics).
 Results: docs/benchmarks.md, "Where the time goes".
 """
 from __future__ import annotations
@@ -42,10 +48,18 @@ flags.DEFINE_integer("runs", 3, "timed calls per stage (after one untimed call)"
                      flag_values=FLAGS)
 flags.DEFINE_boolean("matmul", True, "time a float32 2048^3 matmul in the same run",
                      flag_values=FLAGS)
+flags.DEFINE_boolean("train", False, "forward + backward of each stage and the whole train step",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("batch", None, "batch size (default: 1, or 3 with --train)",
+                     flag_values=FLAGS)
 flags.DEFINE_string("json", None, "write the results here (default: not written)",
                     flag_values=FLAGS)
 
 WHOLE = "whole forward"
+WHOLE_TRAIN = "whole train step (train.py's)"
+# the stage inputs that carry a gradient in the network (the images do not)
+INPUT_GRADS = {"feature_extraction": (), "cost_vol_refine": ("feat", "feat_r"),
+               "ster_bev_feats": ("refined",), "bev_seg_head": ("concat",)}
 
 
 def head_channels(spec: models.ModelSpec) -> int:
@@ -54,9 +68,10 @@ def head_channels(spec: models.ModelSpec) -> int:
           + spec.feat_channels * (spec.uses_feat_ipm and spec.variant != "cmd"))
 
 
-def stage_fns(spec: models.ModelSpec) -> dict:
+def stage_fns(spec: models.ModelSpec, train: bool = False) -> dict:
   """name -> f(variables, inputs) for the four stages of a stereo variant, each running the
-  model's own module on the model's variables (sub-trees by module name)."""
+  model's own module on the model's variables (sub-trees by module name); with `train`, in
+  training mode (batch statistics; the updated statistics are dropped) with the dense tail."""
   s, dt = spec, jnp.dtype(spec.dtype)
   fe = FeatureExtractor(s.backbone_widths, s.backbone_blocks, s.spp_pools, s.spp_channels,
                         s.lastconv_channels, s.feat_channels, dt)
@@ -65,52 +80,86 @@ def stage_fns(spec: models.ModelSpec) -> dict:
   head = BEVSegHead(s.n_classes, s.unet_widths, s.head_res_blocks, dt)
   sub = lambda v, k: {c: v[c][k] for c in v if k in v[c]}
   plan = None
-  if s.fixed_cam:
+  if s.fixed_cam and not train:
     idx, w = geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp)
     plan = make_tail_plan(idx, w, s.image_w, s.max_disp)
+
+  def run(module, key, *args, **kw):
+    def f(v):
+      if not train:
+        return module.apply(sub(v, key), *args, train=False, **kw)
+      return module.apply(sub(v, key), *args, train=True, mutable=["batch_stats"], **kw)[0]
+    return f
   return {
       "feature_extraction (x2 images)": lambda v, x: (
-          fe.apply(sub(v, "feature_extraction"), x["left"], train=False),
-          fe.apply(sub(v, "feature_extraction"), x["right"], train=False)),
-      "cost_vol_refine (volume conv + 3-D convs)": lambda v, x: refine.apply(
-          sub(v, "cost_vol_refine"), x["feat"], x["feat_r"], train=False),
+          run(fe, "feature_extraction", x["left"])(v),
+          run(fe, "feature_extraction", x["right"])(v)),
+      "cost_vol_refine (volume conv + 3-D convs)": lambda v, x: run(
+          refine, "cost_vol_refine", x["feat"], x["feat_r"])(v),
       # with a plan, only the pixels the stereo table reads (jit drops the full map)
-      "ster_bev_feats (fold, 4 convs, x4)": lambda v, x: reduce.apply(
-          sub(v, "ster_bev_feats"), x["refined"], train=False, plan=plan)[0 if plan is None else 1],
-      "bev_seg_head (U-Net, res blocks)": lambda v, x: head.apply(
-          sub(v, "bev_seg_head"), x["concat"], train=False)[0],
+      "ster_bev_feats (fold, 4 convs, x4)": lambda v, x: run(
+          reduce, "ster_bev_feats", x["refined"], plan=plan)(v)[0 if plan is None else 1],
+      "bev_seg_head (U-Net, res blocks)": lambda v, x: run(
+          head, "bev_seg_head", x["concat"])(v)[0],
   }
 
 
-def stage_inputs(spec: models.ModelSpec) -> dict:
-  """Random inputs of each stage's shape (batch 1)."""
+def with_backward(name: str, fn):
+  """f(v, x) -> the gradients of <output, 1> with respect to v's params and the stage inputs
+  that carry a gradient (INPUT_GRADS), for a stage function of stage_fns(train=True)."""
+  keys = INPUT_GRADS[name.split(" ")[0]]
+
+  def f(v, x):
+    def g(params, grad_in):
+      return fn({**v, "params": params}, {**x, **grad_in})
+    out, vjp = jax.vjp(g, v["params"], {k: x[k] for k in keys})
+    return vjp(jax.tree.map(jnp.ones_like, out))
+  return f
+
+
+def stage_inputs(spec: models.ModelSpec, batch: int = 1) -> dict:
+  """Random inputs of each stage's shape."""
   k = iter(jax.random.split(jax.random.key(0), 8))
   h4, w4, d4 = spec.image_h // 4, spec.image_w // 4, spec.max_disp // 4
   r = lambda shape: jax.random.normal(next(k), shape, jnp.float32)
-  img = (1, spec.image_h, spec.image_w, 3)
-  return {"left": r(img), "right": r(img), "feat": r((1, h4, w4, spec.feat_channels)),
-          "feat_r": r((1, h4, w4, spec.feat_channels)),
-          "refined": r((1, d4, h4, w4, spec.refine_channels)),
-          "concat": r((1, spec.n, spec.n, head_channels(spec)))}
+  img = (batch, spec.image_h, spec.image_w, 3)
+  return {"left": r(img), "right": r(img), "feat": r((batch, h4, w4, spec.feat_channels)),
+          "feat_r": r((batch, h4, w4, spec.feat_channels)),
+          "refined": r((batch, d4, h4, w4, spec.refine_channels)),
+          "concat": r((batch, spec.n, spec.n, head_channels(spec)))}
 
 
-def time_stages(config, runs: int) -> dict:
-  """{stage or WHOLE: {median_s, cpu_s, gflop, gflops_per_s}} for a stereo variant's config."""
+def time_stages(config, runs: int, *, train: bool = False, batch: int | None = None) -> dict:
+  """{stage or WHOLE / WHOLE_TRAIN: {median_s, cpu_s, gflop, gflops_per_s}} for a stereo
+  variant's config: the forward (batch 1 by default), or with `train` forward + backward
+  (batch 3 by default) and the whole train step."""
+  batch = batch or (3 if train else 1)
   model = models.build_model(config)
   if not model.spec.uses_stereo:
     raise ValueError(f"model.variant={model.spec.variant!r}: the stages timed here are the "
                      "stereo branch's; use a stereo variant")
   v = models.init_variables(model, 0, config)
-  x = stage_inputs(model.spec)
-  whole = jax.jit(lambda v, b: model.apply(v, b, train=False)[0])
-  batch = {k: jnp.asarray(t) for k, t in models.dummy_batch(config, 1).items()
-           if k in model.spec.input_keys}
+  x = stage_inputs(model.spec, batch)
+  fns = stage_fns(model.spec, train)
+  if train:
+    fns = {name: with_backward(name, fn) for name, fn in fns.items()}
+    import speed  # noqa: PLC0415  (bench/speed.py: train.py's step on a random batch)
+    step, whole_compiled, _ = speed.compile_train(config, batch)
+    wholes = [(WHOLE_TRAIN, (whole_compiled, step))]
+  else:
+    whole = jax.jit(lambda v, b: model.apply(v, b, train=False)[0])
+    b = {k: jnp.asarray(t) for k, t in models.dummy_batch(config, batch).items()
+         if k in model.spec.input_keys}
+    compiled = whole.lower(v, b).compile()
+    wholes = [(WHOLE, (compiled, lambda: compiled(v, b)))]
   rows = {}
-  for name, fn in list(stage_fns(model.spec).items()) + [(WHOLE, None)]:
-    f, args = (whole, (v, batch)) if fn is None else (jax.jit(fn), (v, x))
-    compiled = f.lower(*args).compile()
+  stages = []
+  for name, fn in fns.items():
+    compiled = jax.jit(fn).lower(v, x).compile()
+    stages.append((name, (compiled, lambda c=compiled: c(v, x))))
+  for name, (compiled, call) in stages + wholes:
     cpu = []
-    t = bc.time_calls(lambda: compiled(*args), warmup=1, runs=runs, cpu_out=cpu)
+    t = bc.time_calls(call, warmup=1, runs=runs, cpu_out=cpu)
     g = bc.cost_gflop(compiled)
     med = statistics.median(t)
     rows[name] = {"median_s": round(med, 4), "cpu_s": round(statistics.median(cpu), 4),
@@ -124,14 +173,16 @@ def main(argv) -> int:
   if len(argv) > 1:
     print(f"unexpected arguments {argv[1:]} (see --help)", file=sys.stderr)
     return 2
-  rows = time_stages(_CONFIG.value, FLAGS.runs)
+  rows = time_stages(_CONFIG.value, FLAGS.runs, train=FLAGS.train, batch=FLAGS.batch)
   mm = bc.matmul_gflops() if FLAGS.matmul else None
-  parts = sum(r["median_s"] for k, r in rows.items() if k != WHOLE)
+  parts = sum(r["median_s"] for k, r in rows.items() if k not in (WHOLE, WHOLE_TRAIN))
   print(f"sum of stages {parts:.3f} s; matmul {mm['gflops'] if mm else '-'} GFLOP/s; "
         f"load {bc.load_avg()}")
   if FLAGS.json:
     with open(FLAGS.json, "w") as f:
-      json.dump({"stages": rows, "matmul_f32_2048": mm, "load_avg": bc.load_avg()}
+      json.dump({"stages": rows, "mode": "train" if FLAGS.train else "forward",
+                 "batch": FLAGS.batch or (3 if FLAGS.train else 1),
+                 "matmul_f32_2048": mm, "load_avg": bc.load_avg()}
                 | bc.device_info(), f, indent=1)
   return 0
 

@@ -208,6 +208,21 @@ def test_stage_times_times_every_stage_and_the_whole_forward(smoke_config):
   assert parts == pytest.approx(rows[stage_times.WHOLE]["gflop"], rel=0.25)
 
 
+def test_stage_times_train_mode_times_forward_and_backward_and_the_train_step(smoke_config):
+  with fakes.fast_compile():
+    fwd = stage_times.time_stages(smoke_config, runs=1, batch=2)
+    rows = stage_times.time_stages(smoke_config, runs=1, train=True, batch=2)
+  spec = models.spec_from_config(smoke_config)
+  assert list(rows) == list(stage_times.stage_fns(spec, True)) + [stage_times.WHOLE_TRAIN]
+  for name in stage_times.stage_fns(spec):
+    # a backward costs about two forwards: a stage timed without its backward fails this
+    assert rows[name]["gflop"] > 2 * fwd[name]["gflop"], name
+    assert rows[name]["median_s"] > 0
+  # the stages with their backward are the train step's parts (it adds the loss and Adam)
+  parts = sum(r["gflop"] for k, r in rows.items() if k != stage_times.WHOLE_TRAIN)
+  assert parts == pytest.approx(rows[stage_times.WHOLE_TRAIN]["gflop"], rel=0.25)
+
+
 def test_profile_ops_attributes_instructions_to_stages(smoke_config):
   with fakes.fast_compile():
     fn, compiled = profile_ops.build(smoke_config, "forward", 1)
