@@ -84,7 +84,7 @@ def fake_config(**train):
   c.train.collapse_samples = 4
   c.train.log_images = 1
   c.eval.class_ids = {"building": 1, "road": 7, "sidewalk": 8}
-  c.data.num_workers = 1
+  c.data.num_workers = 0           # in-process (a worker process costs ~10-20 s to start)
   for k, v in train.items():
     c.train[k] = v
   return c

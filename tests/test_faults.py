@@ -28,7 +28,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _config():
   c = fakes.fake_config()          # 16 samples, batch 4: 4 steps per epoch, 2 epochs
-  c.data.num_workers = 0
   c.train.keep_checkpoints = 3     # checkpoints every 2 steps
   return c
 

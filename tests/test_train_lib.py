@@ -136,6 +136,7 @@ def test_loop_lowers_loss_and_writes_everything(tmp_path):
 
 def test_resume_after_interruption_ends_bitwise_equal(tmp_path):
   c = fakes.fake_config()  # 4 steps per epoch, 2 epochs, checkpoints every 2 steps
+  c.data.num_workers = 1   # the grain state restored through a worker process (mp_prefetch)
   straight = _run(c, tmp_path / "a")
   part = _run(c, tmp_path / "b", stop_after_steps=3)
   assert part["step"] == 3
