@@ -1,5 +1,7 @@
-"""Times each SBEVNet stage alone (its own jit, random inputs) next to the whole forward pass,
-or with --train each stage's forward + backward next to the whole train step.
+"""Times each SBEVNet stage alone beside the whole forward pass, or (--train) the train step.
+
+Each stage runs as its own jit on random inputs; with --train, each stage's forward + backward
+beside the whole train step.
 
 usage:
   python bench/stage_times.py [--config=configs/carla.py] [--runs 3] [--json OUT.json]
