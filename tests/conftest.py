@@ -6,6 +6,9 @@ compilation cache, in a directory shared by this session's xdist workers and by 
 subprocesses the CLI tests start (it is set through the environment, before jax is imported),
 compiles each distinct program once. A cache hit gives the same executable, so no result can
 change; the directory is new for every session, so no test sees another session's programs.
+(Without a size limit JAX writes entries unlocked: a worker reading an entry while the other
+writes it gets JAX's "Error reading persistent compilation cache entry" warning and compiles
+the program itself, never a wrong executable. A limit would need the `filelock` package.)
 """
 import os
 import shutil
