@@ -220,7 +220,7 @@ def random_batch(spec, batch_size: int, seed: int = 0) -> dict:
     out[key] = rng.standard_normal(out[key].shape).astype(np.float32)
   out["label"] = rng.integers(0, spec.n_classes, out["label"].shape).astype(np.int32)
   out["mask"] = rng.random(out["mask"].shape) < 0.7
-  if spec.disparity_head or spec.variant.startswith("pseudo_lidar"):   # trained on disparity
+  if spec.disparity_head or spec.is_pseudo_lidar:   # trained on disparity
     b, h, w = out["left"].shape[:3]
     out["disparity"] = (rng.random((b, h, w)) * spec.max_disp).astype(np.float32)
   if spec.variant == "pseudo_lidar_seg":                                # and front-view labels

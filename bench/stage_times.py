@@ -86,23 +86,21 @@ def stage_fns(spec: models.ModelSpec, train: bool = False) -> dict:
     idx, w = geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp)
     plan = make_tail_plan(idx, w, s.image_w, s.max_disp)
 
-  def run(module, key, *args, **kw):
-    def f(v):
-      if not train:
-        return module.apply(sub(v, key), *args, train=False, **kw)
-      return module.apply(sub(v, key), *args, train=True, mutable=["batch_stats"], **kw)[0]
-    return f
+  def run(v, module, key, *args, **kw):
+    if not train:
+      return module.apply(sub(v, key), *args, train=False, **kw)
+    return module.apply(sub(v, key), *args, train=True, mutable=["batch_stats"], **kw)[0]
   return {
       "feature_extraction (x2 images)": lambda v, x: (
-          run(fe, "feature_extraction", x["left"])(v),
-          run(fe, "feature_extraction", x["right"])(v)),
+          run(v, fe, "feature_extraction", x["left"]),
+          run(v, fe, "feature_extraction", x["right"])),
       "cost_vol_refine (volume conv + 3-D convs)": lambda v, x: run(
-          refine, "cost_vol_refine", x["feat"], x["feat_r"])(v),
+          v, refine, "cost_vol_refine", x["feat"], x["feat_r"]),
       # with a plan, only the pixels the stereo table reads (jit drops the full map)
       "ster_bev_feats (fold, 4 convs, x4)": lambda v, x: run(
-          reduce, "ster_bev_feats", x["refined"], plan=plan)(v)[0 if plan is None else 1],
+          v, reduce, "ster_bev_feats", x["refined"], plan=plan)[0 if plan is None else 1],
       "bev_seg_head (U-Net, res blocks)": lambda v, x: run(
-          head, "bev_seg_head", x["concat"])(v)[0],
+          v, head, "bev_seg_head", x["concat"])[0],
   }
 
 
@@ -131,35 +129,36 @@ def stage_inputs(spec: models.ModelSpec, batch: int = 1) -> dict:
           "concat": r((batch, spec.n, spec.n, head_channels(spec)))}
 
 
+def default_batch(train: bool) -> int:
+  return 3 if train else 1
+
+
 def time_stages(config, runs: int, *, train: bool = False, batch: int | None = None) -> dict:
   """{stage or WHOLE / WHOLE_TRAIN: {median_s, cpu_s, gflop, gflops_per_s}} for a stereo
-  variant's config: the forward (batch 1 by default), or with `train` forward + backward
-  (batch 3 by default) and the whole train step."""
-  batch = batch or (3 if train else 1)
+  variant's config: the forward, or with `train` forward + backward and the whole train step
+  (batch: `default_batch(train)` unless given)."""
+  batch = batch or default_batch(train)
   model = models.build_model(config)
   if not model.spec.uses_stereo:
     raise ValueError(f"model.variant={model.spec.variant!r}: the stages timed here are the "
                      "stereo branch's; use a stereo variant")
   v = models.init_variables(model, 0, config)
   x = stage_inputs(model.spec, batch)
-  fns = stage_fns(model.spec, train)
+  todo = []                                   # (name, compiled, call), compiled before timing
+  for name, fn in stage_fns(model.spec, train).items():
+    compiled = jax.jit(with_backward(name, fn) if train else fn).lower(v, x).compile()
+    todo.append((name, compiled, lambda c=compiled: c(v, x)))
   if train:
-    fns = {name: with_backward(name, fn) for name, fn in fns.items()}
     import speed  # noqa: PLC0415  (bench/speed.py: train.py's step on a random batch)
-    step, whole_compiled, _ = speed.compile_train(config, batch)
-    wholes = [(WHOLE_TRAIN, (whole_compiled, step))]
+    step, compiled, _ = speed.compile_train(config, batch)
+    todo.append((WHOLE_TRAIN, compiled, step))
   else:
-    whole = jax.jit(lambda v, b: model.apply(v, b, train=False)[0])
     b = {k: jnp.asarray(t) for k, t in models.dummy_batch(config, batch).items()
          if k in model.spec.input_keys}
-    compiled = whole.lower(v, b).compile()
-    wholes = [(WHOLE, (compiled, lambda: compiled(v, b)))]
+    compiled = jax.jit(lambda v, b: model.apply(v, b, train=False)[0]).lower(v, b).compile()
+    todo.append((WHOLE, compiled, lambda c=compiled: c(v, b)))
   rows = {}
-  stages = []
-  for name, fn in fns.items():
-    compiled = jax.jit(fn).lower(v, x).compile()
-    stages.append((name, (compiled, lambda c=compiled: c(v, x))))
-  for name, (compiled, call) in stages + wholes:
+  for name, compiled, call in todo:
     cpu = []
     t = bc.time_calls(call, warmup=1, runs=runs, cpu_out=cpu)
     g = bc.cost_gflop(compiled)
@@ -183,7 +182,7 @@ def main(argv) -> int:
   if FLAGS.json:
     with open(FLAGS.json, "w") as f:
       json.dump({"stages": rows, "mode": "train" if FLAGS.train else "forward",
-                 "batch": FLAGS.batch or (3 if FLAGS.train else 1),
+                 "batch": FLAGS.batch or default_batch(FLAGS.train),
                  "matmul_f32_2048": mm, "load_avg": bc.load_avg()}
                 | bc.device_info(), f, indent=1)
   return 0

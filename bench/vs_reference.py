@@ -201,12 +201,8 @@ def summarize(item: str, ours: list, theirs: list) -> dict:
   return out
 
 
-def _f(v, fmt=".3f"):
-  return "–" if v is None else format(v, fmt)
-
-
-def _u(v, unit: str, fmt=".3f"):
-  """`v` with its unit, or a bare dash when there is no value."""
+def _f(v, fmt=".3f", unit=""):
+  """`v` formatted, with its unit, or a bare dash when there is no value."""
   return "–" if v is None else format(v, fmt) + unit
 
 
@@ -220,12 +216,12 @@ def markdown(summaries: list, batches: dict, threads: int) -> str:
     fails = ("" if not (o["rounds_failed"] or t["rounds_failed"]) else
              f" (failed rounds: ours {o['rounds_failed']}, theirs {t['rounds_failed']})")
     lines.append(
-        f"| {s['item']}{fails} | {batches[s['kind']]} | {_u(o['median_s'], ' s')} | "
-        f"{_u(t['median_s'], ' s')} | **{_f(s['ratio_of_medians'])}** | "
+        f"| {s['item']}{fails} | {batches[s['kind']]} | {_f(o['median_s'], unit=' s')} | "
+        f"{_f(t['median_s'], unit=' s')} | **{_f(s['ratio_of_medians'])}** | "
         f"{', '.join(_f(r) for r in s['per_round_ratios']) or '–'} | {_f(o['cpu_median_s'])} | "
         f"{_f(t['cpu_median_s'])} | {_f(s['cpu_ratio_of_medians'])} | "
-        f"{_u(o['peak_rss_gb'], ' GB', '.2f')} | "
-        f"{_u(t['peak_rss_gb'], ' GB', '.2f')} | {_f(s['peak_rss_ratio'], '.2f')} |")
+        f"{_f(o['peak_rss_gb'], '.2f', ' GB')} | "
+        f"{_f(t['peak_rss_gb'], '.2f', ' GB')} | {_f(s['peak_rss_ratio'], '.2f')} |")
   lines.append(f"\n{threads} thread(s) per side; ours / theirs < 1: ours is faster or smaller.")
   return "\n".join(lines)
 

@@ -19,6 +19,8 @@ import pytest
 import fakes
 from sbevnet_jax import cli, config_lib, models
 
+import jax  # noqa: E402  (after sbevnet_jax, which applies the CPU XLA flags)
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "bench"))
 
@@ -209,14 +211,19 @@ def test_stage_times_times_every_stage_and_the_whole_forward(smoke_config):
 
 
 def test_stage_times_train_mode_times_forward_and_backward_and_the_train_step(smoke_config):
+  model = models.build_model(smoke_config)
+  spec = model.spec
   with fakes.fast_compile():
-    fwd = stage_times.time_stages(smoke_config, runs=1, batch=2)
     rows = stage_times.time_stages(smoke_config, runs=1, train=True, batch=2)
-  spec = models.spec_from_config(smoke_config)
-  assert list(rows) == list(stage_times.stage_fns(spec, True)) + [stage_times.WHOLE_TRAIN]
-  for name in stage_times.stage_fns(spec):
+    # the same stages' training-mode forward alone (dense tail), on the same inputs
+    v = models.init_variables(model, 0, smoke_config)
+    x = stage_times.stage_inputs(spec, 2)
+    fwd = {name: bench_common.cost_gflop(jax.jit(fn).lower(v, x).compile())
+           for name, fn in stage_times.stage_fns(spec, train=True).items()}
+  assert list(rows) == list(fwd) + [stage_times.WHOLE_TRAIN]
+  for name in fwd:
     # a backward costs about two forwards: a stage timed without its backward fails this
-    assert rows[name]["gflop"] > 2 * fwd[name]["gflop"], name
+    assert rows[name]["gflop"] > 2 * fwd[name], name
     assert rows[name]["median_s"] > 0
   # the stages with their backward are the train step's parts (it adds the loss and Adam)
   parts = sum(r["gflop"] for k, r in rows.items() if k != stage_times.WHOLE_TRAIN)
