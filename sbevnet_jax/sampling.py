@@ -6,6 +6,7 @@ faster (see ../shared/design/jax-stack.md).
 """
 from __future__ import annotations
 
+import jax
 import numpy as np
 import jax.numpy as jnp
 
@@ -45,11 +46,39 @@ def _lerp_taps(n_in: int, n_out: int, align_corners: bool):
   return i0, i1, frac
 
 
-def resize_bilinear(x, out_h: int, out_w: int, *, align_corners: bool):
-  """torch `F.interpolate(mode='bilinear')` on [B, H, W, C], as two separable 2-tap lerps."""
+def _one_hot_rows(index: np.ndarray, n_in: int) -> np.ndarray:
+  """[len(index), n_in] float32 matrix whose row i is one-hot at index[i] (selects rows)."""
+  m = np.zeros((index.size, n_in), np.float32)
+  m[np.arange(index.size), index] = 1.0
+  return m
+
+
+def resize_bilinear(x, out_h: int, out_w: int, *, align_corners: bool, form: str = "lerp"):
+  """torch `F.interpolate(mode='bilinear')` on [B, H, W, C], as two separable 2-tap lerps.
+
+  Each axis is `a + (b - a) * frac` of two rows a, b of the input. `form="lerp"` gathers the
+  rows; `form="matmul"` selects them by products with one-hot [out, in] matrices, which for
+  finite inputs gives the same values bit for bit at `in` times the FLOPs. The point of it:
+  a product's output is materialised, while XLA's CPU backend fuses gathers into every
+  consumer, and in training that recomputes them in a transposed order for a convolution's
+  weight gradient (the stereo BEV's x4 upsample: 0.93x train step, docs/benchmarks.md).
+  """
   _, h, w, _ = x.shape
   if (h, w) == (out_h, out_w) and not align_corners:
     return x
+  if form not in ("lerp", "matmul"):
+    raise ValueError(f"resize_bilinear: form={form!r}, expected 'lerp' or 'matmul'")
+  if form == "matmul":
+    hi = jax.lax.Precision.HIGHEST
+
+    def rows(idx, n, spec, v):
+      return jnp.einsum(spec, jnp.asarray(_one_hot_rows(idx, n), v.dtype), v, precision=hi)
+    r0, r1, fr = _lerp_taps(h, out_h, align_corners)
+    a, b = rows(r0, h, "oh,bhwc->bowc", x), rows(r1, h, "oh,bhwc->bowc", x)
+    x = a + (b - a) * jnp.asarray(fr, x.dtype)[None, :, None, None]
+    c0, c1, fc = _lerp_taps(w, out_w, align_corners)
+    a, b = rows(c0, w, "pw,bowc->bopc", x), rows(c1, w, "pw,bowc->bopc", x)
+    return a + (b - a) * jnp.asarray(fc, x.dtype)[None, None, :, None]
   r0, r1, fr = _lerp_taps(h, out_h, align_corners)
   x = x[:, r0] + (x[:, r1] - x[:, r0]) * jnp.asarray(fr, x.dtype)[None, :, None, None]
   c0, c1, fc = _lerp_taps(w, out_w, align_corners)

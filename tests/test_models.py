@@ -292,3 +292,13 @@ def test_batchnorm_train_gradient_and_running_stats_follow_torch():
   ev = layers.BatchNorm(train=False).apply({"params": v["params"], **upd}, x)  # running stats
   np.testing.assert_allclose(ev, (x - upd["batch_stats"]["mean"]) / jnp.sqrt(
       upd["batch_stats"]["var"] + 1e-5) * v["params"]["scale"] + v["params"]["bias"], atol=1e-5)
+
+
+@pytest.mark.parametrize("shape", [(3, 5, 4, 6), (40, 7, 2), (1, 13, 5), (2, 4, 3, 5, 8)])
+def test_channel_sums_equal_the_sum_over_all_but_the_channel_axis(shape):
+  """Blocked matrix-vector sums (BatchNorm's statistics and backward): any batch size, row
+  counts with no divisor (13, 7) and 5-D volumes give jnp.sum's values."""
+  x = np.random.default_rng(0).normal(3.0, 2.0, shape).astype(np.float32)
+  got = jax.jit(layers.channel_sums)(jnp.asarray(x))
+  np.testing.assert_allclose(got, x.astype(np.float64).sum(tuple(range(x.ndim - 1))),
+                             rtol=1e-6, atol=1e-4)

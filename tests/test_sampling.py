@@ -75,3 +75,16 @@ def test_align_corners_upsample_puts_input_positions_where_geometry_says(n_in, n
   np.testing.assert_allclose(held, np.arange(n_out) * (n_in - 1) / (n_out - 1), atol=1e-4)
   np.testing.assert_allclose(geometry.align_corners_index(held, n_in, n_out), np.arange(n_out),
                              atol=1e-3)
+
+
+@pytest.mark.parametrize("align_corners", [True, False])
+@pytest.mark.parametrize("size,out", [((4, 3), (16, 12)), ((5, 7), (9, 3)), ((1, 2), (6, 8))])
+def test_resize_matmul_form_equals_the_lerp_form(align_corners, size, out):
+  """The one-hot-product form (the stereo BEV's upsample) gives the lerp's values exactly."""
+  x = jax.random.normal(jax.random.key(3), (2,) + size + (5,))
+  lerp = sampling.resize_bilinear(x, *out, align_corners=align_corners)
+  mat = sampling.resize_bilinear(x, *out, align_corners=align_corners, form="matmul")
+  assert mat.shape == (2,) + out + (5,)
+  np.testing.assert_array_equal(mat, lerp)
+  with pytest.raises(ValueError, match="form='gather'"):
+    sampling.resize_bilinear(x, *out, align_corners=align_corners, form="gather")

@@ -105,7 +105,8 @@ class StereoBEVReduce(nn.Module):
     x = nn.relu(x)
     x = ConvBN(self.channels, dtype=dt, name="dres4_2d_top.2")(x, train=train)
     lowres = x                                                  # (B, W, D, 256)
-    x = sampling.resize_bilinear(x, 4 * w, 4 * d, align_corners=True)
+    x = sampling.resize_bilinear(x, 4 * w, 4 * d, align_corners=True,
+                                 form="matmul")
     up = x                                                      # (B, 4W, 4D, 256)
     conv_a = TailConvBN(self.channels, dt, name="dres4_2d_top_2.0")
     conv_b = TailConvBN(self.channels, dt, name="dres4_2d_top_2.2")

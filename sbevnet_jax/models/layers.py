@@ -23,11 +23,31 @@ def _bn_train(x, scale, bias):
   return y, mean, var
 
 
+_SUM_BLOCKS = 32
+
+
+def channel_sums(a):
+  """The sum of [B, ..., C] over all axes but the last, as matrix-vector products.
+
+  The rows are cut into about 32 blocks (whole batch elements first, so a batch-sharded
+  array stays sharded), each summed by one product with a vector of ones, and the block
+  sums added. On XLA's CPU backend this is 1.6-2.7x faster than `jnp.sum` over the leading
+  axes (a strided reduce-window loop) and, being blocked, as accurate (docs/benchmarks.md,
+  "The train step, stage by stage").
+  """
+  b, c = a.shape[0], a.shape[-1]
+  m = a.size // (b * c)
+  k = max(d for d in range(1, max(1, _SUM_BLOCKS // b) + 1) if m % d == 0)
+  blocks = a.reshape(b * k, m // k, c)
+  ones = jnp.ones(blocks.shape[:2], a.dtype)
+  return jnp.einsum("rn,rnc->rc", ones, blocks, precision=jax.lax.Precision.HIGHEST).sum(0)
+
+
 def _bn_train_fwd_impl(x, scale, bias):
-  axes = tuple(range(x.ndim - 1))
   xf = x.astype(jnp.float32)
-  mean = jnp.mean(xf, axes)
-  var = jnp.mean(jnp.square(xf - mean), axes)
+  n = x.size // x.shape[-1]
+  mean = channel_sums(xf) / n
+  var = channel_sums(jnp.square(xf - mean)) / n
   inv = jax.lax.rsqrt(var + BN_EPS)
   a = scale * inv
   y = (xf * a + (bias - mean * a)).astype(x.dtype)
@@ -43,11 +63,10 @@ def _bn_train_bwd(res, cts):
   """The closed-form BatchNorm gradient: two channel reductions instead of autodiff's many."""
   x, mean, inv, scale = res
   dy = cts[0].astype(jnp.float32)                   # mean/var only feed the running averages
-  axes = tuple(range(x.ndim - 1))
   n = x.size // x.shape[-1]
   xhat = (x.astype(jnp.float32) - mean) * inv
-  sum_dy = jnp.sum(dy, axes)
-  sum_dy_xhat = jnp.sum(dy * xhat, axes)
+  sum_dy = channel_sums(dy)
+  sum_dy_xhat = channel_sums(dy * xhat)
   dx = (scale * inv) * (dy - (sum_dy + xhat * sum_dy_xhat) / n)
   return dx.astype(x.dtype), sum_dy_xhat, sum_dy
 
