@@ -21,7 +21,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import tqdm  # noqa: E402
 
-from sbevnet_jax import models  # noqa: E402
+from sbevnet_jax import models, sharding  # noqa: E402
 
 # The authors' PyTorch network on this 2-core CPU (torch 2.13, 2 threads, CARLA config,
 # float32), from ../shared/design/jax-stack.md, with the float32 2048^3 matmul rate measured in
@@ -110,9 +110,10 @@ def summarize(times: Sequence[float], cpu: Sequence[float] = ()) -> dict:
 
 
 def compile_timed(jitted, *args) -> tuple[Any, float]:
-  """(compiled executable, seconds for lowering + compiling)."""
+  """(compiled executable, seconds for lowering + compiling), as train.py compiles
+  (`sharding.aot_compile`, which also returns the compiler's freed heap to the OS)."""
   t0 = time.perf_counter()
-  compiled = jitted.lower(*args).compile()
+  compiled = sharding.aot_compile(jitted, *args)
   return compiled, time.perf_counter() - t0
 
 

@@ -109,7 +109,11 @@ def setup_ours(job: dict):
   rng = jax.random.key_data(jax.random.key(0))
   state = sh.put_replicated(train_lib.create_train_state(variables, tx, rng), mesh)
   batch = sh.shard_batch(inputs, mesh)
-  compiled = train_lib.compile_train_step(model, config, mesh).lower(state, batch).compile()
+  jitted = train_lib.compile_train_step(model, config, mesh)
+  if hasattr(sh, "aot_compile"):          # train.py's compile (frees the compiler's heap)
+    compiled = sh.aot_compile(jitted, state, batch)
+  else:
+    compiled = jitted.lower(state, batch).compile()
   compile_s = time.perf_counter() - t0
   holder = {"state": state}
 
