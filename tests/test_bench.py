@@ -24,6 +24,7 @@ import jax  # noqa: E402  (after sbevnet_jax, which applies the CPU XLA flags)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "bench"))
 
+import ab_step  # noqa: E402
 import common as bench_common  # noqa: E402  (bench/common.py)
 import datagen  # noqa: E402
 import mixed_precision  # noqa: E402
@@ -241,3 +242,26 @@ def test_profile_ops_attributes_instructions_to_stages(smoke_config):
   assert any(k.startswith("forward:feature_extraction") for k in by_stage), by_stage
   assert not any(k.startswith("backward:") for k in by_stage)
   assert any("conv" in k for k in by_class), by_class
+
+
+def test_ab_step_patches_put_the_earlier_forms_back_and_restore_the_current_ones(smoke_config):
+  """The A model is the current code, the B model the earlier forms: sums as reductions and
+  the stereo BEV's upsample as gathers; leaving the context restores both functions."""
+  from sbevnet_jax import sampling
+  from sbevnet_jax.models import layers
+  current = (layers.channel_sums, sampling.resize_bilinear)
+  ops = {}
+  with fakes.fast_compile():
+    for name, patches in (("current", []), ("patched", ["reduce_sums", "gather_upsample"])):
+      with ab_step.patched(patches):
+        _, compiled = ab_step.build(smoke_config, "train", 2)
+      text = compiled.as_text()
+      ops[name] = {op: text.count(f" {op}(") for op in ("gather", "reduce-window", "dot")}
+  assert (layers.channel_sums, sampling.resize_bilinear) == current
+  assert ops["patched"]["gather"] > ops["current"]["gather"], ops
+  assert ops["patched"]["dot"] < ops["current"]["dot"], ops
+  times = ab_step.interleave({"a": lambda: jax.numpy.ones(2), "b": lambda: jax.numpy.ones(2)}, 3)
+  assert [len(t) for t in times.values()] == [3, 3]
+  with pytest.raises(ValueError, match="unknown"):
+    with ab_step.patched(["no_such_patch"]):
+      pass

@@ -90,7 +90,8 @@ def test_a_bad_flag_exits_naming_it(capsys):
 TOOLS = {"predict.py": lambda: predict, "data.check": lambda: check,
          "convert_torch": lambda: convert_torch, "parity": lambda: parity,
          "data.synthetic": lambda: synthetic_cli}
-BENCH = ("speed", "datagen", "pipeline", "mixed_precision", "stage_times", "profile_ops")
+BENCH = ("speed", "datagen", "pipeline", "mixed_precision", "stage_times", "profile_ops",
+         "ab_step")
 
 
 @pytest.mark.parametrize("name", list(TOOLS) + [f"bench/{b}.py" for b in BENCH])
