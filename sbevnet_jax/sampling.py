@@ -61,7 +61,7 @@ def resize_bilinear(x, out_h: int, out_w: int, *, align_corners: bool, form: str
   finite inputs gives the same values bit for bit at `in` times the FLOPs. The point of it:
   a product's output is materialised, while XLA's CPU backend fuses gathers into every
   consumer, and in training that recomputes them in a transposed order for a convolution's
-  weight gradient (the stereo BEV's x4 upsample: 0.93x train step, docs/benchmarks.md).
+  weight gradient (the stereo BEV's x4 upsample: 0.94x train step, docs/benchmarks.md).
   """
   _, h, w, _ = x.shape
   if (h, w) == (out_h, out_w) and not align_corners:

@@ -111,7 +111,7 @@ def release_freed_heap() -> bool:
 
   XLA's compiler frees what it used, but glibc keeps the pages: after compiling the CARLA
   train step the process holds ~0.9 GB it no longer uses, which stays under the step's own
-  buffers in its peak RSS (measured in docs/benchmarks.md, "Side by side").
+  buffers in its peak RSS (docs/benchmarks.md, "The train step's non-convolution time").
   """
   try:
     libc = ctypes.CDLL("libc.so.6")

@@ -31,9 +31,9 @@ def channel_sums(a):
 
   The rows are cut into about 32 blocks (whole batch elements first, so a batch-sharded
   array stays sharded), each summed by one product with a vector of ones, and the block
-  sums added. On XLA's CPU backend this is 1.6-2.7x faster than `jnp.sum` over the leading
-  axes (a strided reduce-window loop) and, being blocked, as accurate (docs/benchmarks.md,
-  "The train step, stage by stage").
+  sums added. On XLA's CPU backend this is 1.5-2.2x faster than `jnp.sum` over the leading
+  axes (a strided reduce-window loop) and, being blocked, within 1e-6 of it; 0.94x the CARLA
+  train step (docs/benchmarks.md, "The train step's non-convolution time").
   """
   b, c = a.shape[0], a.shape[-1]
   m = a.size // (b * c)
