@@ -259,7 +259,9 @@ def test_ab_step_patches_put_the_earlier_forms_back_and_restore_the_current_ones
       ops[name] = {op: text.count(f" {op}(") for op in ("gather", "reduce-window", "dot")}
   assert (layers.channel_sums, sampling.resize_bilinear) == current
   assert ops["patched"]["gather"] > ops["current"]["gather"], ops
-  assert ops["patched"]["dot"] < ops["current"]["dot"], ops
+  # every BatchNorm adds four sums as products (two forward, two backward), the upsample a
+  # handful: a reduce_sums patch that did not apply would leave the difference that small
+  assert ops["current"]["dot"] - ops["patched"]["dot"] > 24, ops
   times = ab_step.interleave({"a": lambda: jax.numpy.ones(2), "b": lambda: jax.numpy.ones(2)}, 3)
   assert [len(t) for t in times.values()] == [3, 3]
   with pytest.raises(ValueError, match="unknown"):

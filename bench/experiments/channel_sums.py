@@ -5,25 +5,23 @@
 `jnp.sum` over the leading axes (before 4b8aecc), one matrix-vector product with a ones
 vector, a two-level reshape-and-sum, and the blocked products `layers.channel_sums` uses
 (32 blocks); for the backward's two sums (dy, dy * x_hat) and the forward's mean and
-variance. Standalone: only jax. Results: docs/benchmarks.md, "The train step's
+variance. Times through bench/common.py (which applies the project's CPU XLA flags). Results: docs/benchmarks.md, "The train step's
 non-convolution time".
 """
+import os
+import statistics
 import sys
-import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import common as bc  # noqa: E402  (bench/common.py; imports sbevnet_jax first: the XLA flags)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 
 
-def timeit(f, *a, n=5):
-  jax.block_until_ready(f(*a))
-  ts = []
-  for _ in range(n):
-    t = time.perf_counter()
-    jax.block_until_ready(f(*a))
-    ts.append(time.perf_counter() - t)
-  return float(np.median(ts))
+def timeit(f, *a):
+  """Median wall seconds of five calls after one untimed call (`common.time_calls`)."""
+  return statistics.median(bc.time_calls(lambda: f(*a), warmup=1, runs=5))
 
 
 def main():

@@ -4,28 +4,26 @@
 
 Times the forward convolution, XLA's weight gradient (a VJP), and the same gradient as nine
 shifted-slice matrix products over the flattened, zero-bordered map (`taps`, and `taps_chunk8`
-with the rows cut into 8 batched blocks). Standalone: only jax. Results: docs/benchmarks.md,
+with the rows cut into 8 batched blocks). Times through bench/common.py (which applies the project's CPU XLA flags). Results: docs/benchmarks.md,
 "The train step's non-convolution time".
 """
+import os
+import statistics
 import sys
-import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-from jax import lax
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import common as bc  # noqa: E402  (bench/common.py; imports sbevnet_jax first: the XLA flags)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from jax import lax  # noqa: E402
 
 DN = ("NHWC", "HWIO", "NHWC")
 
 
-def timeit(f, *a, n=5):
-  jax.block_until_ready(f(*a))
-  ts = []
-  for _ in range(n):
-    t = time.perf_counter()
-    jax.block_until_ready(f(*a))
-    ts.append(time.perf_counter() - t)
-  return float(np.median(ts))
+def timeit(f, *a):
+  """Median wall seconds of five calls after one untimed call (`common.time_calls`)."""
+  return statistics.median(bc.time_calls(lambda: f(*a), warmup=1, runs=5))
 
 
 def conv(x, w):
