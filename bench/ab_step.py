@@ -13,6 +13,9 @@ percent from minute to minute, docs/benchmarks.md). Patches (comma-separated, co
                     instead of `layers.channel_sums`' blocked matrix-vector products
   gather_upsample   the stereo BEV's x4 upsample as gathers (`resize_bilinear(form="lerp")`,
                     before 4b8aecc) instead of one-hot products
+  stored_bn         a convolution of a deferred BatchNorm(+ReLU) output convolves the
+                    normalised map and stores it for its backward pass (before `PendingBN`)
+                    instead of recomputing it there from the BN's input
 
 Each patch replaces a function at trace time, so the patched model is the earlier code's
 arithmetic (same values up to float32 summation order). Results: docs/benchmarks.md, "The
@@ -58,6 +61,12 @@ def _sum_leading(a):
   return jnp.sum(a, tuple(range(a.ndim - 1)))
 
 
+def _stored_bn(orig):
+  def conv(fn, relu, x, mean, inv, scale, bias, kernel):
+    return fn(layers._pending_value(relu, x, mean, inv, scale, bias), kernel)
+  return conv
+
+
 def _gather_resize(orig):
   def resize(x, out_h, out_w, *, align_corners, form="lerp"):
     del form
@@ -68,6 +77,7 @@ def _gather_resize(orig):
 PATCHES = {
     "reduce_sums": (layers, "channel_sums", lambda orig: _sum_leading),
     "gather_upsample": (sampling, "resize_bilinear", _gather_resize),
+    "stored_bn": (layers, "_pending_conv", _stored_bn),
 }
 
 
@@ -118,14 +128,16 @@ def main(argv) -> int:
     return 2
   config, what = _CONFIG.value, _WHAT.value
   batch = _BATCH.value or (3 if what == "train" else 1)
-  calls, hlo, gflop = {}, {}, {}
+  calls, hlo, gflop, temp = {}, {}, {}, {}
   for name, patches in (("current", []), ("patched", _PATCH.value)):
     with patched(patches):
       calls[name], compiled = build(config, what, batch)
     text = compiled.as_text()
     hlo[name] = {op: text.count(f" {op}(") for op in ("gather", "reduce-window", "dot")}
     gflop[name] = bc.cost_gflop(compiled)
-  if hlo["current"] == hlo["patched"] and gflop["current"] == gflop["patched"]:
+    temp[name] = compiled.memory_analysis().temp_size_in_bytes
+  if (hlo["current"] == hlo["patched"] and gflop["current"] == gflop["patched"]
+      and temp["current"] == temp["patched"]):
     raise RuntimeError(f"the patches {_PATCH.value} changed nothing in the compiled program")
   times = interleave(calls, _PAIRS.value)
   ratios = [a / b for a, b in zip(times["current"], times["patched"])]
@@ -133,11 +145,13 @@ def main(argv) -> int:
          "median_s": {n: statistics.median(t) for n, t in times.items()},
          "current_over_patched_per_pair": ratios,
          "current_over_patched_median": statistics.median(ratios), "hlo_ops": hlo, "gflop": gflop,
+         "xla_temp_bytes": temp,
          "load_avg": bc.load_avg()} | bc.device_info()
   print(f"{what} b{batch}: current {rec['median_s']['current']:.3f} s, patched "
         f"({','.join(_PATCH.value)}) {rec['median_s']['patched']:.3f} s; current / patched, "
         f"median of {len(ratios)} pairs: {rec['current_over_patched_median']:.3f} "
-        f"({', '.join(f'{r:.3f}' for r in ratios)})")
+        f"({', '.join(f'{r:.3f}' for r in ratios)}); XLA temporaries "
+        f"{temp['current'] / 1e9:.2f} against {temp['patched'] / 1e9:.2f} GB")
   if _JSON.value:
     os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
     with open(_JSON.value, "w") as f:

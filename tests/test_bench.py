@@ -262,6 +262,16 @@ def test_ab_step_patches_put_the_earlier_forms_back_and_restore_the_current_ones
   # every BatchNorm adds four sums as products (two forward, two backward), the upsample a
   # handful: a reduce_sums patch that did not apply would leave the difference that small
   assert ops["current"]["dot"] - ops["patched"]["dot"] > 24, ops
+  # stored_bn: the convolutions of deferred BatchNorm outputs store the normalised maps again
+  pending = layers._pending_conv
+  temp = {}
+  with fakes.fast_compile():
+    for name, patches in (("current", []), ("stored", ["stored_bn"])):
+      with ab_step.patched(patches):
+        _, compiled = ab_step.build(smoke_config, "train", 2)
+      temp[name] = compiled.memory_analysis().temp_size_in_bytes
+  assert layers._pending_conv is pending
+  assert temp["stored"] > temp["current"], temp
   times = ab_step.interleave({"a": lambda: jax.numpy.ones(2), "b": lambda: jax.numpy.ones(2)}, 3)
   assert [len(t) for t in times.values()] == [3, 3]
   with pytest.raises(ValueError, match="unknown"):

@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import linen as nn
 
 from sbevnet_jax import config_lib as common
 from sbevnet_jax import geometry, models
@@ -302,3 +303,74 @@ def test_channel_sums_equal_the_sum_over_all_but_the_channel_axis(shape):
   got = jax.jit(layers.channel_sums)(jnp.asarray(x))
   np.testing.assert_allclose(got, x.astype(np.float64).sum(tuple(range(x.ndim - 1))),
                              rtol=1e-6, atol=1e-4)
+
+
+class _BNChain(nn.Module):
+  """ConvBN-ReLU layers, each BN output consumed by the next convolution: 2-D, then 3-D."""
+  defer: bool
+  n: int = 2
+  three_d: bool = False
+
+  @nn.compact
+  def __call__(self, x):
+    for i in range(self.n):
+      if self.three_d:
+        y = layers.ConvBN3D(6, name=f"c{i}")(x, train=True, defer=self.defer)
+      else:
+        y = layers.ConvBN(6, name=f"c{i}")(x, train=True, defer=self.defer)
+      x = layers.relu(y) if i % 2 == 0 else y          # with and without the ReLU
+    x = (layers.Conv3x3x3(4, name="out") if self.three_d else
+         layers.conv2d(4, bias=True, name="out"))(x)
+    return x
+
+
+@pytest.mark.parametrize("three_d", [False, True])
+def test_pending_bn_convolution_has_the_values_and_gradients_of_the_normalised_map(three_d):
+  """A convolution of a deferred BatchNorm(+ReLU) output is the convolution of its value, and
+  so are the gradients (of the input, the kernels, the BN scale and bias, through the batch
+  statistics), so the recomputing backward pass is right; the statistics' own gradient is
+  checked against torch's formula above."""
+  shape = (2, 3, 5, 6, 3) if three_d else (2, 7, 6, 3)
+  x = jnp.asarray(np.random.default_rng(3).normal(1.5, 2.0, shape), jnp.float32)
+  r = jnp.asarray(np.random.default_rng(4).normal(size=shape[:-1] + (4,)), jnp.float32)
+  plain, deferred = _BNChain(False, 3, three_d), _BNChain(True, 3, three_d)
+  v = plain.init(jax.random.key(0), x)
+  assert jax.tree.structure(v) == jax.tree.structure(deferred.init(jax.random.key(0), x))
+
+  def loss(model):
+    def f(params, x):
+      out, _ = model.apply({"params": params, "batch_stats": v["batch_stats"]}, x,
+                           mutable=["batch_stats"])
+      return jnp.sum(out * r), out
+    return jax.jit(jax.value_and_grad(f, argnums=(0, 1), has_aux=True))
+
+  (l0, out0), g0 = loss(plain)(v["params"], x)
+  (l1, out1), g1 = loss(deferred)(v["params"], x)
+  np.testing.assert_allclose(out1, out0, rtol=1e-6, atol=1e-6)
+  flat0, flat1 = jax.tree.leaves_with_path(g0), jax.tree.leaves(g1)
+  assert len(flat0) == len(flat1)
+  for (path, a), b in zip(flat0, flat1):
+    scale = float(jnp.max(jnp.abs(a)))
+    assert scale > 0, path
+    np.testing.assert_allclose(b, a, rtol=0, atol=2e-5 * scale, err_msg=str(path))
+
+
+def test_pending_bn_keeps_only_the_batchnorm_inputs_for_the_backward_pass():
+  """The point of `PendingBN`: the compiled gradient stores the BN inputs, not also the
+  normalised maps (XLA's CPU scheduler would compute their recomputation early and keep it,
+  without the tie to the incoming gradient)."""
+  shape = (2, 48, 48, 6)
+  x = jnp.asarray(np.random.default_rng(5).normal(size=shape), jnp.float32)
+  temp = {}
+  for defer in (False, True):
+    model = _BNChain(defer, 8)
+    v = model.init(jax.random.key(0), x)
+
+    def f(params, model=model, v=v):
+      out, _ = model.apply({"params": params, "batch_stats": v["batch_stats"]}, x,
+                           mutable=["batch_stats"])
+      return jnp.sum(out)
+    temp[defer] = jax.jit(jax.grad(f)).lower(v["params"]).compile().memory_analysis() \
+        .temp_size_in_bytes
+  one_map = int(np.prod(shape)) * 4
+  assert temp[True] <= temp[False] - 4 * one_map, (temp, one_map)

@@ -10,7 +10,7 @@ import numpy as np
 from flax import linen as nn
 
 from sbevnet_jax import sampling
-from sbevnet_jax.models.layers import ConvBN, batch_norm
+from sbevnet_jax.models.layers import ConvBN, batch_norm, conv_of, relu
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -54,11 +54,12 @@ class Conv3x3(nn.Module):
   def __call__(self, x, nbr=None):
     kernel = self.param("kernel", nn.initializers.lecun_normal(),
                         (3, 3, x.shape[-1], self.features), jnp.float32)
-    x, k = x.astype(self.dtype), kernel.astype(self.dtype)
+    dt = self.dtype
     if nbr is not None:
-      return sampling.conv3x3_at(x, k, nbr)
-    return jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+      return sampling.conv3x3_at(x.astype(dt), kernel.astype(dt), nbr)
+    return conv_of(lambda v, k: jax.lax.conv_general_dilated(
+        v.astype(dt), k.astype(dt), (1, 1), ((1, 1), (1, 1)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC")), x, kernel)
 
 
 class TailConvBN(nn.Module):
@@ -67,9 +68,9 @@ class TailConvBN(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, nbr=None, *, train: bool):
+  def __call__(self, x, nbr=None, *, train: bool, defer: bool = False):
     x = Conv3x3(self.features, self.dtype, name="0")(x, nbr)
-    return batch_norm(train, self.dtype, "1")(x)
+    return batch_norm(train, self.dtype, "1")(x, defer)
 
 
 class StereoBEVReduce(nn.Module):
@@ -98,11 +99,11 @@ class StereoBEVReduce(nn.Module):
       # Fold as channel h*C + c (a transpose of contiguous C-float rows) and permute the
       # kernel's input channels instead of the activations (see FoldedConvBN).
       x = jnp.transpose(vol, (0, 3, 1, 2, 4)).reshape(b, w, d, h * c)   # (B, W, D, H*C)
-      x = FoldedConvBN(self.channels, c, h, dt, name="dres4_2d_top.0")(x, train=train)
+      x = FoldedConvBN(self.channels, c, h, dt, name="dres4_2d_top.0")(x, train=train, defer=True)
     else:
       x = jnp.transpose(vol.sum(2), (0, 2, 1, 3))                 # (B, W, D, C)
-      x = ConvBN(self.channels, dtype=dt, name="dres4_2d_top.0")(x, train=train)
-    x = nn.relu(x)
+      x = ConvBN(self.channels, dtype=dt, name="dres4_2d_top.0")(x, train=train, defer=True)
+    x = relu(x)
     x = ConvBN(self.channels, dtype=dt, name="dres4_2d_top.2")(x, train=train)
     lowres = x                                                  # (B, W, D, 256)
     x = sampling.resize_bilinear(x, 4 * w, 4 * d, align_corners=True,
@@ -110,7 +111,7 @@ class StereoBEVReduce(nn.Module):
     up = x                                                      # (B, 4W, 4D, 256)
     conv_a = TailConvBN(self.channels, dt, name="dres4_2d_top_2.0")
     conv_b = TailConvBN(self.channels, dt, name="dres4_2d_top_2.2")
-    full = conv_b(nn.relu(conv_a(x, train=train)), train=train)
+    full = conv_b(relu(conv_a(x, train=train, defer=True)), train=train)
     read = None
     if plan is not None and not train:
       if up.shape[1:3] != (plan.rows, plan.cols):
@@ -148,9 +149,9 @@ class FoldedConvBN(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, *, train: bool):
+  def __call__(self, x, *, train: bool, defer: bool = False):
     x = _FoldedConv(self.features, self.n_ch, self.n_rows, self.dtype, name="0")(x)
-    return batch_norm(train, self.dtype, "1")(x)
+    return batch_norm(train, self.dtype, "1")(x, defer)
 
 
 def warp_to_bev(src, table, n: int):

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from sbevnet_jax.models.layers import ConvBN3D, batch_norm
+from sbevnet_jax.models.layers import ConvBN3D, batch_norm, materialize, relu
 
 
 def build_cost_volume(feat_left, feat_right, n_levels: int):
@@ -167,9 +167,9 @@ class VolumeConvBN3D(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, feat_left, feat_right, *, train: bool):
+  def __call__(self, feat_left, feat_right, *, train: bool, defer: bool = False):
     x = VolumeConv3x3x3(self.features, self.n_levels, self.dtype, name="0")(feat_left, feat_right)
-    return batch_norm(train, self.dtype, "1")(x)
+    return batch_norm(train, self.dtype, "1")(x, defer)
 
 
 class CostVolumeRefine(nn.Module):
@@ -186,10 +186,10 @@ class CostVolumeRefine(nn.Module):
   @nn.compact
   def __call__(self, feat_left, feat_right, *, train: bool):
     c, dt = self.channels, self.dtype
-    x = nn.relu(VolumeConvBN3D(c, self.n_levels, dt, name="dres0.0")(
-        feat_left.astype(dt), feat_right.astype(dt), train=train))
-    x = nn.relu(ConvBN3D(c, dt, name="dres0.2")(x, train=train))
+    x = relu(VolumeConvBN3D(c, self.n_levels, dt, name="dres0.0")(
+        feat_left.astype(dt), feat_right.astype(dt), train=train, defer=True))
+    x = relu(ConvBN3D(c, dt, name="dres0.2")(x, train=train, defer=True))
     for i in range(1, self.n_blocks + 1):
-      y = nn.relu(ConvBN3D(c, dt, name=f"dres{i}.0")(x, train=train))
-      x = ConvBN3D(c, dt, name=f"dres{i}.2")(y, train=train) + x
-    return x
+      y = relu(ConvBN3D(c, dt, name=f"dres{i}.0")(x, train=train, defer=True))
+      x = ConvBN3D(c, dt, name=f"dres{i}.2")(y, train=train) + materialize(x)
+    return materialize(x)

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 from flax import linen as nn
 
 from sbevnet_jax import sampling
-from sbevnet_jax.models.layers import ConvBN, avg_pool_floor, batch_norm, conv2d
+from sbevnet_jax.models.layers import (ConvBN, avg_pool_floor, batch_norm, conv2d, materialize,
+                                       relu)
 
 
 class BasicBlock(nn.Module):
@@ -21,12 +22,13 @@ class BasicBlock(nn.Module):
   @nn.compact
   def __call__(self, x, *, train: bool):
     # conv1 is Sequential(convbn, ReLU): its convbn is `conv1.0`, holding `0` conv and `1` BN.
-    y = ConvBN(self.features, 3, self.stride, self.dilation, self.dtype, name="conv1.0")(x, train=train)
-    y = ConvBN(self.features, 3, 1, self.dilation, self.dtype, name="conv2")(nn.relu(y), train=train)
+    y = ConvBN(self.features, 3, self.stride, self.dilation, self.dtype, name="conv1.0")(
+        x, train=train, defer=True)
+    y = ConvBN(self.features, 3, 1, self.dilation, self.dtype, name="conv2")(relu(y), train=train)
     if self.downsample:
       x = conv2d(self.features, 1, stride=self.stride, dtype=self.dtype, name="downsample.0")(x)
       x = batch_norm(train, self.dtype, "downsample.1")(x)
-    return y + x
+    return y + materialize(x)
 
 
 class FeatureExtractor(nn.Module):
@@ -51,7 +53,8 @@ class FeatureExtractor(nn.Module):
     w0 = self.widths[0]
     x = img.astype(self.dtype)
     for i, stride in enumerate((2, 1, 1)):                       # firstconv.0 / .2 / .4
-      x = nn.relu(ConvBN(w0, 3, stride, dtype=self.dtype, name=f"firstconv.{2 * i}")(x, train=train))
+      x = relu(ConvBN(w0, 3, stride, dtype=self.dtype, name=f"firstconv.{2 * i}")(
+          x, train=train, defer=True))
     inplanes = w0
     stage_out = []
     for s, (planes, n_blocks, stride, dil) in enumerate(

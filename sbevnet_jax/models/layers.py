@@ -6,7 +6,8 @@ Module names mirror the PyTorch reference's state_dict prefixes (e.g. a block ca
 """
 from __future__ import annotations
 
-from typing import Any
+import functools
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -14,13 +15,6 @@ from flax import linen as nn
 
 BN_EPS = 1e-5          # torch BatchNorm default
 BN_MOMENTUM = 0.9      # flax convention: torch momentum 0.1
-
-
-@jax.custom_vjp
-def _bn_train(x, scale, bias):
-  """Train-mode BatchNorm over all axes but the last: (y, batch mean, biased batch var)."""
-  y, mean, var, _ = _bn_train_fwd_impl(x, scale, bias)
-  return y, mean, var
 
 
 _SUM_BLOCKS = 32
@@ -43,35 +37,160 @@ def channel_sums(a):
   return jnp.einsum("rn,rnc->rc", ones, blocks, precision=jax.lax.Precision.HIGHEST).sum(0)
 
 
-def _bn_train_fwd_impl(x, scale, bias):
+# Train-mode BatchNorm is two functions with hand-written backward passes (XLA's CPU
+# reductions for autodiff's version are slow): `_bn_stats` (batch mean, variance, 1/std) and
+# `_bn_normalize` (the per-channel affine map they define). Their backward passes add up to
+# the closed-form BatchNorm gradient, scale/std * (dy - (sum dy + xhat * sum dy*xhat) / n),
+# with the same two channel sums. Split, the normalisation can be recomputed from the BN's
+# input in the backward pass of the convolution that consumes it (`PendingBN`).
+
+
+@jax.custom_vjp
+def _bn_stats(x):
+  """[B, ..., C] -> (batch mean, biased batch variance, 1/sqrt(var + eps)), float32 [C] each."""
+  return _bn_stats_impl(x)
+
+
+def _bn_stats_impl(x):
   xf = x.astype(jnp.float32)
   n = x.size // x.shape[-1]
   mean = channel_sums(xf) / n
   var = channel_sums(jnp.square(xf - mean)) / n
-  inv = jax.lax.rsqrt(var + BN_EPS)
-  a = scale * inv
-  y = (xf * a + (bias - mean * a)).astype(x.dtype)
-  return y, mean, var, inv
+  return mean, var, jax.lax.rsqrt(var + BN_EPS)
 
 
-def _bn_train_fwd(x, scale, bias):
-  y, mean, var, inv = _bn_train_fwd_impl(x, scale, bias)
-  return (y, mean, var), (x, mean, inv, scale)
+def _bn_stats_fwd(x):
+  mean, var, inv = _bn_stats_impl(x)
+  return (mean, var, inv), (x, mean, inv)
 
 
-def _bn_train_bwd(res, cts):
-  """The closed-form BatchNorm gradient: two channel reductions instead of autodiff's many."""
-  x, mean, inv, scale = res
-  dy = cts[0].astype(jnp.float32)                   # mean/var only feed the running averages
+def _bn_stats_bwd(res, cts):
+  """Elementwise: d mean/dx = 1/n, d var/dx = 2 (x - mean)/n (its mean path sums to zero)."""
+  x, mean, inv = res
+  dmean, dvar, dinv = cts
   n = x.size // x.shape[-1]
+  dv = dvar - 0.5 * inv * inv * inv * dinv
+  dx = dmean / n + (2.0 / n) * dv * (x.astype(jnp.float32) - mean)
+  return (dx.astype(x.dtype),)
+
+
+_bn_stats.defvjp(_bn_stats_fwd, _bn_stats_bwd)
+
+
+@jax.custom_vjp
+def _bn_normalize(x, mean, inv, scale, bias):
+  """(x - mean) * inv * scale + bias, per channel, computed as one multiply-add in float32."""
+  return _bn_normalize_impl(x, mean, inv, scale, bias)
+
+
+def _bn_normalize_impl(x, mean, inv, scale, bias):
+  a = scale * inv
+  return (x.astype(jnp.float32) * a + (bias - mean * a)).astype(x.dtype)
+
+
+def _bn_normalize_fwd(x, mean, inv, scale, bias):
+  return _bn_normalize_impl(x, mean, inv, scale, bias), (x, mean, inv, scale)
+
+
+def _bn_normalize_bwd(res, dy):
+  x, mean, inv, scale = res
+  dy = dy.astype(jnp.float32)
   xhat = (x.astype(jnp.float32) - mean) * inv
   sum_dy = channel_sums(dy)
   sum_dy_xhat = channel_sums(dy * xhat)
-  dx = (scale * inv) * (dy - (sum_dy + xhat * sum_dy_xhat) / n)
-  return dx.astype(x.dtype), sum_dy_xhat, sum_dy
+  dx = (scale * inv) * dy
+  dmean = -(scale * inv) * sum_dy
+  dinv = scale * sum_dy_xhat / inv                  # d y / d inv = (x - mean) * scale
+  return dx.astype(x.dtype), dmean, dinv, sum_dy_xhat, sum_dy
 
 
-_bn_train.defvjp(_bn_train_fwd, _bn_train_bwd)
+_bn_normalize.defvjp(_bn_normalize_fwd, _bn_normalize_bwd)
+
+
+def _bn_train(x, scale, bias):
+  """Train-mode BatchNorm over all axes but the last: (y, batch mean, biased batch var)."""
+  mean, var, inv = _bn_stats(x)
+  return _bn_normalize(x, mean, inv, scale, bias), mean, var
+
+
+class PendingBN(NamedTuple):
+  """A train-mode BatchNorm (+ ReLU) output that has not been computed yet.
+
+  `BatchNorm(...)(x, defer=True)` returns one in training; a convolution of this module
+  (`conv_of`) computes the normalisation (and ReLU) from the BN's input `x` as its own input
+  and, in its backward pass, computes it again instead of storing it. The train step then
+  keeps only the BN's input for both the BatchNorm's and the convolution's gradients, where
+  it kept that and a (transposed) copy of the normalised map: 1.3 GB less at the CARLA
+  config (docs/benchmarks.md, "Training memory"). Anything else that reads it calls
+  `materialize`. Same arithmetic as computing the value first.
+  """
+  x: jax.Array
+  mean: jax.Array
+  inv: jax.Array
+  scale: jax.Array
+  bias: jax.Array
+  relu: bool = False
+
+  @property
+  def shape(self):
+    return self.x.shape
+
+  @property
+  def dtype(self):
+    return self.x.dtype
+
+
+def _pending_value(relu, x, mean, inv, scale, bias):
+  y = _bn_normalize(x, mean, inv, scale, bias)
+  return jax.nn.relu(y) if relu else y
+
+
+def materialize(x):
+  """The array a `PendingBN` stands for; any other value unchanged."""
+  if isinstance(x, PendingBN):
+    return _pending_value(x.relu, x.x, x.mean, x.inv, x.scale, x.bias)
+  return x
+
+
+def relu(x):
+  """ReLU of an array, or a `PendingBN` that will apply it."""
+  if isinstance(x, PendingBN):
+    return x._replace(relu=True)
+  return nn.relu(x)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _pending_conv(fn, relu_, x, mean, inv, scale, bias, kernel):
+  return fn(_pending_value(relu_, x, mean, inv, scale, bias), kernel)
+
+
+def _pending_conv_fwd(fn, relu_, x, mean, inv, scale, bias, kernel):
+  out = fn(_pending_value(relu_, x, mean, inv, scale, bias), kernel)
+  return out, (x, mean, inv, scale, bias, kernel)
+
+
+def _pending_conv_bwd(fn, relu_, res, g):
+  # x + 0 * g[b, 0, .., 0] (per batch element, so a batch-sharded step needs no communication)
+  # makes the recomputation wait for this convolution's incoming gradient; XLA's CPU
+  # scheduler would otherwise run it early, in the forward pass, and hold its output (an
+  # optimization barrier does not survive XLA's CPU pipeline). Exact for finite g; a
+  # non-finite g makes the step's gradients non-finite either way.
+  x = res[0]
+  first = g[(slice(None),) + (slice(0, 1),) * (g.ndim - 1)].reshape((-1,) + (1,) * (x.ndim - 1))
+  res = (x + (first * 0).astype(x.dtype),) + res[1:]
+  _, vjp = jax.vjp(lambda x, m, i, s, b, k: fn(_pending_value(relu_, x, m, i, s, b), k), *res)
+  return vjp(g)
+
+
+_pending_conv.defvjp(_pending_conv_fwd, _pending_conv_bwd)
+
+
+def conv_of(fn, x, kernel):
+  """fn(x, kernel) for an array x; for a `PendingBN`, the same value with the normalised
+  input recomputed in the backward pass rather than stored."""
+  if isinstance(x, PendingBN):
+    return _pending_conv(fn, x.relu, x.x, x.mean, x.inv, x.scale, x.bias, kernel)
+  return fn(x, kernel)
 
 
 class BatchNorm(nn.Module):
@@ -87,7 +206,7 @@ class BatchNorm(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x):
+  def __call__(self, x, defer: bool = False):
     c = x.shape[-1]
     scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
     bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
@@ -97,30 +216,64 @@ class BatchNorm(nn.Module):
     if not self.train:
       a = scale * jax.lax.rsqrt(ra_var.value + BN_EPS)
       return x * a.astype(self.dtype) + (bias - ra_mean.value * a).astype(self.dtype)
-    y, mean, var = _bn_train(x, scale, bias)
+    mean, var, inv = _bn_stats(x)
     if not self.is_initializing():
       n = x.size // c
       m = 1.0 - BN_MOMENTUM
       ra_mean.value = (1 - m) * ra_mean.value + m * jax.lax.stop_gradient(mean)
       ra_var.value = (1 - m) * ra_var.value + m * jax.lax.stop_gradient(var) * (n / max(n - 1, 1))
-    return y
+    if defer:
+      return PendingBN(x, mean, inv, scale, bias)
+    return _bn_normalize(x, mean, inv, scale, bias)
 
 
 def batch_norm(train: bool, dtype: Any, name: str) -> BatchNorm:
   return BatchNorm(train=train, dtype=dtype, name=name)
 
 
+class Conv2D(nn.Module):
+  """torch Conv2d with symmetric padding `dilation * (kernel // 2)` (so 'same' at stride 1).
+
+  Parameters and arithmetic as `flax.linen.Conv` (`kernel` [k, k, C, O], lecun-normal;
+  optional `bias`, zeros); the input may also be a `PendingBN`.
+  """
+  features: int
+  kernel: int = 3
+  stride: int = 1
+  dilation: int = 1
+  bias: bool = False
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    k, dt = self.kernel, self.dtype
+    pad = self.dilation * (k // 2)
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features),
+                        jnp.float32)
+
+    def conv(v, w):
+      return jax.lax.conv_general_dilated(
+          v.astype(dt), w.astype(dt), (self.stride, self.stride), ((pad, pad), (pad, pad)),
+          rhs_dilation=(self.dilation, self.dilation),
+          dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = conv_of(conv, x, kernel)
+    if self.bias:
+      y = y + self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32).astype(dt)
+    return y
+
+
 def conv2d(features: int, kernel: int = 3, *, stride: int = 1, dilation: int = 1,
-           bias: bool = False, dtype: Any = jnp.float32, name: str) -> nn.Conv:
+           bias: bool = False, dtype: Any = jnp.float32, name: str) -> Conv2D:
   """torch Conv2d with symmetric padding `dilation * (kernel // 2)` (so 'same' at stride 1)."""
-  pad = dilation * (kernel // 2)
-  return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
-                 padding=((pad, pad), (pad, pad)), kernel_dilation=(dilation, dilation),
-                 use_bias=bias, dtype=dtype, param_dtype=jnp.float32, name=name)
+  return Conv2D(features, kernel, stride, dilation, bias, dtype, name=name)
 
 
 class ConvBN(nn.Module):
-  """conv (no bias) -> BatchNorm; names `0` and `1` as the reference's `convbn`."""
+  """conv (no bias) -> BatchNorm; names `0` and `1` as the reference's `convbn`.
+
+  `defer=True`: in training, return the BatchNorm's output as a `PendingBN` (for a
+  convolution to consume).
+  """
   features: int
   kernel: int = 3
   stride: int = 1
@@ -128,10 +281,10 @@ class ConvBN(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, *, train: bool):
+  def __call__(self, x, *, train: bool, defer: bool = False):
     x = conv2d(self.features, self.kernel, stride=self.stride, dilation=self.dilation,
                dtype=self.dtype, name="0")(x)
-    return batch_norm(train, self.dtype, "1")(x)
+    return batch_norm(train, self.dtype, "1")(x, defer)
 
 
 class ResBlock2D(nn.Module):
@@ -141,8 +294,8 @@ class ResBlock2D(nn.Module):
 
   @nn.compact
   def __call__(self, x, *, train: bool):
-    y = nn.relu(ConvBN(self.features, dtype=self.dtype, name="0")(x, train=train))
-    return ConvBN(self.features, dtype=self.dtype, name="2")(y, train=train) + x
+    y = relu(ConvBN(self.features, dtype=self.dtype, name="0")(x, train=train, defer=True))
+    return ConvBN(self.features, dtype=self.dtype, name="2")(y, train=train) + materialize(x)
 
 
 class Conv3x3x3(nn.Module):
@@ -161,11 +314,15 @@ class Conv3x3x3(nn.Module):
     b, d, h, w, c = x.shape
     kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, 3, c, self.features),
                         jnp.float32)
-    k2 = jnp.transpose(kernel, (1, 2, 3, 0, 4)).reshape(3, 3, c, 3 * self.features)
-    y = jax.lax.conv_general_dilated(
-        x.reshape(b * d, h, w, c).astype(self.dtype), k2.astype(self.dtype), (1, 1),
-        ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    return _tap_sum(y.reshape(b, d, h, w, 3, self.features))
+    o, dt = self.features, self.dtype
+
+    def conv(v, k):
+      k2 = jnp.transpose(k, (1, 2, 3, 0, 4)).reshape(3, 3, c, 3 * o)
+      y = jax.lax.conv_general_dilated(
+          v.reshape(b * d, h, w, c).astype(dt), k2.astype(dt), (1, 1),
+          ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+      return _tap_sum(y.reshape(b, d, h, w, 3, o))
+    return conv_of(conv, x, kernel)
 
 
 def _tap_sum(y):
@@ -188,9 +345,9 @@ class ConvBN3D(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, *, train: bool):
+  def __call__(self, x, *, train: bool, defer: bool = False):
     x = Conv3x3x3(self.features, dtype=self.dtype, name="0")(x)
-    return batch_norm(train, self.dtype, "1")(x)
+    return batch_norm(train, self.dtype, "1")(x, defer)
 
 
 class ConvTranspose2x2(nn.Module):
