@@ -23,14 +23,44 @@ def apply_table(src, idx, w):
   """
   b, k = src.shape[0], src.shape[-1]
   flat = src.reshape(b, -1, k)                                   # (B, S, K)
-  w = jnp.asarray(w).astype(src.dtype)
-  idx = jnp.asarray(idx)
+  if isinstance(idx, np.ndarray) and isinstance(w, np.ndarray) and idx.ndim == 2:
+    return _constant_table(flat, idx, w)
+  return _apply_flat(flat, jnp.asarray(idx), jnp.asarray(w).astype(src.dtype))
+
+
+def _apply_flat(flat, idx, w):
   if idx.ndim == 2:                                              # one table for the batch
     taps = [flat[:, idx[:, t], :] * w[None, :, t, None] for t in range(4)]
   else:                                                          # per-sample tables
     gather = jnp.take_along_axis
     taps = [gather(flat, idx[:, :, t, None], axis=1) * w[:, :, t, None] for t in range(4)]
   return taps[0] + taps[1] + taps[2] + taps[3]                  # (B, P, K)
+
+
+def _constant_table(flat, idx: np.ndarray, w: np.ndarray):
+  """`_apply_flat` for a constant shared table, with its gradient (a scatter-add into zeros)
+  tied to the incoming gradient: XLA's CPU scheduler would otherwise fill the [B, S, K] zeros
+  in the forward pass and hold them to the backward (2 x 100 MB at the CARLA train step's
+  peak). Same values and gradient."""
+  n_src = flat.shape[1]
+
+  @jax.custom_vjp
+  def table(flat):
+    return _apply_flat(flat, jnp.asarray(idx), jnp.asarray(w).astype(flat.dtype))
+
+  def fwd(flat):
+    return table(flat), None
+
+  def bwd(_, g):
+    first = g[:, :1, :1] * 0                                     # per batch element: no
+    acc = jnp.zeros((g.shape[0], n_src, g.shape[2]), g.dtype) + first   # communication
+    wg = jnp.asarray(w).astype(g.dtype)
+    for t in range(4):
+      acc = acc.at[:, idx[:, t], :].add(g * wg[None, :, t, None])
+    return (acc,)
+
+  table.defvjp(fwd, bwd)
+  return table(flat)
 
 
 def _lerp_taps(n_in: int, n_out: int, align_corners: bool):

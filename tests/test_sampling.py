@@ -88,3 +88,26 @@ def test_resize_matmul_form_equals_the_lerp_form(align_corners, size, out):
   np.testing.assert_array_equal(mat, lerp)
   with pytest.raises(ValueError, match="form='gather'"):
     sampling.resize_bilinear(x, *out, align_corners=align_corners, form="gather")
+
+
+def test_constant_table_gradient_equals_the_gathers_gradient():
+  """A numpy (constant) shared table takes the hand-written scatter-add gradient; it must give
+  the values and the source gradient autodiff gives for the same table as jax arrays,
+  including taps that several cells share and zero-weight taps."""
+  rng = np.random.default_rng(0)
+  src = jnp.asarray(rng.normal(size=(2, 5, 6, 3)), jnp.float32)
+  idx = rng.integers(0, 30, size=(40, 4)).astype(np.int32)
+  idx[:8] = idx[8:16]                                            # repeated reads
+  w = rng.uniform(size=(40, 4)).astype(np.float32)
+  w[::5, 2] = 0.0
+  r = jnp.asarray(rng.normal(size=(2, 40, 3)), jnp.float32)
+
+  def loss(s, i, ww):
+    return jnp.sum(sampling.apply_table(s, i, ww) * r)
+  v_np, g_np = jax.jit(jax.value_and_grad(lambda s: loss(s, idx, w)))(src)
+  v_jx, g_jx = jax.jit(jax.value_and_grad(lambda s: loss(s, jnp.asarray(idx), jnp.asarray(w))))(src)
+  np.testing.assert_allclose(v_np, v_jx, rtol=1e-6)
+  np.testing.assert_allclose(g_np, g_jx, rtol=1e-6, atol=1e-6)
+  assert float(jnp.max(jnp.abs(g_np))) > 0
+  np.testing.assert_array_equal(sampling.apply_table(src, idx, w),
+                                sampling.apply_table(src, jnp.asarray(idx), jnp.asarray(w)))

@@ -107,12 +107,6 @@ def _bn_normalize_bwd(res, dy):
 _bn_normalize.defvjp(_bn_normalize_fwd, _bn_normalize_bwd)
 
 
-def _bn_train(x, scale, bias):
-  """Train-mode BatchNorm over all axes but the last: (y, batch mean, biased batch var)."""
-  mean, var, inv = _bn_stats(x)
-  return _bn_normalize(x, mean, inv, scale, bias), mean, var
-
-
 class PendingBN(NamedTuple):
   """A train-mode BatchNorm (+ ReLU) output that has not been computed yet.
 
@@ -120,9 +114,10 @@ class PendingBN(NamedTuple):
   (`conv_of`) computes the normalisation (and ReLU) from the BN's input `x` as its own input
   and, in its backward pass, computes it again instead of storing it. The train step then
   keeps only the BN's input for both the BatchNorm's and the convolution's gradients, where
-  it kept that and a (transposed) copy of the normalised map: 1.3 GB less at the CARLA
-  config (docs/benchmarks.md, "Training memory"). Anything else that reads it calls
-  `materialize`. Same arithmetic as computing the value first.
+  it kept that and a (transposed) copy of the normalised map: XLA's temporaries for the CARLA
+  train step 5.06 -> 4.05 GB at no measurable cost in time (docs/benchmarks.md, "Training
+  memory"). Anything else that reads it calls `materialize`. Same arithmetic as computing the
+  value first.
   """
   x: jax.Array
   mean: jax.Array
@@ -200,7 +195,8 @@ class BatchNorm(nn.Module):
   folds the running statistics into one per-channel multiply-add. Train mode normalises with
   the batch statistics (under a sharded jit these are global-batch statistics), has a
   hand-written backward pass (XLA's CPU reductions for autodiff's version are slow), and
-  updates the running averages as torch does: momentum 0.1, unbiased variance.
+  updates the running averages as torch does: momentum 0.1, unbiased variance. With
+  `defer=True` train mode returns a `PendingBN` for a convolution to consume.
   """
   train: bool = False
   dtype: Any = jnp.float32

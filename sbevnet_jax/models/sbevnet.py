@@ -284,8 +284,8 @@ class SBEVNet(nn.Module):
   def _stereo_table(self, batch):
     s = self.spec
     if s.fixed_cam:
-      idx, w = geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp, s.exact_geometry)
-      return jnp.asarray(idx), jnp.asarray(w)
+      # numpy, so that `sampling.apply_table` takes its constant-table gradient
+      return geometry.stereo_table(s.camera, s.grid, s.image_w, s.max_disp, s.exact_geometry)
     return geometry.stereo_table_xnp(batch["cam"].astype(jnp.float32), s.grid, s.image_w,
                                      s.max_disp, jnp, s.exact_geometry)
 
