@@ -277,3 +277,49 @@ def test_ab_step_patches_put_the_earlier_forms_back_and_restore_the_current_ones
   with pytest.raises(ValueError, match="unknown"):
     with ab_step.patched(["no_such_patch"]):
       pass
+
+
+def test_peak_buffers_attributes_the_peak_to_stages_and_finds_transposed_duplicates():
+  """On a hand-written HLO and live-range dump: buffers go to the stage of their op_name (or
+  of their fused computation's, or of a copied operand's), and a transposed copy counts as a
+  duplicate only when its large operands are live at the peak too."""
+  spec = importlib.util.spec_from_file_location(
+      "peak_buffers", os.path.join(ROOT, "bench", "experiments", "peak_buffers.py"))
+  pb = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(pb)
+  hlo = """
+%fused_computation.7 (p0: f32[4,512,256]) -> f32[256,512,4] {
+  %p0 = f32[4,512,256]{2,1,0} parameter(0)
+  ROOT %t = f32[256,512,4]{2,1,0} transpose(%p0), metadata={op_name="jit(train_step)/transpose(jvp(SBEVNet))/cost_vol_refine/dres1.0/0/jvp()/jit(relu)/max"}
+}
+%fused_computation.8 (p0: f32[4,512,256]) -> f32[256,512,4] {
+  %p0 = f32[4,512,256]{2,1,0} parameter(0)
+  ROOT %t = f32[256,512,4]{2,1,0} transpose(%p0), metadata={op_name="jit(train_step)/jvp(SBEVNet)/feature_extraction/layer1.0/add"}
+}
+ENTRY %main {
+  %conv_general_dilated.1 = f32[4,512,256]{2,1,0} convolution(%a, %b), metadata={op_name="jit(train_step)/jvp(SBEVNet)/cost_vol_refine/dres1.0/0/conv_general_dilated"}
+  %add.2 = f32[4,512,256]{2,1,0} add(%x, %y), metadata={op_name="jit(train_step)/jvp(SBEVNet)/feature_extraction/layer1.0/add"}
+  %transpose_copy_fusion.3 = f32[256,512,4]{2,1,0} fusion(%conv_general_dilated.1), kind=kLoop, calls=%fused_computation.7
+  %transpose_copy_fusion.4 = f32[256,512,4]{2,1,0} fusion(%add.2), kind=kLoop, calls=%fused_computation.8
+  %copy.5 = f32[3,3]{1,0} copy(%state_params__k.1)
+  %state_params__k.1 = f32[3,3]{1,0} parameter(0), metadata={op_name="state.params['k']"}
+}
+"""
+  live = """Live ranges at 7 (peak):
+    conv_general_dilated.1{}: 2097152 bytes (cumulative: 2097152 bytes)
+    transpose_copy_fusion.3{}: 2097152 bytes (cumulative: 4194304 bytes)
+    transpose_copy_fusion.4{}: 2097152 bytes (cumulative: 6291456 bytes)
+    copy.5{}: 36 bytes (cumulative: 6291492 bytes)
+  Stack trace breakdown for peak usage: 6291492 bytes
+"""
+  info = pb.parse_hlo(hlo)
+  peak = pb.peak_buffers(live)
+  assert [n for n, _ in peak] == ["conv_general_dilated.1", "transpose_copy_fusion.3",
+                                  "transpose_copy_fusion.4", "copy.5"]
+  s = pb.summarize(info, peak, 10)
+  assert s["peak_live_bytes"] == 6291492
+  assert s["transposed_copies_bytes"] == 2 * 2097152
+  assert s["transposed_duplicates_bytes"] == 2097152       # .3's operand is live, .4's is not
+  stages = dict(s["by_stage"])
+  assert stages == {"cost_vol_refine": 2 * 2097152, "feature_extraction": 2097152,
+                    "(state)": 36}, stages
