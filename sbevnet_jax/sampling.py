@@ -37,11 +37,25 @@ def _apply_flat(flat, idx, w):
   return taps[0] + taps[1] + taps[2] + taps[3]                  # (B, P, K)
 
 
+def after_gradient(x, g):
+  """x, made to depend on the gradient g (both [B, ...]): x + 0 * g[b, 0, ..., 0].
+
+  For hand-written backward passes: XLA's CPU scheduler runs work that depends only on
+  forward values (recomputations, zero-filled buffers) as early as it can, in the forward
+  pass, and holds the result to the backward; an optimization barrier does not survive its
+  pipeline, a data dependency does. Per batch element, so a batch-sharded step needs no
+  communication. Exact for finite g; a non-finite g makes the step's gradients non-finite
+  either way.
+  """
+  first = g[(slice(None),) + (slice(0, 1),) * (g.ndim - 1)]
+  return x + (first.reshape((-1,) + (1,) * (x.ndim - 1)) * 0).astype(x.dtype)
+
+
 def _constant_table(flat, idx: np.ndarray, w: np.ndarray):
   """`_apply_flat` for a constant shared table, with its gradient (a scatter-add into zeros)
-  tied to the incoming gradient: XLA's CPU scheduler would otherwise fill the [B, S, K] zeros
-  in the forward pass and hold them to the backward (2 x 100 MB at the CARLA train step's
-  peak). Same values and gradient."""
+  made to wait for the incoming gradient (`after_gradient`): XLA would otherwise fill the
+  [B, S, K] zeros in the forward pass and hold them to the backward (2 x 100 MB at the CARLA
+  train step's peak). Same values and gradient."""
   n_src = flat.shape[1]
 
   @jax.custom_vjp
@@ -52,8 +66,7 @@ def _constant_table(flat, idx: np.ndarray, w: np.ndarray):
     return table(flat), None
 
   def bwd(_, g):
-    first = g[:, :1, :1] * 0                                     # per batch element: no
-    acc = jnp.zeros((g.shape[0], n_src, g.shape[2]), g.dtype) + first   # communication
+    acc = after_gradient(jnp.zeros((g.shape[0], n_src, g.shape[2]), g.dtype), g)
     wg = jnp.asarray(w).astype(g.dtype)
     for t in range(4):
       acc = acc.at[:, idx[:, t], :].add(g * wg[None, :, t, None])

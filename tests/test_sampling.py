@@ -111,3 +111,16 @@ def test_constant_table_gradient_equals_the_gathers_gradient():
   assert float(jnp.max(jnp.abs(g_np))) > 0
   np.testing.assert_array_equal(sampling.apply_table(src, idx, w),
                                 sampling.apply_table(src, jnp.asarray(idx), jnp.asarray(w)))
+  # the numpy table really takes the hand-written gradient (equal values alone would not show it)
+  assert "custom_vjp" in str(jax.make_jaxpr(lambda s: sampling.apply_table(s, idx, w))(src))
+  assert "custom_vjp" not in str(jax.make_jaxpr(
+      lambda s: sampling.apply_table(s, jnp.asarray(idx), jnp.asarray(w)))(src))
+
+
+def test_after_gradient_is_exact_and_depends_on_the_gradient():
+  x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 3, 4)), jnp.float32)
+  g = jnp.asarray(np.random.default_rng(2).normal(size=(2, 5, 6, 7)), jnp.float32)
+  np.testing.assert_array_equal(sampling.after_gradient(x, g), x)
+  jaxpr = jax.make_jaxpr(sampling.after_gradient)(x, g)
+  g_var = jaxpr.jaxpr.invars[1]
+  assert any(v is g_var for e in jaxpr.jaxpr.eqns for v in e.invars)   # g is read

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
+from sbevnet_jax import sampling
+
 BN_EPS = 1e-5          # torch BatchNorm default
 BN_MOMENTUM = 0.9      # flax convention: torch momentum 0.1
 
@@ -160,19 +162,14 @@ def _pending_conv(fn, relu_, x, mean, inv, scale, bias, kernel):
 
 
 def _pending_conv_fwd(fn, relu_, x, mean, inv, scale, bias, kernel):
-  out = fn(_pending_value(relu_, x, mean, inv, scale, bias), kernel)
-  return out, (x, mean, inv, scale, bias, kernel)
+  return (_pending_conv(fn, relu_, x, mean, inv, scale, bias, kernel),
+          (x, mean, inv, scale, bias, kernel))
 
 
 def _pending_conv_bwd(fn, relu_, res, g):
-  # x + 0 * g[b, 0, .., 0] (per batch element, so a batch-sharded step needs no communication)
-  # makes the recomputation wait for this convolution's incoming gradient; XLA's CPU
-  # scheduler would otherwise run it early, in the forward pass, and hold its output (an
-  # optimization barrier does not survive XLA's CPU pipeline). Exact for finite g; a
-  # non-finite g makes the step's gradients non-finite either way.
-  x = res[0]
-  first = g[(slice(None),) + (slice(0, 1),) * (g.ndim - 1)].reshape((-1,) + (1,) * (x.ndim - 1))
-  res = (x + (first * 0).astype(x.dtype),) + res[1:]
+  # The recomputation waits for this convolution's incoming gradient; without the dependency
+  # XLA would run it in the forward pass and hold its output (`sampling.after_gradient`).
+  res = (sampling.after_gradient(res[0], g),) + res[1:]
   _, vjp = jax.vjp(lambda x, m, i, s, b, k: fn(_pending_value(relu_, x, m, i, s, b), k), *res)
   return vjp(g)
 
