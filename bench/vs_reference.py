@@ -4,6 +4,7 @@
       [--rounds 3] [--items forward_f32,forward_bf16,train_f32,train_bf16] [--threads 2] \
       [--json out/vs_reference.json]
   python bench/vs_reference.py --reference_repo PATH --smoke      # small images, 1 round
+  python bench/vs_reference.py --reference_repo PATH --items train_f32 --rounds 1 --pairs 6
 
 PATH is a checkout of the authors' public repository (github.com/divamgupta/
 sbevnet-stereo-layout-estimation); their network is imported from it with the stand-ins of
@@ -13,7 +14,12 @@ says so in one line and exits 2.
 
 Every measurement runs in a fresh process (bench/vs_reference_child.py), one per item, side
 and round: round r runs each item as ours then theirs, or theirs then ours, alternating, so
-slow drift of the machine hits both sides alike. Both sides run the same config (the
+slow drift of the machine hits both sides alike. With --pairs N the two processes of a
+(round, item) are alive together instead: each is set up and warmed up in turn (alone on the
+CPUs), then they make N timed calls each, one at a time, alternating (ours-theirs,
+theirs-ours, ...; a pause of PAIR_GAP_S between calls), and each pair of neighbouring calls
+gives a ratio: drift slower than one pair cancels, which the per-process medians of rounds a
+few minutes apart do not (this host's speed drifts by 1.5x within minutes). Both sides run the same config (the
 reference's widths are built in, so other widths are refused), batch, random inputs and
 threads: each child pins itself to the same `--threads` CPUs (`os.sched_setaffinity`, before
 torch or jax is imported), torch gets `torch.set_num_threads(T)` and OMP/MKL_NUM_THREADS=T,
@@ -27,7 +33,8 @@ train_{f32,bf16} (batch --train_batch: forward in train mode, masked NLL loss, b
 step); bf16 is ours with model.dtype=bfloat16, theirs under torch.autocast('cpu', bfloat16).
 Exactly what one call is: bench/vs_reference_child.py. Reported per item: the median over
 rounds of each side's per-process median call time, their ratio (ours / theirs, < 1 = we are
-faster), the median of the per-round ratios, CPU seconds per call and their ratio (steadier
+faster), the median of the per-round ratios (with --pairs: of the per-pair ratios, and their
+range), CPU seconds per call and their ratio (steadier
 than wall time when other jobs share the cores), and peak RSS (the child's ru_maxrss:
 imports, model, compile and the calls).
 """
@@ -39,10 +46,12 @@ import importlib.util
 import json
 import os
 import platform
+import select
 import statistics
 import subprocess
 import sys
 import tempfile
+import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -83,6 +92,12 @@ _WARMUP = flags.DEFINE_integer("warmup", 1, "untimed calls per process before th
 _FRUNS = flags.DEFINE_integer("forward_runs", 5, "timed forward calls per process", **_F)
 _TRUNS = flags.DEFINE_integer("train_runs", 3, "timed train steps per process", **_F)
 _TIMEOUT = flags.DEFINE_integer("timeout", 3600, "seconds one child process may take", **_F)
+_PAIRS = flags.DEFINE_integer("pairs", 0, "0: each process makes its timed calls alone. N > 0: "
+                              "both sides' processes stay up and make N timed calls each, "
+                              "alternating one by one (replaces --forward_runs/--train_runs); "
+                              "the summary adds the median of the per-pair ratios", **_F)
+
+PAIR_GAP_S = 1.0   # pause between paired calls: the idle side's spinning threads go to sleep
 
 
 def fail(msg: str, code: int = 2):
@@ -172,12 +187,117 @@ def run_child(job: dict, tmp: str, timeout: int) -> dict:
   return {"side": job["side"], "item": job["item"], "error": f"exit {rc}", "log_tail": tail}
 
 
+class _Server:
+  """A child in paired mode (vs_reference_child.py with job["serve"]): one timed call per
+  `call`; replies on a pipe of its own (its stdout and stderr go to the log)."""
+
+  def __init__(self, job: dict):
+    self.job, self.buf = job, b""
+    self.r, w = os.pipe()
+    job = dict(job, serve=True, reply_fd=w)
+    path = job["out"][:-5] + ".job.json"
+    with open(path, "w") as f:
+      json.dump(job, f)
+    self.log_path = job["out"][:-5] + ".log"
+    self.log = open(self.log_path, "w")
+    self.proc = subprocess.Popen(
+        [sys.executable, os.path.join(HERE, "vs_reference_child.py"), path],
+        stdin=subprocess.PIPE, stdout=self.log, stderr=subprocess.STDOUT, text=True,
+        env=child_env(job["threads"]), cwd=ROOT, pass_fds=(w,))
+    os.close(w)
+
+  def readline(self, timeout: float) -> str | None:
+    """The child's next reply line, or None when it exited or `timeout` passed first."""
+    deadline = time.monotonic() + timeout
+    while b"\n" not in self.buf:
+      left = deadline - time.monotonic()
+      if left <= 0 or not select.select([self.r], [], [], left)[0]:
+        return None
+      chunk = os.read(self.r, 4096)
+      if not chunk:
+        return None
+      self.buf += chunk
+    line, self.buf = self.buf.split(b"\n", 1)
+    return line.decode()
+
+  def send(self, line: str) -> bool:
+    try:
+      self.proc.stdin.write(line + "\n")
+      self.proc.stdin.flush()
+      return True
+    except (BrokenPipeError, OSError):
+      return False
+
+  def call(self, timeout: float) -> float | None:
+    line = self.readline(timeout) if self.send("call") else None
+    return json.loads(line)["wall"] if line else None
+
+  def finish(self, timeout: float, ok: bool) -> dict:
+    """Ends the child (`done`, or a kill when `ok` is False) and returns its record."""
+    if ok:
+      self.send("done")
+      try:
+        self.proc.stdin.close()
+        rc = self.proc.wait(timeout)
+      except (subprocess.TimeoutExpired, OSError):
+        ok = False
+    if not ok:
+      self.proc.kill()
+      rc = self.proc.wait()
+    os.close(self.r)
+    self.log.close()
+    out = self.job["out"]
+    if ok and rc == 0 and os.path.exists(out):
+      with open(out) as f:
+        return json.load(f)
+    with open(self.log_path) as f:
+      tail = f.read()[-2000:]
+    return {"side": self.job["side"], "item": self.job["item"],
+            "error": f"exit {rc}" if ok else "failed or timed out in paired mode",
+            "log_tail": tail}
+
+
+def run_pairs(jobs: dict, first: str, n: int, timeout: int) -> tuple[dict, list]:
+  """Both sides' children up at once, N alternating timed calls each (`first` starts).
+
+  Returns ({side: record}, [{"ours_s", "theirs_s", "first"}, ...]). Each child is set up and
+  warmed up while the other is idle. A side that exits or does not answer within `timeout`
+  seconds (setup, or one call) ends the pairs: it is killed and gets an error record; the
+  other side ends normally, its record holding the calls it made."""
+  order = (first, "theirs" if first == "ours" else "ours")
+  servers, healthy = {}, {}
+  for side in order:
+    servers[side] = _Server(jobs[side])
+    healthy[side] = servers[side].readline(timeout) == "ready"
+    if not healthy[side]:
+      break
+  pairs = []
+  for j in range(n if all(healthy.values()) and len(healthy) == 2 else 0):
+    t = {}
+    for side in (order if j % 2 == 0 else order[::-1]):
+      time.sleep(PAIR_GAP_S)
+      t[side] = servers[side].call(timeout)
+      healthy[side] = t[side] is not None
+      if not healthy[side]:
+        break
+    if not all(healthy.values()):
+      break
+    pairs.append({"ours_s": t["ours"], "theirs_s": t["theirs"],
+                  "first": order[j % 2]})
+  recs = {side: servers[side].finish(timeout, healthy[side]) for side in servers}
+  for side in order:
+    recs.setdefault(side, {"side": side, "item": jobs[side]["item"],
+                           "error": "not started: the other side failed", "log_tail": ""})
+  return recs, pairs
+
+
 def _median(recs, key):
   vals = [r[key] for r in recs if key in r and r[key] is not None]
   return statistics.median(vals) if vals else None
 
 
-def summarize(item: str, ours: list, theirs: list) -> dict:
+def summarize(item: str, ours: list, theirs: list, pairs: list | None = None) -> dict:
+  """Medians per side and their ratios; `pairs` (--pairs mode): the per-pair ratios."""
   out = {"item": item, "kind": ITEMS[item][0], "dtype": ITEMS[item][1]}
   for side, recs in (("ours", ours), ("theirs", theirs)):
     ok = [r for r in recs if "error" not in r]
@@ -192,10 +312,13 @@ def summarize(item: str, ours: list, theirs: list) -> dict:
   out["ratio_of_medians"] = o / t if o and t else None
   co, ct = out["ours"]["cpu_median_s"], out["theirs"]["cpu_median_s"]
   out["cpu_ratio_of_medians"] = co / ct if co and ct else None
-  pairs = [a["median_s"] / b["median_s"] for a, b in zip(ours, theirs)
-           if "error" not in a and "error" not in b]
-  out["per_round_ratios"] = pairs
-  out["median_of_round_ratios"] = statistics.median(pairs) if pairs else None
+  by_round = [a["median_s"] / b["median_s"] for a, b in zip(ours, theirs)
+              if "error" not in a and "error" not in b]
+  out["per_round_ratios"] = by_round
+  out["median_of_round_ratios"] = statistics.median(by_round) if by_round else None
+  by_pair = [p["ours_s"] / p["theirs_s"] for p in pairs or []]
+  out["per_pair_ratios"] = by_pair
+  out["median_of_pair_ratios"] = statistics.median(by_pair) if by_pair else None
   ro, rt = out["ours"]["peak_rss_gb"], out["theirs"]["peak_rss_gb"]
   out["peak_rss_ratio"] = ro / rt if ro and rt else None
   return out
@@ -206,11 +329,18 @@ def _f(v, fmt=".3f", unit=""):
   return "–" if v is None else format(v, fmt) + unit
 
 
+def _paired(s: dict) -> str:
+  r = s.get("per_pair_ratios") or []
+  if not r:
+    return "–"
+  return f"**{_f(s['median_of_pair_ratios'])}** ({min(r):.3f}-{max(r):.3f}, {len(r)})"
+
+
 def markdown(summaries: list, batches: dict, threads: int) -> str:
   head = ("| item | batch | ours median | theirs median | ours / theirs | per-round ratios | "
-          "ours CPU s/call | theirs CPU s/call | CPU ratio | ours peak RSS | theirs peak RSS | "
-          "RSS ratio |")
-  lines = [head, "|" + "---|" * 12]
+          "paired calls: median ratio (range, n) | ours CPU s/call | theirs CPU s/call | "
+          "CPU ratio | ours peak RSS | theirs peak RSS | RSS ratio |")
+  lines = [head, "|" + "---|" * 13]
   for s in summaries:
     o, t = s["ours"], s["theirs"]
     fails = ("" if not (o["rounds_failed"] or t["rounds_failed"]) else
@@ -218,7 +348,8 @@ def markdown(summaries: list, batches: dict, threads: int) -> str:
     lines.append(
         f"| {s['item']}{fails} | {batches[s['kind']]} | {_f(o['median_s'], unit=' s')} | "
         f"{_f(t['median_s'], unit=' s')} | **{_f(s['ratio_of_medians'])}** | "
-        f"{', '.join(_f(r) for r in s['per_round_ratios']) or '–'} | {_f(o['cpu_median_s'])} | "
+        f"{', '.join(_f(r) for r in s['per_round_ratios']) or '–'} | {_paired(s)} | "
+        f"{_f(o['cpu_median_s'])} | "
         f"{_f(t['cpu_median_s'])} | {_f(s['cpu_ratio_of_medians'])} | "
         f"{_f(o['peak_rss_gb'], '.2f', ' GB')} | "
         f"{_f(t['peak_rss_gb'], '.2f', ' GB')} | {_f(s['peak_rss_ratio'], '.2f')} |")
@@ -240,6 +371,8 @@ def main(argv):
   if _SMOKE.value:
     config = smoke_config(config)
     rounds, warmup, runs, batches["train"] = 1, 0, {"forward": 1, "train": 1}, 2
+  if _PAIRS.value < 0:
+    fail(f"--pairs={_PAIRS.value}: must be >= 0")
   for name, v in (("rounds", rounds), ("forward_runs", runs["forward"]),
                   ("train_runs", runs["train"]), ("forward_batch", batches["forward"]),
                   ("train_batch", batches["train"])):
@@ -253,7 +386,7 @@ def main(argv):
   except reference_shims.ReferenceError as e:
     fail(str(e))
   cpus = pick_cpus(_THREADS.value)
-  records = {i: {"ours": [], "theirs": []} for i in _ITEMS.value}
+  records = {i: {"ours": [], "theirs": [], "pairs": []} for i in _ITEMS.value}
   with tempfile.TemporaryDirectory(prefix="vs_reference_") as tmp:
     config_json = os.path.join(tmp, "config.json")
     with open(config_json, "w") as f:
@@ -261,15 +394,27 @@ def main(argv):
     for r in range(rounds):
       for k, item in enumerate(_ITEMS.value):
         sides = ("ours", "theirs") if (r + k) % 2 == 0 else ("theirs", "ours")
+        jobs = {side: make_job(config, item, side, cpus=cpus, tmp=tmp, config_json=config_json,
+                               repo=_REPO.value, warmup=warmup, runs=runs, batches=batches,
+                               round_i=r) for side in sides}
+        if _PAIRS.value:
+          recs, pairs = run_pairs(jobs, sides[0], _PAIRS.value, _TIMEOUT.value)
+          for p in pairs:
+            p["round"] = r
+            print(f"round {r + 1}/{rounds} {item} pair {len(records[item]['pairs']) + 1}: "
+                  f"ours {p['ours_s']:.3f} s, theirs {p['theirs_s']:.3f} s, "
+                  f"ratio {p['ours_s'] / p['theirs_s']:.3f}", flush=True)
+            records[item]["pairs"].append(p)
+        else:
+          recs = {side: run_child(jobs[side], tmp, _TIMEOUT.value) for side in sides}
         for side in sides:
-          job = make_job(config, item, side, cpus=cpus, tmp=tmp, config_json=config_json,
-                         repo=_REPO.value, warmup=warmup, runs=runs, batches=batches, round_i=r)
-          rec = run_child(job, tmp, _TIMEOUT.value)
+          rec = recs[side]
           rec["round"], rec["order"] = r, list(sides)
           records[item][side].append(rec)
           msg = rec.get("error") or f"{rec['median_s']:.3f} s, {rec['peak_rss_gb']:.2f} GB"
           print(f"round {r + 1}/{rounds} {item} {side}: {msg}", flush=True)
-  summaries = [summarize(i, records[i]["ours"], records[i]["theirs"]) for i in _ITEMS.value]
+  summaries = [summarize(i, records[i]["ours"], records[i]["theirs"], records[i]["pairs"])
+               for i in _ITEMS.value]
   table = markdown(summaries, batches, len(cpus))
   print("\n" + table)
   g = config.geometry
@@ -283,6 +428,7 @@ def main(argv):
                  "variant": config.model.variant},
       "network_args": reference_shims.network_args(config),
       "rounds": rounds, "warmup": warmup, "runs": runs, "batches": batches,
+      "pairs": _PAIRS.value, "pair_gap_s": PAIR_GAP_S if _PAIRS.value else None,
       "thread_control": {"both": "os.sched_setaffinity(cpus) in the child before importing "
                                  "torch/jax; OMP_NUM_THREADS=MKL_NUM_THREADS=threads",
                          "theirs": "torch.set_num_threads(threads)",

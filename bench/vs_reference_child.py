@@ -8,6 +8,11 @@ intra-op threads, builds the network, makes `warmup` untimed calls and `runs` ti
 writes one JSON record to job["out"]: wall and CPU seconds per call, setup time, peak RSS
 after setup and at the end, the threads the process ended with.
 
+With job["serve"] (the parent's --pairs mode) the timed calls are made on request instead: after
+setup and warm-up the child writes `ready` to the file descriptor job["reply_fd"], then for each
+line `call` on stdin makes one timed call and replies with a JSON line {"wall": s, "cpu": s};
+on `done` (or end of input) it writes its record, all the calls it made in it, and exits.
+
 What one call is:
   ours   forward: the jit-compiled `inference.make_predict_fn(config)` (eval mode; compiled
                   before timing) on a device-resident random batch, blocked until ready.
@@ -177,6 +182,22 @@ def setup_theirs(job: dict):
   return step, fresh_m, 0.0, lambda: {"loss": float(holder["loss"])}
 
 
+def serve_calls(fn, *, warmup: int, before, reply_fd: int) -> tuple[list, list]:
+  """The parent's paired mode: warm up, say `ready`, then one timed call per `call` line."""
+  time_calls(fn, warmup=warmup, runs=0, before=before)
+  wall, cpu = [], []
+  with os.fdopen(reply_fd, "w", buffering=1) as reply:
+    reply.write("ready\n")
+    for line in sys.stdin:
+      if line.strip() != "call":
+        break
+      w, c = time_calls(fn, warmup=0, runs=1, before=before)
+      wall += w
+      cpu += c
+      reply.write(json.dumps({"wall": w[0], "cpu": c[0]}) + "\n")
+  return wall, cpu
+
+
 def main(job_path: str) -> None:
   with open(job_path) as f:
     job = json.load(f)
@@ -187,7 +208,12 @@ def main(job_path: str) -> None:
   fn, before, compile_s, extra = setup(job)
   setup_s = time.perf_counter() - t0
   rss_setup = rss_gb()
-  wall, cpu = time_calls(fn, warmup=job["warmup"], runs=job["runs"], before=before)
+  if job.get("serve"):
+    wall, cpu = serve_calls(fn, warmup=job["warmup"], before=before, reply_fd=job["reply_fd"])
+    if not wall:
+      raise SystemExit("vs_reference_child.py: the parent asked for no call")
+  else:
+    wall, cpu = time_calls(fn, warmup=job["warmup"], runs=job["runs"], before=before)
   rec = {"side": job["side"], "item": job["item"], "kind": job["kind"], "dtype": job["dtype"],
          "batch": job["batch"], "median_s": statistics.median(wall), "min_s": min(wall),
          "times_s": wall, "cpu_s": cpu, "cpu_median_s": statistics.median(cpu),

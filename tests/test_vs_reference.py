@@ -74,7 +74,8 @@ def test_help_describes_the_tool_and_every_flag():
                                          "side by side, in alternating processes.")
   entries = proc.stdout.split("\n  --")[1:]
   for flag in ("reference_repo", "config", "rounds", "items", "threads", "json", "smoke",
-               "forward_batch", "train_batch", "warmup", "forward_runs", "train_runs", "timeout"):
+               "forward_batch", "train_batch", "warmup", "forward_runs", "train_runs", "timeout",
+               "pairs"):
     (line,) = [e for e in entries if e.startswith((flag + ":", "[no]" + flag + ":"))]
     assert "default" in line or "required" in line, line
 
@@ -227,3 +228,39 @@ def test_summary_ratios_and_table_from_records():
   row = vr.markdown([none], {"forward": 1, "train": 3}, 2).splitlines()[2]
   assert row.startswith("| forward_bf16 (failed rounds: ours 0, theirs 3) | 1 | 2.000 s | – | "
                         "**–** | – |") and row.endswith("| 2.10 GB | – | – |")
+
+
+def test_paired_mode_alternates_calls_between_two_live_children(tmp_path):
+  """--pairs's protocol with our network on both sides (no torch needed): each child is set
+  up, says ready, makes exactly the calls asked for, one at a time in alternating order, and
+  writes a record with those calls; a child that cannot start ends the round with an error
+  record and its log, without hanging."""
+  import vs_reference as vr
+  config = vr.smoke_config(config_lib.load_config(os.path.join(ROOT, "configs", "carla.py")))
+  config_json = tmp_path / "config.json"
+  config_json.write_text(config.to_json())
+  kw = dict(cpus=[sorted(os.sched_getaffinity(0))[0]], tmp=str(tmp_path),
+            config_json=str(config_json), repo=str(tmp_path), warmup=1,
+            runs={"forward": 1, "train": 1}, batches={"forward": 1, "train": 2}, round_i=0)
+  a = vr.make_job(config, "forward_f32", "ours", **kw)
+  b = dict(a, out=str(tmp_path / "b.json"))        # a second "ours" in the theirs slot
+  recs, pairs = vr.run_pairs({"ours": a, "theirs": b}, "theirs", 3, timeout=600)
+  assert [p["first"] for p in pairs] == ["theirs", "ours", "theirs"]
+  for side, key in (("ours", "ours_s"), ("theirs", "theirs_s")):
+    rec = recs[side]
+    assert "error" not in rec, rec
+    assert rec["times_s"] == [p[key] for p in pairs]     # the calls the pairs timed, no more
+    assert rec["peak_rss_gb"] > 0.1 and rec["affinity"] == kw["cpus"]
+  s = vr.summarize("forward_f32", [recs["ours"]], [recs["theirs"]], pairs)
+  assert s["per_pair_ratios"] == [p["ours_s"] / p["theirs_s"] for p in pairs]
+  assert s["median_of_pair_ratios"] == pytest.approx(sorted(s["per_pair_ratios"])[1])
+  row = vr.markdown([s], {"forward": 1, "train": 2}, 1).splitlines()[2]
+  r = s["per_pair_ratios"]
+  assert f"| **{s['median_of_pair_ratios']:.3f}** ({min(r):.3f}-{max(r):.3f}, 3) |" in row
+
+  broken = dict(a, config_json=str(tmp_path / "nowhere" / "missing.json"),
+                out=str(tmp_path / "c.json"))
+  recs, pairs = vr.run_pairs({"ours": broken, "theirs": b}, "ours", 3, timeout=600)
+  assert pairs == []
+  assert "error" in recs["ours"] and "nowhere" in recs["ours"]["log_tail"]
+  assert recs["theirs"]["error"] == "not started: the other side failed"
