@@ -51,18 +51,27 @@ STAGES = ("feature_extraction", "cost_vol_refine", "ster_bev_feats", "bev_seg_he
 
 
 def hlo_index(hlo_text: str) -> dict:
-  """instruction name -> (opcode, op_name metadata, fused-computation op_names)."""
+  """instruction name -> {opcode, op_name, kind, calls, shape, operands, called_op_names} of
+  an HLO module's text: `op_name` is the instruction's own metadata ('' if none), `calls` the
+  computation a fusion calls and `called_op_names` the op_names inside that computation
+  (XLA often names a fusion only there). Also used by bench/experiments/peak_buffers.py."""
+  called_ops = {m.group(1): re.findall(r'op_name="([^"]+)"', m.group(2))
+                for m in re.finditer(r"^%?([\w.\-]+) \([^\n]*\{\n(.*?)\n\}", hlo_text,
+                                     re.M | re.S)}
   out = {}
   for line in hlo_text.splitlines():
-    m = re.match(r"^\s*(?:ROOT )?%?([\w.\-]+) = .*? ([a-z][\w\-]*)\(", line)
+    m = re.match(r"^\s*(?:ROOT )?%?([\w.\-]+) = (.*?) ([a-z][\w\-]*)\((.*?)\)", line)
     if not m:
       continue
-    name, opcode = m.group(1), m.group(2)
+    name, opcode = m.group(1), m.group(3)
     meta = re.search(r'op_name="([^"]*)"', line)
     kind = re.search(r"kind=(\w+)", line)
     calls = re.search(r"calls=%?([\w.\-]+)", line)
+    callee = calls.group(1) if calls else ""
     out[name] = {"opcode": opcode, "op_name": meta.group(1) if meta else "",
-                 "kind": kind.group(1) if kind else "", "calls": calls.group(1) if calls else ""}
+                 "kind": kind.group(1) if kind else "", "calls": callee,
+                 "shape": m.group(2), "operands": re.findall(r"%([\w.\-]+)", m.group(4)),
+                 "called_op_names": called_ops.get(callee, [])}
   return out
 
 

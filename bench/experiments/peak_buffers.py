@@ -49,21 +49,13 @@ def nbytes(shape: str) -> int:
 
 
 def parse_hlo(text: str) -> dict:
-  """{instruction: (shape, op_name or '?', operand names)} of an optimised HLO module."""
-  comp_ops = {}
-  for m in re.finditer(r"^%(\S+) \([^\n]*\{\n(.*?)\n\}", text, re.M | re.S):
-    comp_ops[m.group(1)] = re.findall(r'op_name="([^"]+)"', m.group(2))
+  """{instruction: (shape, op_name or '?', operand names)} of an optimised HLO module (from
+  `profile_ops.hlo_index`; a fusion without a name of its own takes the last one inside)."""
+  import profile_ops  # bench/profile_ops.py (imports jax: only after main() set the dump flags)
   info = {}
-  for line in text.split("\n"):
-    m = re.match(r"\s*(?:ROOT )?%(\S+) = (\S+) (\w[\w-]*)\((.*?)\)", line)
-    if not m:
-      continue
-    ops = re.findall(r'op_name="([^"]+)"', line)
-    called = re.search(r"calls=%([\w.\-]+)", line)
-    if not ops and called:
-      ops = comp_ops.get(called.group(1), [])
-    info[m.group(1)] = (m.group(2), ops[-1] if ops else "?",
-                        re.findall(r"%([\w.\-]+)", m.group(4)))
+  for name, e in profile_ops.hlo_index(text).items():
+    op = e["op_name"] or (e["called_op_names"][-1] if e["called_op_names"] else "?")
+    info[name] = (e["shape"], op, e["operands"])
   return info
 
 
