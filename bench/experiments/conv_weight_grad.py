@@ -1,10 +1,13 @@
-"""Scratch experiment: a 3x3 convolution's weight gradient, XLA's against matrix-product forms.
+"""Scratch experiment: a 3x3 convolution's weight gradient, XLA's against other forms.
 
   python bench/experiments/conv_weight_grad.py B H W C O      e.g. 6 144 256 32 32
 
 Times the forward convolution, XLA's weight gradient (a VJP), and the same gradient as nine
 shifted-slice matrix products over the flattened, zero-bordered map (`taps`, and `taps_chunk8`
-with the rows cut into 8 batched blocks). Times through bench/common.py (which applies the project's CPU XLA flags). Results: docs/benchmarks.md,
+with the rows cut into 8 batched blocks), and as the sum of B per-sample weight gradients
+(`per_sample`: at batch 1 the output gradient's [H, W, 1, O] layout is a bitcast, so XLA
+transposes only the input). Times through bench/common.py (which applies the project's CPU
+XLA flags). Results: docs/benchmarks.md,
 "The train step's non-convolution time".
 """
 import os
@@ -60,6 +63,15 @@ def dw_taps(x, dy, k=1):
   return jnp.stack(gs).reshape(3, 3, c, o)
 
 
+def dw_per_sample(x, dy):
+  """sum over b of XLA's weight gradient of the batch-1 convolution of sample b."""
+  k0 = jnp.zeros((3, 3, x.shape[-1], dy.shape[-1]), x.dtype)
+  out = 0.0
+  for b in range(x.shape[0]):
+    out = out + jax.vjp(lambda k: conv(x[b:b + 1], k), k0)[1](dy[b:b + 1])[0]
+  return out
+
+
 def main():
   b, h, w, c, o = (int(v) for v in sys.argv[1:6])
   key = jax.random.PRNGKey(0)
@@ -71,7 +83,9 @@ def main():
   ref = xla_dw(x, dy)
   t = timeit(jax.jit(conv), x, wt)
   print(f"{(b, h, w, c, o)} {gfl:.2f} GFLOP: forward {t * 1e3:.0f} ms ({gfl / t:.0f} GFLOP/s)")
-  for name, f in [("xla_dw", xla_dw), ("taps", dw_taps), ("taps_chunk8", lambda x, d: dw_taps(x, d, 8))]:
+  forms = [("xla_dw", xla_dw), ("taps", dw_taps), ("taps_chunk8", lambda x, d: dw_taps(x, d, 8)),
+           ("per_sample", dw_per_sample)]
+  for name, f in forms:
     f = jax.jit(f)
     err = float(jnp.max(jnp.abs(f(x, dy) - ref)) / jnp.max(jnp.abs(ref)))
     t = timeit(f, x, dy)
