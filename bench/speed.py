@@ -200,10 +200,10 @@ def pipeline_dataset(config) -> str:
 def time_pipeline(source, batch_size: int, workers: int, n_batches: int) -> dict:
   ds = pl.train_dataset(source, global_batch=batch_size, seed=0, num_steps=n_batches + 1,
                         num_workers=workers, prefetch=4, process_index=0, process_count=1)
-  t0 = time.perf_counter()
+  t0, c0 = time.perf_counter(), time.process_time()
   it = iter(ds)
   next(it)
-  t1, c1 = time.perf_counter(), time.process_time()
+  t1 = time.perf_counter()
   for _ in range(n_batches):
     next(it)
   t2, c2 = time.perf_counter(), time.process_time()
@@ -213,7 +213,10 @@ def time_pipeline(source, batch_size: int, workers: int, n_batches: int) -> dict
   rec = {"workers": workers, "startup_s": round(t1 - t0, 3),
          "samples_per_s": round(n / (t2 - t1), 2)}
   if workers == 0:
-    rec["cpu_s_per_sample"] = round((c2 - c1) / n, 4)
+    # Over all n_batches + 1 batches, from before the iterator exists: the read threads run
+    # up to `prefetch` batches ahead, so a window that starts after the first batch can miss
+    # the decoding of the batches it then times (all of them when n_batches <= prefetch).
+    rec["cpu_s_per_sample"] = round((c2 - c0) / (n + batch_size), 6)
   return rec
 
 
@@ -225,7 +228,7 @@ def bench_pipeline(config, batch_size: int) -> dict:
   rec = {"dataset_json": path, "runs_by_workers": rows, "timed_batches": _PBATCHES.value,
          "samples_per_s": max(r["samples_per_s"] for r in rows), "peak_rss_gb": bc.peak_rss_gb()}
   cpu = [r["cpu_s_per_sample"] for r in rows if "cpu_s_per_sample" in r]
-  if cpu:
+  if cpu and cpu[0] > 0:
     # Decoding is per-sample work with no shared state: with k workers on k free cores the
     # rate is about k / (CPU seconds per sample). An estimate, not a measurement.
     rec["estimated_samples_per_s_16_workers"] = round(16 / cpu[0], 1)
