@@ -166,25 +166,36 @@ def child_env(threads: int) -> dict:
   return env
 
 
-def run_child(job: dict, tmp: str, timeout: int) -> dict:
-  path = job["out"][:-5] + ".job.json"
-  with open(path, "w") as f:
+def _child_argv(job: dict) -> tuple[list, str]:
+  """Writes the job file; returns the child's command line and the path of its log."""
+  stem = job["out"][:-5]
+  with open(stem + ".job.json", "w") as f:
     json.dump(job, f)
-  log = job["out"][:-5] + ".log"
-  try:
-    with open(log, "w") as out:
-      proc = subprocess.run([sys.executable, os.path.join(HERE, "vs_reference_child.py"), path],
-                            stdout=out, stderr=subprocess.STDOUT, env=child_env(job["threads"]),
-                            timeout=timeout, cwd=ROOT)
-    rc = proc.returncode
-  except subprocess.TimeoutExpired:
-    rc = "timeout"
-  if rc == 0 and os.path.exists(job["out"]):
+  return [sys.executable, os.path.join(HERE, "vs_reference_child.py"), stem + ".job.json"], \
+      stem + ".log"
+
+
+def _child_record(job: dict, ok: bool, error: str, log: str) -> dict:
+  """The child's record when it ended well (`ok`, and it wrote one), else an error record
+  with the end of its log."""
+  if ok and os.path.exists(job["out"]):
     with open(job["out"]) as f:
       return json.load(f)
   with open(log) as f:
     tail = f.read()[-2000:]
-  return {"side": job["side"], "item": job["item"], "error": f"exit {rc}", "log_tail": tail}
+  return {"side": job["side"], "item": job["item"], "error": error, "log_tail": tail}
+
+
+def run_child(job: dict, tmp: str, timeout: int) -> dict:
+  argv, log = _child_argv(job)
+  try:
+    with open(log, "w") as out:
+      proc = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT,
+                            env=child_env(job["threads"]), timeout=timeout, cwd=ROOT)
+    rc = proc.returncode
+  except subprocess.TimeoutExpired:
+    rc = "timeout"
+  return _child_record(job, rc == 0, f"exit {rc}", log)
 
 
 class _Server:
@@ -194,15 +205,10 @@ class _Server:
   def __init__(self, job: dict):
     self.job, self.buf = job, b""
     self.r, w = os.pipe()
-    job = dict(job, serve=True, reply_fd=w)
-    path = job["out"][:-5] + ".job.json"
-    with open(path, "w") as f:
-      json.dump(job, f)
-    self.log_path = job["out"][:-5] + ".log"
+    argv, self.log_path = _child_argv(dict(job, serve=True, reply_fd=w))
     self.log = open(self.log_path, "w")
     self.proc = subprocess.Popen(
-        [sys.executable, os.path.join(HERE, "vs_reference_child.py"), path],
-        stdin=subprocess.PIPE, stdout=self.log, stderr=subprocess.STDOUT, text=True,
+        argv, stdin=subprocess.PIPE, stdout=self.log, stderr=subprocess.STDOUT, text=True,
         env=child_env(job["threads"]), cwd=ROOT, pass_fds=(w,))
     os.close(w)
 
@@ -246,15 +252,9 @@ class _Server:
       rc = self.proc.wait()
     os.close(self.r)
     self.log.close()
-    out = self.job["out"]
-    if ok and rc == 0 and os.path.exists(out):
-      with open(out) as f:
-        return json.load(f)
-    with open(self.log_path) as f:
-      tail = f.read()[-2000:]
-    return {"side": self.job["side"], "item": self.job["item"],
-            "error": f"exit {rc}" if ok else "failed or timed out in paired mode",
-            "log_tail": tail}
+    return _child_record(self.job, ok and rc == 0,
+                         f"exit {rc}" if ok else "failed or timed out in paired mode",
+                         self.log_path)
 
 
 def run_pairs(jobs: dict, first: str, n: int, timeout: int) -> tuple[dict, list]:
@@ -272,9 +272,10 @@ def run_pairs(jobs: dict, first: str, n: int, timeout: int) -> tuple[dict, list]
     if not healthy[side]:
       break
   pairs = []
-  for j in range(n if all(healthy.values()) and len(healthy) == 2 else 0):
-    t = {}
-    for side in (order if j % 2 == 0 else order[::-1]):
+  started = len(healthy) == 2 and all(healthy.values())
+  for j in range(n if started else 0):
+    t, sides = {}, (order if j % 2 == 0 else order[::-1])
+    for side in sides:
       time.sleep(PAIR_GAP_S)
       t[side] = servers[side].call(timeout)
       healthy[side] = t[side] is not None
@@ -282,8 +283,7 @@ def run_pairs(jobs: dict, first: str, n: int, timeout: int) -> tuple[dict, list]
         break
     if not all(healthy.values()):
       break
-    pairs.append({"ours_s": t["ours"], "theirs_s": t["theirs"],
-                  "first": order[j % 2]})
+    pairs.append({"ours_s": t["ours"], "theirs_s": t["theirs"], "first": sides[0]})
   recs = {side: servers[side].finish(timeout, healthy[side]) for side in servers}
   for side in order:
     recs.setdefault(side, {"side": side, "item": jobs[side]["item"],

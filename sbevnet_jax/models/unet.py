@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from flax import linen as nn
 
 from sbevnet_jax.models.layers import (ConvTranspose2x2, ResBlock2D, batch_norm, conv2d,
-                                       materialize, max_pool_2x2, pad_replicate_to, relu)
+                                       max_pool_2x2, pad_replicate_to, relu)
 
 
 class UNet(nn.Module):
@@ -32,7 +32,7 @@ class UNet(nn.Module):
       for j, (ci, bi) in enumerate(((0, 1), (3, 4))):
         x = conv2d(w[lvl], bias=True, dtype=dt, name=f"down.layer{lvl + 1}.{ci}")(x)
         x = relu(batch_norm(train, dt, f"down.layer{lvl + 1}.{bi}")(x, defer=j == 0))
-      skips.append(materialize(x))
+      skips.append(x)                  # the second BatchNorm is not deferred: an array
     x = skips[4]
     # (upsample name, upsampled width, decoder layer name, decoder width)
     plan = (("54", w[3], "layer5", w[3]), ("43", w[2], "layer4", w[2]),
