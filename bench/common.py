@@ -21,7 +21,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import tqdm  # noqa: E402
 
-from sbevnet_jax import models, sharding  # noqa: E402
+from sbevnet_jax import host_malloc, models, sharding  # noqa: E402
 
 # The authors' PyTorch network on this 2-core CPU (torch 2.13, 2 threads, CARLA config,
 # float32), from ../shared/design/jax-stack.md, with the float32 2048^3 matmul rate measured in
@@ -52,6 +52,7 @@ def device_info() -> dict:
   info = {"device": f"{d.platform}:{kind}", "platform": d.platform, "device_kind": kind,
           "n_devices": jax.device_count(), "cpu_count": os.cpu_count(),
           "xla_flags": os.environ.get("XLA_FLAGS", ""),
+          "malloc": host_malloc.allocator(),
           "machine": platform.machine()}
   return info | versions()
 

@@ -97,6 +97,11 @@ _PAIRS = flags.DEFINE_integer("pairs", 0, "0: each process makes its timed calls
                               "alternating one by one (replaces --forward_runs/--train_runs); "
                               "the summary adds the median of the per-pair ratios", **_F)
 
+_MALLOC = flags.DEFINE_enum("reference_malloc", "system", ["system", "tcmalloc"],
+                            "C heap allocator of the reference's processes: 'system' (glibc, as "
+                            "their code runs) or 'tcmalloc' (preloaded, as ours gets it from "
+                            "cli.run when installed: sbevnet_jax/host_malloc.py)", **_F)
+
 PAIR_GAP_S = 1.0   # pause between paired calls: the idle side's spinning threads go to sleep
 
 
@@ -139,7 +144,8 @@ def pick_cpus(threads: int) -> list[int]:
 
 
 def make_job(config, item: str, side: str, *, cpus, tmp: str, config_json: str, repo: str,
-             warmup: int, runs: dict, batches: dict, round_i: int) -> dict:
+             warmup: int, runs: dict, batches: dict, round_i: int,
+             malloc: str = "system") -> dict:
   from sbevnet_jax import geometry
   kind, dtype = ITEMS[item]
   g = config.geometry
@@ -155,11 +161,18 @@ def make_job(config, item: str, side: str, *, cpus, tmp: str, config_json: str, 
           "n_classes": int(config.model.n_classes), "ipm_m": [float(v) for v in ipm_m],
           "cam": [float(v) for v in cam.as_array()], "lr": float(config.optim.lr),
           "betas": [float(config.optim.b1), float(config.optim.b2)],
+          "malloc": malloc if side == "theirs" else None,
           "out": os.path.join(tmp, f"r{round_i}_{item}_{side}.json")}
 
 
-def child_env(threads: int) -> dict:
-  env = dict(os.environ)
+def child_env(job: dict) -> dict:
+  """The child's environment: this process's (ours: its allocator too, see host_malloc),
+  thread counts, PYTHONPATH; theirs with job["malloc"] ('system' or 'tcmalloc')."""
+  from sbevnet_jax import host_malloc
+  env, threads = dict(os.environ), job["threads"]
+  if job["side"] == "theirs":
+    env = (host_malloc.preload_env(env) if job.get("malloc") == "tcmalloc" else None) \
+        or host_malloc.system_env(env)
   for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     env[var] = str(threads)
   env["PYTHONPATH"] = os.pathsep.join([ROOT] + [p for p in [env.get("PYTHONPATH")] if p])
@@ -191,7 +204,7 @@ def run_child(job: dict, tmp: str, timeout: int) -> dict:
   try:
     with open(log, "w") as out:
       proc = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT,
-                            env=child_env(job["threads"]), timeout=timeout, cwd=ROOT)
+                            env=child_env(job), timeout=timeout, cwd=ROOT)
     rc = proc.returncode
   except subprocess.TimeoutExpired:
     rc = "timeout"
@@ -209,7 +222,7 @@ class _Server:
     self.log = open(self.log_path, "w")
     self.proc = subprocess.Popen(
         argv, stdin=subprocess.PIPE, stdout=self.log, stderr=subprocess.STDOUT, text=True,
-        env=child_env(job["threads"]), cwd=ROOT, pass_fds=(w,))
+        env=child_env(job), cwd=ROOT, pass_fds=(w,))
     os.close(w)
 
   def readline(self, timeout: float) -> str | None:
@@ -385,6 +398,10 @@ def main(argv):
     reference_shims.check_config(config)
   except reference_shims.ReferenceError as e:
     fail(str(e))
+  from sbevnet_jax import host_malloc
+  if _MALLOC.value == "tcmalloc" and host_malloc.preload_env(dict(os.environ)) is None:
+    fail("--reference_malloc=tcmalloc: no tcmalloc found (Debian/Ubuntu: apt install "
+         "libtcmalloc-minimal4), or SBEVNET_MALLOC=system is set")
   cpus = pick_cpus(_THREADS.value)
   records = {i: {"ours": [], "theirs": [], "pairs": []} for i in _ITEMS.value}
   with tempfile.TemporaryDirectory(prefix="vs_reference_") as tmp:
@@ -396,7 +413,7 @@ def main(argv):
         sides = ("ours", "theirs") if (r + k) % 2 == 0 else ("theirs", "ours")
         jobs = {side: make_job(config, item, side, cpus=cpus, tmp=tmp, config_json=config_json,
                                repo=_REPO.value, warmup=warmup, runs=runs, batches=batches,
-                               round_i=r) for side in sides}
+                               round_i=r, malloc=_MALLOC.value) for side in sides}
         if _PAIRS.value:
           recs, pairs = run_pairs(jobs, sides[0], _PAIRS.value, _TIMEOUT.value)
           for p in pairs:
@@ -428,6 +445,7 @@ def main(argv):
                  "variant": config.model.variant},
       "network_args": reference_shims.network_args(config),
       "rounds": rounds, "warmup": warmup, "runs": runs, "batches": batches,
+      "malloc": {"ours": host_malloc.allocator(), "theirs": _MALLOC.value},
       "pairs": _PAIRS.value, "pair_gap_s": PAIR_GAP_S if _PAIRS.value else None,
       "thread_control": {"both": "os.sched_setaffinity(cpus) in the child before importing "
                                  "torch/jax; OMP_NUM_THREADS=MKL_NUM_THREADS=threads",

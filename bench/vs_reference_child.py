@@ -198,6 +198,12 @@ def serve_calls(fn, *, warmup: int, before, reply_fd: int) -> tuple[list, list]:
   return wall, cpu
 
 
+def _allocator() -> str:
+  sys.path.insert(0, os.path.dirname(HERE))
+  from sbevnet_jax import host_malloc
+  return host_malloc.allocator()
+
+
 def main(job_path: str) -> None:
   with open(job_path) as f:
     job = json.load(f)
@@ -221,7 +227,8 @@ def main(job_path: str) -> None:
          "setup_s": setup_s, "compile_s": compile_s or None, "rss_after_setup_gb": rss_setup,
          "peak_rss_gb": rss_gb(), "threads_in_process": n_threads(),
          "affinity": sorted(os.sched_getaffinity(0)), "python": platform.python_version(),
-         "load_avg_before": load_before, "load_avg_after": list(os.getloadavg())}
+         "load_avg_before": load_before, "load_avg_after": list(os.getloadavg()),
+         "malloc": _allocator()}
   rec.update(extra() if extra else {})
   if job["side"] == "theirs":
     import torch

@@ -36,7 +36,7 @@ from typing import Callable, Sequence
 from absl import app, flags
 from ml_collections import config_flags
 
-from sbevnet_jax import config_lib, errors
+from sbevnet_jax import config_lib, errors, host_malloc
 
 HELP_ARGS = ("--help", "-h", "-?", "--helpshort", "--helpfull")
 
@@ -178,7 +178,11 @@ def run(main: Callable[[list[str]], int | None], flag_values: flags.FlagValues, 
   """`absl.app.run(main)` with the tool's own flags (`parse_flags`) and a `--verbose` flag;
   main's return value is the exit status. An `errors.UserInputError` (or `app.UsageError`)
   from main prints `PROG: error: MESSAGE` on stderr and exits 2; `--verbose` (or
-  `--verbosity=1`) prints its traceback first."""
+  `--verbosity=1`) prints its traceback first. Called with the process's own argv (`argv`
+  None), the process first re-executes itself with tcmalloc preloaded when that is installed
+  (`host_malloc.reexec_with_tcmalloc`; SBEVNET_MALLOC=system opts out)."""
+  if argv is None:
+    host_malloc.reexec_with_tcmalloc()     # once, before any work: see host_malloc
   if "verbose" not in flag_values:
     flags.DEFINE_boolean("verbose", False, "on a refused input also print the Python "
                          "traceback (as --verbosity=1 does)", flag_values=flag_values)
