@@ -82,31 +82,41 @@ def block(tree: Any) -> Any:
 
 
 def time_calls(fn: Callable[[], Any], *, warmup: int, runs: int, desc: str | None = None,
-               cpu_out: list | None = None,
+               cpu_out: list | None = None, kernel_out: list | None = None,
                between: Callable[[], Any] | None = None) -> list[float]:
   """Wall seconds of `runs` calls of `fn` (each blocked until its results are ready), after
   `warmup` untimed calls. The CPU seconds of this process (all threads) for each timed call
-  are appended to `cpu_out` when given; `between()` runs (untimed) after each timed call."""
+  are appended to `cpu_out` when given, and (kernel CPU seconds, minor page faults) to
+  `kernel_out` (what the host allocator costs: sbevnet_jax/host_malloc.py); `between()` runs
+  (untimed) after each timed call."""
   total = warmup + runs
   times = []
   for i in tqdm.tqdm(range(total), desc=desc, leave=False, disable=desc is None or total < 3):
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     t0, c0 = time.perf_counter(), time.process_time()
     block(fn())
     if i >= warmup:
       times.append(time.perf_counter() - t0)
       if cpu_out is not None:
         cpu_out.append(time.process_time() - c0)
+      if kernel_out is not None:
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        kernel_out.append((r1.ru_stime - r0.ru_stime, r1.ru_minflt - r0.ru_minflt))
       if between is not None:
         between()
   return times
 
 
-def summarize(times: Sequence[float], cpu: Sequence[float] = ()) -> dict:
+def summarize(times: Sequence[float], cpu: Sequence[float] = (),
+              kernel: Sequence[tuple] = ()) -> dict:
   out = {"median_s": round(statistics.median(times), 5), "min_s": round(min(times), 5),
          "max_s": round(max(times), 5), "runs": len(times),
          "times_s": [round(t, 5) for t in times]}
   if cpu:
     out["cpu_median_s"] = round(statistics.median(cpu), 5)
+  if kernel:
+    out["kernel_cpu_median_s"] = round(statistics.median(k[0] for k in kernel), 3)
+    out["page_faults_median"] = int(statistics.median(k[1] for k in kernel))
   return out
 
 

@@ -107,10 +107,10 @@ def compile_forward(config, batch_size: int):
 def bench_forward(config, batch_size: int, *, warmup: int, runs: int) -> dict:
   """The jit-compiled inference function (`make_predict_fn`) on a random batch."""
   call, compiled, compile_s = compile_forward(config, batch_size)
-  cpu, paired = [], _paired()
-  times = bc.time_calls(call, warmup=warmup, runs=runs,
-                        desc=f"forward b{batch_size}", cpu_out=cpu, between=paired)
-  rec = _timing_record(compiled, compile_s, times, cpu)
+  cpu, kernel, paired = [], [], _paired()
+  times = bc.time_calls(call, warmup=warmup, runs=runs, desc=f"forward b{batch_size}",
+                        cpu_out=cpu, kernel_out=kernel, between=paired)
+  rec = _timing_record(compiled, compile_s, times, cpu, kernel)
   rec["_paired_rates"] = paired.rates if paired else []
   rec["frames_per_s"] = round(batch_size / rec["median_s"], 3)
   return rec
@@ -142,15 +142,15 @@ def compile_train(config, batch_size: int):
 def bench_train(config, batch_size: int, *, warmup: int, runs: int) -> dict:
   """`compile_train`'s step timed; the record says whether the last loss was finite."""
   step, compiled, compile_s = compile_train(config, batch_size)
-  cpu, paired, last = [], _paired(), {}
+  cpu, kernel, paired, last = [], [], _paired(), {}
 
   def call():
     last["metrics"] = step()
     return last["metrics"]
   times = bc.time_calls(call, warmup=warmup, runs=runs, desc=f"train b{batch_size}",
-                        cpu_out=cpu, between=paired)
+                        cpu_out=cpu, kernel_out=kernel, between=paired)
   loss = float(jax.device_get(last["metrics"]["loss"]))
-  rec = _timing_record(compiled, compile_s, times, cpu)
+  rec = _timing_record(compiled, compile_s, times, cpu, kernel)
   rec["_paired_rates"] = paired.rates if paired else []
   rec["samples_per_s"] = round(batch_size / rec["median_s"], 3)
   rec["loss_finite"] = bool(loss == loss and abs(loss) != float("inf"))
@@ -164,8 +164,8 @@ def _paired():
   return bc.PairedMatmul()
 
 
-def _timing_record(compiled, compile_s: float, times, cpu=()) -> dict:
-  rec = {"compile_s": round(compile_s, 3)} | bc.summarize(times, cpu)
+def _timing_record(compiled, compile_s: float, times, cpu=(), kernel=()) -> dict:
+  rec = {"compile_s": round(compile_s, 3)} | bc.summarize(times, cpu, kernel)
   rec["gflop"] = bc.cost_gflop(compiled)
   rec["gflops_per_s"] = (round(rec["gflop"] / rec["median_s"], 1) if rec["gflop"] else None)
   rec["peak_rss_gb"] = bc.peak_rss_gb()

@@ -17,6 +17,7 @@ library nothing changes. Library code that imports sbevnet_jax is never re-execu
 """
 from __future__ import annotations
 
+import ctypes
 import ctypes.util
 import os
 import sys
@@ -83,6 +84,24 @@ def system_env(env: dict) -> dict:
   else:
     out.pop("LD_PRELOAD", None)
   return out
+
+
+def release_freed_heap() -> bool:
+  """Hands the C heap's freed pages back to the OS: tcmalloc's `ReleaseFreeMemory` when it is
+  loaded, else glibc's `malloc_trim`. False when neither is there.
+
+  XLA's compiler frees what it used, but the heap keeps the pages: after compiling the CARLA
+  train step the process holds ~0.9 GB it no longer uses, which would stay under the step's
+  own buffers in its peak RSS (docs/benchmarks.md, "The train step's non-convolution time";
+  `sharding.aot_compile` calls this after every compile).
+  """
+  try:
+    if allocator() == "tcmalloc":
+      ctypes.CDLL(None).MallocExtension_ReleaseFreeMemory()
+      return True
+    return bool(ctypes.CDLL("libc.so.6").malloc_trim(0))
+  except (OSError, AttributeError):
+    return False
 
 
 def reexec_with_tcmalloc() -> None:

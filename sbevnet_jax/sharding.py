@@ -12,7 +12,6 @@ JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, or lets JAX detect
 """
 from __future__ import annotations
 
-import ctypes
 import os
 from typing import Any, Mapping, Sequence
 
@@ -21,7 +20,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import numpy as np
 
-from sbevnet_jax import errors
+from sbevnet_jax import errors, host_malloc
 
 
 class ShardingError(errors.UserInputError):
@@ -102,22 +101,8 @@ def aot_compile(jitted, *args, opt_level: int = -1):
   """
   options = None if opt_level < 0 else {"xla_backend_optimization_level": int(opt_level)}
   compiled = jitted.lower(*args).compile(compiler_options=options)
-  release_freed_heap()
+  host_malloc.release_freed_heap()
   return compiled
-
-
-def release_freed_heap() -> bool:
-  """Hands the C heap's freed pages back to the OS (glibc's `malloc_trim`); False elsewhere.
-
-  XLA's compiler frees what it used, but glibc keeps the pages: after compiling the CARLA
-  train step the process holds ~0.9 GB it no longer uses, which stays under the step's own
-  buffers in its peak RSS (docs/benchmarks.md, "The train step's non-convolution time").
-  """
-  try:
-    libc = ctypes.CDLL("libc.so.6")
-    return bool(libc.malloc_trim(0))
-  except (OSError, AttributeError):
-    return False
 
 
 def maybe_initialize_distributed() -> bool:

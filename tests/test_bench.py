@@ -72,6 +72,9 @@ def test_speed_forward_train_pipeline_write_the_json_keys(tmp_path):
   assert fwd["frames_per_s"] == pytest.approx(1 / fwd["median_s"], rel=1e-2)
   assert train["samples_per_s"] == pytest.approx(2 / train["median_s"], rel=1e-2)
   assert train["loss_finite"] and train["batch"] == 2 and train["dtype"] == "float32"
+  for x in (fwd, train):         # the allocator's cost per call (sbevnet_jax/host_malloc.py)
+    assert x["kernel_cpu_median_s"] >= 0 and isinstance(x["page_faults_median"], int)
+  assert rec["malloc"] in ("system", "tcmalloc")
   assert "ratio_to_reference" not in fwd                  # not the reference's configuration
   # The pipeline rendered its data in the config's geometry and decoded real batches.
   assert os.path.exists(pipe["dataset_json"]) and str(cache) in pipe["dataset_json"]

@@ -264,3 +264,21 @@ def test_paired_mode_alternates_calls_between_two_live_children(tmp_path):
   assert pairs == []
   assert "error" in recs["ours"] and "nowhere" in recs["ours"]["log_tail"]
   assert recs["theirs"]["error"] == "not started: the other side failed"
+
+
+def test_child_env_gives_the_reference_the_allocator_asked_for(monkeypatch):
+  """Ours inherits this process's allocator (cli.run's, host_malloc); theirs gets the system
+  malloc unless --reference_malloc=tcmalloc; both get the thread counts."""
+  import vs_reference as vr
+  from sbevnet_jax import host_malloc
+  lib = "/lib/libtcmalloc_minimal.so.4"
+  monkeypatch.setenv("LD_PRELOAD", lib)
+  monkeypatch.delenv("SBEVNET_MALLOC", raising=False)
+  monkeypatch.setattr(host_malloc, "find_tcmalloc", lambda: lib)
+  job = {"threads": 2, "side": "theirs", "malloc": "system"}
+  assert "LD_PRELOAD" not in vr.child_env(job)
+  assert vr.child_env(dict(job, malloc="tcmalloc"))["LD_PRELOAD"] == lib
+  ours = vr.child_env(dict(job, side="ours", malloc=None))
+  assert ours["LD_PRELOAD"] == lib and ours["OMP_NUM_THREADS"] == "2"
+  monkeypatch.delenv("LD_PRELOAD")
+  assert "LD_PRELOAD" not in vr.child_env(dict(job, side="ours", malloc=None))
