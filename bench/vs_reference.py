@@ -28,6 +28,10 @@ maintainers give for limiting it, jax-ml/jax#1539; jax 0.10 has no thread-count 
 `--intra_op_parallelism_threads` in XLA_FLAGS aborts as an unknown flag). Either way, neither
 side can use more than T cores at once.
 
+Allocator: ours runs with what our entry points get (tcmalloc when installed, see
+sbevnet_jax/host_malloc.py; SBEVNET_MALLOC=system for glibc's), theirs with
+--reference_malloc (system, the default, or tcmalloc); compare like with like.
+
 Items: forward_{f32,bf16} (batch --forward_batch, eval mode, no gradients) and
 train_{f32,bf16} (batch --train_batch: forward in train mode, masked NLL loss, backward, Adam
 step); bf16 is ours with model.dtype=bfloat16, theirs under torch.autocast('cpu', bfloat16).
