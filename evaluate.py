@@ -9,9 +9,13 @@ model is rebuilt from its config.json. Writes table.md, metrics.json, distance_c
 (and predictions/, panels/, legend.png) to OUT_DIR (default: DIR/../eval_<split>).
 See docs/evaluation.md.
 """
-from absl import app, flags
+from sbevnet_jax import host_malloc
 
-from sbevnet_jax import cli, eval_lib
+host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
+
+from absl import app, flags  # noqa: E402
+
+from sbevnet_jax import cli, eval_lib  # noqa: E402
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)

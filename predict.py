@@ -12,9 +12,13 @@ The camera is the checkpoint's unless --camera (f,cx,cy,tx in the given images' 
 orientation), NAME_layout.png (colourised top view + legend), NAME_panel.png, and for a folder
 sequence.gif. See docs/predict.md; the runner is sbevnet_jax/predict_cli.py.
 """
-from absl import app, flags, logging
+from sbevnet_jax import host_malloc
 
-from sbevnet_jax import cli, predict_cli
+host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
+
+from absl import app, flags, logging  # noqa: E402
+
+from sbevnet_jax import cli, predict_cli  # noqa: E402
 
 # Own FlagValues: this module imports next to evaluate.py (which defines --out and --step too).
 FLAGS = flags.FlagValues()

@@ -9,9 +9,13 @@ docs/studies.md). Run it again to continue: finished runs are skipped, an interr
 resumes from its last checkpoint. Outputs: results.json, table.md and pictures in
 --out (default results/<config.name>/<study>/).
 """
-from absl import app, flags
+from sbevnet_jax import host_malloc
 
-from sbevnet_jax import cli, sharding, studies
+host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
+
+from absl import app, flags  # noqa: E402
+
+from sbevnet_jax import cli, sharding, studies  # noqa: E402
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)

@@ -9,9 +9,13 @@ usage:
 The default workdir is `<config.workdir_root>/<config.name>/ckpt_<config.seed>`; running the same
 command again resumes from its latest checkpoint. See docs/training.md.
 """
-from absl import app, flags, logging
+from sbevnet_jax import host_malloc
 
-from sbevnet_jax import cli, sharding, train_lib
+host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
+
+from absl import app, flags, logging  # noqa: E402
+
+from sbevnet_jax import cli, sharding, train_lib  # noqa: E402
 
 FLAGS = flags.FlagValues()
 _CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "training config: a config file "

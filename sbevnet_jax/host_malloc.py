@@ -3,14 +3,16 @@
 XLA's CPU runtime allocates the buffers of a compiled step afresh on every call and frees them
 at its end. glibc's malloc serves blocks above 32 MB (most of a training step's buffers) with
 `mmap` and hands them back with `munmap`, so every step page-faults its memory in again: on the
-CARLA train step at batch 3, ~970,000 page faults (3.7 GB) and ~2.6 s of kernel time per step.
-tcmalloc keeps freed pages for reuse: ~2,000 faults per step, the same peak RSS
-(docs/benchmarks.md, "Host allocator"). glibc's own knobs do not get there: with mmap off
+CARLA train step at batch 3, ~970,000 page faults (3.7 GB) and ~5 s of kernel CPU time per
+step. tcmalloc keeps freed pages for reuse: ~4,000 faults per step, the same peak RSS
+(docs/benchmarks.md, "The host allocator"). glibc's own knobs do not get there: with mmap off
 (`M_MMAP_MAX=0`) its per-thread arenas still map large blocks; with one arena as well the faults
 go but fragmentation takes peak RSS from 5.9 to 9.7 GB.
 
-The allocator is fixed when a process starts (`LD_PRELOAD`), so `cli.run` (every entry point)
-calls `reexec_with_tcmalloc()` first: when the library is installed (Debian/Ubuntu:
+The allocator is fixed when a process starts (`LD_PRELOAD`), so the user-facing entry points
+(train.py, evaluate.py, predict.py, reproduce.py) call `reexec_with_tcmalloc()` before they
+import jax, and `cli.run` calls it for every other tool (which then pays its imports twice,
+~3 s): when the library is installed (Debian/Ubuntu:
 `apt install libtcmalloc-minimal4`) and not loaded yet, the process re-executes itself once with
 it preloaded; its child processes inherit it. `SBEVNET_MALLOC=system` opts out. Without the
 library nothing changes. Library code that imports sbevnet_jax is never re-executed.
@@ -49,10 +51,10 @@ def find_tcmalloc() -> str | None:
   return None
 
 
-def allocator() -> str:
+def allocator(maps: str = "/proc/self/maps") -> str:
   """'tcmalloc' when it is mapped into this process, else 'system' (Linux: /proc/self/maps)."""
   try:
-    with open("/proc/self/maps") as f:
+    with open(maps) as f:
       return "tcmalloc" if "tcmalloc" in f.read() else "system"
   except OSError:
     return "system"

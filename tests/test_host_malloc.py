@@ -67,9 +67,16 @@ def test_reexec_replaces_the_process_once_with_tcmalloc(monkeypatch):
   assert len(calls) == 1
 
 
-def test_allocator_reads_this_process_mappings():
+def test_allocator_reads_this_process_mappings(tmp_path):
   maps = open("/proc/self/maps").read() if os.path.exists("/proc/self/maps") else ""
   assert host_malloc.allocator() == ("tcmalloc" if "tcmalloc" in maps else "system")
+  line = "7f00-7f10 r-xp 0 08:01 1 /usr/lib/x86_64-linux-gnu/{}\n"
+  with_tc, without = tmp_path / "with", tmp_path / "without"
+  with_tc.write_text(line.format("libc.so.6") + line.format("libtcmalloc_minimal.so.4.5.10"))
+  without.write_text(line.format("libc.so.6") + line.format("libm.so.6"))
+  assert host_malloc.allocator(str(with_tc)) == "tcmalloc"
+  assert host_malloc.allocator(str(without)) == "system"
+  assert host_malloc.allocator(str(tmp_path / "absent")) == "system"   # not Linux
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="LD_PRELOAD is Linux's")
