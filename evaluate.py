@@ -11,7 +11,8 @@ See docs/evaluation.md.
 """
 from sbevnet_jax import host_malloc
 
-host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
+if __name__ == "__main__":           # run, not imported (tests import the module)
+  host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
 
 from absl import app, flags  # noqa: E402
 

@@ -14,7 +14,8 @@ sequence.gif. See docs/predict.md; the runner is sbevnet_jax/predict_cli.py.
 """
 from sbevnet_jax import host_malloc
 
-host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
+if __name__ == "__main__":           # run, not imported (tests import the module)
+  host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
 
 from absl import app, flags, logging  # noqa: E402
 
