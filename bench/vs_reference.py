@@ -32,9 +32,11 @@ Allocator: ours runs with what our entry points get (tcmalloc when installed, se
 sbevnet_jax/host_malloc.py; SBEVNET_MALLOC=system for glibc's), theirs with
 --reference_malloc (system, the default, or tcmalloc); compare like with like.
 
-Items: forward_{f32,bf16} (batch --forward_batch, eval mode, no gradients) and
+Items: forward_{f32,bf16} (batch --forward_batch, eval mode, no gradients),
 train_{f32,bf16} (batch --train_batch: forward in train mode, masked NLL loss, backward, Adam
-step); bf16 is ours with model.dtype=bfloat16, theirs under torch.autocast('cpu', bfloat16).
+step) and, not by default, stages_f32 (batch --train_batch, --train_runs calls: the four stages'
+forward in train mode + backward, each timed alone on random inputs of its shape, reported per
+stage in a second table: where the train step's ratio comes from); bf16 is ours with model.dtype=bfloat16, theirs under torch.autocast('cpu', bfloat16).
 Exactly what one call is: bench/vs_reference_child.py. Reported per item: the median over
 rounds of each side's per-process median call time, their ratio (ours / theirs, < 1 = we are
 faster), the median of the per-round ratios (with --pairs: of the per-pair ratios, and their
@@ -68,7 +70,9 @@ from sbevnet_jax import cli  # noqa: E402
 import reference_shims  # noqa: E402  (bench/reference_shims.py; imports torch only when used)
 
 ITEMS = {"forward_f32": ("forward", "float32"), "forward_bf16": ("forward", "bfloat16"),
-         "train_f32": ("train", "float32"), "train_bf16": ("train", "bfloat16")}
+         "train_f32": ("train", "float32"), "train_bf16": ("train", "bfloat16"),
+         "stages_f32": ("stages", "float32")}
+DEFAULT_ITEMS = ["forward_f32", "forward_bf16", "train_f32", "train_bf16"]
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
@@ -79,8 +83,9 @@ _REPO = flags.DEFINE_string("reference_repo", None, "checkout of the authors' re
                             "(holds sbevnet/models/network_sbevnet.py); required", **_F)
 _ROUNDS = flags.DEFINE_integer("rounds", 3, "rounds; each runs every item once per side, in "
                                "alternating order", **_F)
-_ITEMS = flags.DEFINE_list("items", list(ITEMS), f"items to measure, from {','.join(ITEMS)}",
-                           **_F)
+_ITEMS = flags.DEFINE_list("items", DEFAULT_ITEMS, f"items to measure, from {','.join(ITEMS)} "
+                           "(stages_f32: each stage's forward + backward in train mode, at the "
+                           "train batch, timed alone; the 'Stages' table)", **_F)
 _THREADS = flags.DEFINE_integer("threads", 0, "CPUs (= threads) each side runs on; 0 = all "
                                 "CPUs this process may use", **_F)
 _JSON = flags.DEFINE_string("json", os.path.join("out", "vs_reference.json"), "write all "
@@ -338,6 +343,26 @@ def summarize(item: str, ours: list, theirs: list, pairs: list | None = None) ->
   out["median_of_pair_ratios"] = statistics.median(by_pair) if by_pair else None
   ro, rt = out["ours"]["peak_rss_gb"], out["theirs"]["peak_rss_gb"]
   out["peak_rss_ratio"] = ro / rt if ro and rt else None
+  if out["kind"] == "stages":
+    out["stages"] = summarize_stages(ours, theirs, bool(pairs))
+  return out
+
+
+def summarize_stages(ours: list, theirs: list, paired: bool) -> dict:
+  """{stage: {ours_s, theirs_s, ratio, per_pair_ratios, median_of_pair_ratios}} from the
+  records' `stage_s` (per call): medians over rounds of the per-process medians; `paired`:
+  the k-th call of one side against the k-th of the other, per round."""
+  ok = [(a, b) for a, b in zip(ours, theirs) if "stage_s" in a and "stage_s" in b]
+  names = list(ok[0][0]["stage_s"]) if ok else []
+  out = {}
+  for name in names:
+    med = {side: statistics.median(statistics.median(rec["stage_s"][name]) for rec in recs)
+           for side, recs in (("ours", [a for a, _ in ok]), ("theirs", [b for _, b in ok]))}
+    by_pair = [x / y for a, b in ok for x, y in zip(a["stage_s"][name], b["stage_s"][name])] \
+        if paired else []
+    out[name] = {"ours_s": med["ours"], "theirs_s": med["theirs"],
+                 "ratio": med["ours"] / med["theirs"], "per_pair_ratios": by_pair,
+                 "median_of_pair_ratios": statistics.median(by_pair) if by_pair else None}
   return out
 
 
@@ -371,6 +396,15 @@ def markdown(summaries: list, batches: dict, threads: int) -> str:
         f"{_f(o['peak_rss_gb'], '.2f', ' GB')} | "
         f"{_f(t['peak_rss_gb'], '.2f', ' GB')} | {_f(s['peak_rss_ratio'], '.2f')} |")
   lines.append(f"\n{threads} thread(s) per side; ours / theirs < 1: ours is faster or smaller.")
+  for s in summaries:
+    if s.get("stages"):
+      lines += [f"\nStages ({s['item']}, batch {batches['stages']}: forward in train mode + "
+                "backward, each stage timed alone)\n",
+                "| stage | ours median | theirs median | ours / theirs | paired calls: median "
+                "ratio (range, n) |", "|" + "---|" * 5]
+      for name, st in s["stages"].items():
+        lines.append(f"| {name} | {_f(st['ours_s'], unit=' s')} | {_f(st['theirs_s'], unit=' s')}"
+                     f" | **{_f(st['ratio'])}** | {_paired(st)} |")
   return "\n".join(lines)
 
 
@@ -383,11 +417,13 @@ def main(argv):
     fail(f"--items={','.join(_ITEMS.value)}: unknown {bad}; choose from {list(ITEMS)}")
   config = copy.deepcopy(_CONFIG.value)
   rounds, warmup = _ROUNDS.value, _WARMUP.value
-  runs = {"forward": _FRUNS.value, "train": _TRUNS.value}
-  batches = {"forward": _FBATCH.value, "train": _TBATCH.value}
+  runs = {"forward": _FRUNS.value, "train": _TRUNS.value, "stages": _TRUNS.value}
+  batches = {"forward": _FBATCH.value, "train": _TBATCH.value, "stages": _TBATCH.value}
   if _SMOKE.value:
     config = smoke_config(config)
-    rounds, warmup, runs, batches["train"] = 1, 0, {"forward": 1, "train": 1}, 2
+    rounds, warmup = 1, 0
+    runs = {"forward": 1, "train": 1, "stages": 1}
+    batches["train"] = batches["stages"] = 2
   if _PAIRS.value < 0:
     fail(f"--pairs={_PAIRS.value}: must be >= 0")
   for name, v in (("rounds", rounds), ("forward_runs", runs["forward"]),
@@ -395,7 +431,7 @@ def main(argv):
                   ("train_batch", batches["train"])):
     if v < 1:
       fail(f"--{name}={v}: must be >= 1")
-  if any(ITEMS[i][0] == "train" for i in _ITEMS.value) and batches["train"] < 2:
+  if any(ITEMS[i][0] != "forward" for i in _ITEMS.value) and batches["train"] < 2:
     fail(f"--train_batch={batches['train']}: train-mode BatchNorm of the reference's pyramid "
          "pool needs at least 2 samples")
   try:

@@ -1,7 +1,7 @@
 """One measurement of bench/vs_reference.py in a fresh process: `vs_reference_child.py JOB.json`.
 
 The job (written by the parent) names the side (`ours` | `theirs`), the kind (`forward` |
-`train`), the dtype, batch, warm-up and timed calls, the CPUs to run on, the config (a JSON
+`train` | `stages`), the dtype, batch, warm-up and timed calls, the CPUs to run on, the config (a JSON
 file) and, for `theirs`, the checkout. The process pins itself to those CPUs before torch or
 jax is imported (both size their thread pools from the affinity mask then), sets torch's
 intra-op threads, builds the network, makes `warmup` untimed calls and `runs` timed ones, and
@@ -23,6 +23,15 @@ What one call is:
          train:   `opt.zero_grad(); out = net(data)['top_seg']; F.nll_loss(out, target,
                   ignore_index=-100).backward(); opt.step()` in train mode, Adam with the
                   config's lr and betas (the authors' loss: NLLLoss2d, masked cells -100).
+  stages: each of the four stages' forward in train mode (batch statistics) and backward
+         (parameter gradients and the gradients of the stage inputs that carry one in the
+         network; the cotangent is ones: `out.sum().backward()` for theirs), one after the other
+         on random inputs of the stage's shape, each timed alone; the call is all four.
+         ours:   bench/stage_times.py's stage functions (`with_backward`), one jit each.
+         theirs: their modules, called as their forward calls them: `feature_extraction` on
+                 both images; `build_cost_volume` then `cost_vol_refine`; `ster_bev_feats`'
+                 permute + view, `dres4_2d_top`, `seg_up`, `dres4_2d_top_2` (not the BEV warp,
+                 which ours' stage leaves out too); `bev_seg_head`. Gradients set to None first.
   bfloat16: ours `model.dtype=bfloat16`; theirs the forward (and loss) under
   `torch.autocast('cpu', dtype=torch.bfloat16)`, the backward and Adam outside it.
 Untimed before each call of theirs: a fresh copy of `ipm_feats_m` (their IPM warp rescales it
@@ -83,6 +92,24 @@ def random_inputs(job: dict):
           "mask": rng.random((b, n, n)) < 0.7}
 
 
+def timed_stages(stages: dict):
+  """(call, extra) for the `stages` kind: call() runs each stage function in turn, timing each
+  alone; extra(n) -> {"stage_s": {stage: [wall s of each of the last n calls]}}."""
+  done = []
+
+  def call():
+    t = {}
+    for name, fn in stages.items():
+      t0 = time.perf_counter()
+      fn()
+      t[name] = time.perf_counter() - t0
+    done.append(t)
+
+  def extra(n):
+    return {"stage_s": {name: [t[name] for t in done[len(done) - n:]] for name in stages}}
+  return call, extra
+
+
 # ----------------------------------------------------------------------------- ours
 
 
@@ -104,7 +131,19 @@ def setup_ours(job: dict):
     variables = jax.device_put(variables)
     compiled = inference.make_predict_fn(config).lower(variables, batch).compile()
     compile_s = time.perf_counter() - t0
-    return (lambda: jax.block_until_ready(compiled(variables, batch))), None, compile_s, dict
+    return (lambda: jax.block_until_ready(compiled(variables, batch))), None, compile_s, \
+        lambda n: {}
+  if job["kind"] == "stages":
+    sys.path.insert(0, HERE)
+    import stage_times as st                 # bench/stage_times.py
+    x = st.stage_inputs(model.spec, job["batch"])
+    calls = {}
+    for name, fn in st.stage_fns(model.spec, train=True).items():
+      calls[name.split(" ")[0]] = jax.jit(st.with_backward(name, fn)).lower(variables, x).compile()
+    compile_s = time.perf_counter() - t0
+    call, extra = timed_stages({k: (lambda c=c: jax.block_until_ready(c(variables, x)))
+                                for k, c in calls.items()})
+    return call, None, compile_s, extra
   try:                                   # the mesh helpers moved from train_lib to sharding
     from sbevnet_jax import sharding as sh
   except ImportError:
@@ -126,7 +165,7 @@ def setup_ours(job: dict):
     holder["state"], holder["metrics"] = compiled(holder["state"], batch)
     jax.block_until_ready(holder["metrics"])
 
-  def extra():
+  def extra(n):
     return {"loss": float(jax.device_get(holder["metrics"]["loss"]))}
   return step, None, compile_s, extra
 
@@ -164,8 +203,11 @@ def setup_theirs(job: dict):
       with torch.no_grad(), autocast():
         out = net(data)["top_seg"]
       return out
-    return forward, fresh_m, 0.0, lambda: {}
+    return forward, fresh_m, 0.0, lambda n: {}
   net.train()
+  if job["kind"] == "stages":
+    call, extra = timed_stages(reference_stages(module, net, job))
+    return call, None, 0.0, extra
   opt = torch.optim.Adam(net.parameters(), lr=job["lr"], betas=tuple(job["betas"]))
   target = torch.from_numpy(np.where(inputs["mask"], inputs["label"], -100).astype(np.int64))
   holder = {}
@@ -179,7 +221,48 @@ def setup_theirs(job: dict):
     opt.step()
     holder["loss"] = loss.detach()
 
-  return step, fresh_m, 0.0, lambda: {"loss": float(holder["loss"])}
+  return step, fresh_m, 0.0, lambda n: {"loss": float(holder["loss"])}
+
+
+def reference_stages(module, net, job: dict) -> dict:
+  """Their four stages' forward (train mode) + backward, as their forward calls the modules,
+  on random inputs of each stage's shape (see the module docstring)."""
+  import torch
+  b, h, w = job["batch"], job["image_h"], job["image_w"]
+  d4, n = net.maxdisp // 4, job["n_hmap"]
+  sb = net.ster_bev_feats
+  g = torch.Generator().manual_seed(0)
+  r = lambda *shape: torch.randn(*shape, generator=g)
+  left, right = r(b, 3, h, w), r(b, 3, h, w)
+  feat, feat_r = r(b, 32, h // 4, w // 4), r(b, 32, h // 4, w // 4)
+  refined = r(b, 32, d4, h // 4, w // 4)
+  concat = r(b, net.bev_seg_head.classify_seg.in_channels, n, n)
+  grad = lambda t: t.detach().requires_grad_()
+
+  def backward(out):
+    out.sum().backward()
+
+  def stage(fn):
+    def run():
+      net.zero_grad(set_to_none=True)
+      fn()
+    return run
+
+  def ster_bev():
+    fea = grad(refined).permute(0, 1, 3, 4, 2).contiguous()
+    if sb.reduce_mode == "concat":
+      fea = fea.view(b, fea.size(1) * fea.size(2), fea.size(3), fea.size(4))
+    else:
+      fea = fea.sum(2)
+    backward(sb.dres4_2d_top_2(sb.seg_up(sb.dres4_2d_top(fea))))
+  return {
+      "feature_extraction": stage(lambda: backward(
+          net.feature_extraction(left).sum() + net.feature_extraction(right).sum())),
+      "cost_vol_refine": stage(lambda: backward(net.cost_vol_refine(
+          module.build_cost_volume(grad(feat), grad(feat_r), net.maxdisp)))),
+      "ster_bev_feats": stage(ster_bev),
+      "bev_seg_head": stage(lambda: backward(net.bev_seg_head(grad(concat)))),
+  }
 
 
 def serve_calls(fn, *, warmup: int, before, reply_fd: int) -> tuple[list, list]:
@@ -229,7 +312,7 @@ def main(job_path: str) -> None:
          "affinity": sorted(os.sched_getaffinity(0)), "python": platform.python_version(),
          "load_avg_before": load_before, "load_avg_after": list(os.getloadavg()),
          "malloc": _allocator()}
-  rec.update(extra() if extra else {})
+  rec.update(extra(len(wall)))
   if job["side"] == "theirs":
     import torch
     rec.update(torch=torch.__version__, torch_threads=torch.get_num_threads())

@@ -182,13 +182,14 @@ print('ok', float(loss))
 @pytest.mark.skipif(not HAVE_TORCH, reason="torch/torchgeometry not installed")
 def test_smoke_run_measures_both_sides(checkout, tmp_path):
   out = tmp_path / "vs.json"
-  proc = _run(["--reference_repo", checkout, "--smoke", "--items=forward_bf16,train_f32",
-               "--threads=1", f"--json={out}"], timeout=3000)
+  proc = _run(["--reference_repo", checkout, "--smoke",
+               "--items=forward_bf16,train_f32,stages_f32", "--threads=1", f"--json={out}"],
+              timeout=3000)
   assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
   result = json.loads(out.read_text())
   assert result["smoke"] and result["threads"] == 1 and result["rounds"] == 1
   assert result["config"]["image"] == [256, 256]
-  assert [s["item"] for s in result["summary"]] == ["forward_bf16", "train_f32"]
+  assert [s["item"] for s in result["summary"]] == ["forward_bf16", "train_f32", "stages_f32"]
   for s in result["summary"]:
     for side in ("ours", "theirs"):
       rec = result["records"][s["item"]][side][0]
@@ -198,6 +199,10 @@ def test_smoke_run_measures_both_sides(checkout, tmp_path):
       assert rec["dtype"] == s["dtype"] and rec["batch"] == (1 if s["kind"] == "forward" else 2)
     assert result["records"][s["item"]]["theirs"][0]["torch_threads"] == 1
     assert s["ratio_of_medians"] == pytest.approx(s["ours"]["median_s"] / s["theirs"]["median_s"])
+  stages = result["summary"][2]["stages"]
+  assert list(stages) == ["feature_extraction", "cost_vol_refine", "ster_bev_feats",
+                          "bev_seg_head"]
+  assert all(st["ours_s"] > 0 and st["theirs_s"] > 0 for st in stages.values())
   train = result["records"]["train_f32"]
   assert all(0.0 < train[side][0]["loss"] < 10.0 for side in ("ours", "theirs"))
   assert "| forward_bf16 | 1 |" in proc.stdout and "| train_f32 | 2 |" in proc.stdout
@@ -282,3 +287,45 @@ def test_child_env_gives_the_reference_the_allocator_asked_for(monkeypatch):
   assert ours["LD_PRELOAD"] == lib and ours["OMP_NUM_THREADS"] == "2"
   monkeypatch.delenv("LD_PRELOAD")
   assert "LD_PRELOAD" not in vr.child_env(dict(job, side="ours", malloc=None))
+
+
+def test_stages_item_times_each_stage_of_the_last_calls(tmp_path):
+  """The stages kind in a child (ours; no torch needed): each call times the four stages in
+  turn, and the record keeps exactly the timed calls' stage times (the warm-up's dropped)."""
+  import vs_reference as vr
+  config = config_lib.load_config(os.path.join(ROOT, "configs", "carla.py") + ":smoke")
+  config_json = tmp_path / "config.json"
+  config_json.write_text(config.to_json())
+  job = vr.make_job(config, "stages_f32", "ours", cpus=[sorted(os.sched_getaffinity(0))[0]],
+                    tmp=str(tmp_path), config_json=str(config_json), repo=str(tmp_path),
+                    warmup=1, runs={"stages": 2}, batches={"stages": 2}, round_i=0)
+  rec = vr.run_child(job, str(tmp_path), timeout=900)
+  assert "error" not in rec, rec.get("log_tail")
+  assert (rec["kind"], rec["batch"], len(rec["times_s"])) == ("stages", 2, 2)
+  assert list(rec["stage_s"]) == ["feature_extraction", "cost_vol_refine", "ster_bev_feats",
+                                  "bev_seg_head"]
+  for k in range(2):            # a call is its four stages, one after the other
+    parts = sum(t[k] for t in rec["stage_s"].values())
+    assert 0 < parts <= rec["times_s"][k]
+
+
+def test_stage_summary_and_table_pair_the_same_call_of_each_side():
+  import vs_reference as vr
+  rec = lambda f, h: {"median_s": 1.0, "cpu_median_s": 1.0, "cpu_per_wall": 1.0,
+                      "peak_rss_gb": 1.0, "rss_after_setup_gb": 1.0, "setup_s": 1.0,
+                      "stage_s": {"feature_extraction": f, "bev_seg_head": h}}
+  ours = [rec([1.0, 2.0, 4.0], [1.0, 1.0, 1.0])]
+  theirs = [rec([2.0, 2.0, 2.0], [4.0, 2.0, 1.0])]
+  pairs = [{"ours_s": 2.0, "theirs_s": 6.0}, {"ours_s": 3.0, "theirs_s": 4.0},
+           {"ours_s": 5.0, "theirs_s": 3.0}]
+  s = vr.summarize("stages_f32", ours, theirs, pairs)
+  fe, head = s["stages"]["feature_extraction"], s["stages"]["bev_seg_head"]
+  assert (fe["ours_s"], fe["theirs_s"], fe["ratio"]) == (2.0, 2.0, 1.0)
+  assert fe["per_pair_ratios"] == [0.5, 1.0, 2.0] and fe["median_of_pair_ratios"] == 1.0
+  assert head["per_pair_ratios"] == [0.25, 0.5, 1.0] and head["ratio"] == 0.5
+  table = vr.markdown([s], {"forward": 1, "train": 3, "stages": 3}, 2)
+  assert "| bev_seg_head | 1.000 s | 2.000 s | **0.500** | **0.500** (0.250-1.000, 3) |" in table
+  # without pairs: medians only; a failed round is left out
+  s = vr.summarize("stages_f32", ours + [{"error": "exit 1"}], theirs + [rec([9.0], [9.0])])
+  assert s["stages"]["bev_seg_head"]["per_pair_ratios"] == []
+  assert s["stages"]["bev_seg_head"]["ratio"] == 0.5
