@@ -25,6 +25,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "bench"))
 
 import ab_step  # noqa: E402
+import bf16_forms  # noqa: E402
 import common as bench_common  # noqa: E402  (bench/common.py)
 import datagen  # noqa: E402
 import mixed_precision  # noqa: E402
@@ -326,3 +327,46 @@ ENTRY %main {
   stages = dict(s["by_stage"])
   assert stages == {"cost_vol_refine": 2 * 2097152, "feature_extraction": 2097152,
                     "(state)": 36}, stages
+
+
+def test_bf16_forms_times_every_form_and_their_errors(tmp_path, capsys):
+  """bench/bf16_forms.py in-process on a tiny shape: every form is timed and compared with the
+  float32 convolution (float32 within float32 rounding, the bf16 forms within bf16's, and not
+  exact), the matmul yardstick is measured, the table has a row per form."""
+  out = tmp_path / "forms.json"
+  assert run_tool(bf16_forms, "--flag_sets=inprocess", "--shapes=tiny", "--runs=1",
+                  "--matmul=64", "--json", str(out)) == 0
+  rec = json.loads(out.read_text())
+  rows = rec["results"]["inprocess"]["rows"]
+  assert [r["form"] for r in rows] == list(bf16_forms.FORMS)
+  err = {r["form"]: r["max_rel_err"] for r in rows}
+  assert err["conv_f32"] < 1e-5
+  for form in bf16_forms.FORMS[1:]:
+    assert 1e-5 < err[form] < 3e-2, (form, err[form])
+  assert all(r["gflops_per_s"] > 0 and r["gflop"] == pytest.approx(2 * 8 * 12 * 4 * 6 * 9 / 1e9)
+             for r in rows)
+  assert set(rec["results"]["inprocess"]["matmul"]) == {"float32", "bf16_f32acc"}
+  assert set(rec["cpu_features"]) == set(bf16_forms.CPU_FEATURES)
+  assert len([l for l in rec["table"].splitlines() if l.startswith("| tiny")]) == 5
+  assert run_tool(bf16_forms, "--flag_sets=nosuch", "--shapes=tiny") == 2
+  assert "unknown ['nosuch']" in capsys.readouterr().err
+
+
+def test_bf16_forms_reads_cpu_features(tmp_path):
+  info = tmp_path / "cpuinfo"
+  info.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f amx_tile amx_bf16\n"
+                  "processor\t: 1\nflags\t\t: fpu\n")
+  assert bf16_forms.cpu_features(str(info)) == {"amx_bf16": True, "amx_tile": True,
+                                                "avx512_bf16": False, "avx512f": True}
+  assert not any(bf16_forms.cpu_features(str(tmp_path / "missing")).values())
+
+
+def test_bf16_forms_runs_each_flag_set_in_its_own_process(tmp_path):
+  """The child of each flag set runs with that set's XLA flags and nothing of this process's."""
+  from sbevnet_jax import xla_flags
+  project = bf16_forms.run_set("project", "tiny", 1, 0, str(tmp_path))
+  onednn = bf16_forms.run_set("onednn", "tiny", 1, 0, str(tmp_path))
+  assert "error" not in project and "error" not in onednn, (project, onednn)
+  assert all(f in project["xla_flags"] for f in xla_flags.CPU_FLAGS)
+  assert onednn["xla_flags"] == "--xla_cpu_use_onednn=true"
+  assert len(project["rows"]) == len(bf16_forms.FORMS) and project["matmul"] == {}
