@@ -378,7 +378,7 @@ def _paired(s: dict) -> str:
   return f"**{_f(s['median_of_pair_ratios'])}** ({min(r):.3f}-{max(r):.3f}, {len(r)})"
 
 
-def markdown(summaries: list, batches: dict, threads: int) -> str:
+def markdown(summaries: list, batches: dict, threads: int, malloc: dict | None = None) -> str:
   head = ("| item | batch | ours median | theirs median | ours / theirs | per-round ratios | "
           "paired calls: median ratio (range, n) | ours CPU s/call | theirs CPU s/call | "
           "CPU ratio | ours peak RSS | theirs peak RSS | RSS ratio |")
@@ -395,7 +395,9 @@ def markdown(summaries: list, batches: dict, threads: int) -> str:
         f"{_f(t['cpu_median_s'])} | {_f(s['cpu_ratio_of_medians'])} | "
         f"{_f(o['peak_rss_gb'], '.2f', ' GB')} | "
         f"{_f(t['peak_rss_gb'], '.2f', ' GB')} | {_f(s['peak_rss_ratio'], '.2f')} |")
-  lines.append(f"\n{threads} thread(s) per side; ours / theirs < 1: ours is faster or smaller.")
+  alloc = (f"; C allocator: ours {malloc['ours']}, theirs {malloc['theirs']}" if malloc else "")
+  lines.append(f"\n{threads} thread(s) per side{alloc}; ours / theirs < 1: ours is faster or "
+               "smaller.")
   for s in summaries:
     if s.get("stages"):
       lines += [f"\nStages ({s['item']}, batch {batches['stages']}: forward in train mode + "
@@ -472,7 +474,8 @@ def main(argv):
           print(f"round {r + 1}/{rounds} {item} {side}: {msg}", flush=True)
   summaries = [summarize(i, records[i]["ours"], records[i]["theirs"], records[i]["pairs"])
                for i in _ITEMS.value]
-  table = markdown(summaries, batches, len(cpus))
+  malloc = {"ours": host_malloc.allocator(), "theirs": _MALLOC.value}
+  table = markdown(summaries, batches, len(cpus), malloc)
   print("\n" + table)
   g = config.geometry
   result = {
@@ -485,7 +488,7 @@ def main(argv):
                  "variant": config.model.variant},
       "network_args": reference_shims.network_args(config),
       "rounds": rounds, "warmup": warmup, "runs": runs, "batches": batches,
-      "malloc": {"ours": host_malloc.allocator(), "theirs": _MALLOC.value},
+      "malloc": malloc,
       "pairs": _PAIRS.value, "pair_gap_s": PAIR_GAP_S if _PAIRS.value else None,
       "thread_control": {"both": "os.sched_setaffinity(cpus) in the child before importing "
                                  "torch/jax; OMP_NUM_THREADS=MKL_NUM_THREADS=threads",

@@ -228,6 +228,8 @@ def test_summary_ratios_and_table_from_records():
   assert row.startswith("| train_bf16 (failed rounds: ours 0, theirs 1) | 3 | 2.000 s | "
                         "3.000 s | **0.667** | 0.500, 0.750 |")
   assert "2 thread(s) per side" in table
+  both = vr.markdown([s], {"forward": 1, "train": 3}, 2, {"ours": "tcmalloc", "theirs": "system"})
+  assert "2 thread(s) per side; C allocator: ours tcmalloc, theirs system;" in both
   # a side with no finished round shows dashes, not a unit without a value
   none = vr.summarize("forward_bf16", ours, [{"error": "exit timeout", "log_tail": ""}] * 3)
   row = vr.markdown([none], {"forward": 1, "train": 3}, 2).splitlines()[2]
