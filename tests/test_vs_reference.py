@@ -291,24 +291,20 @@ def test_child_env_gives_the_reference_the_allocator_asked_for(monkeypatch):
   assert "LD_PRELOAD" not in vr.child_env(dict(job, side="ours", malloc=None))
 
 
-def test_stages_item_times_each_stage_of_the_last_calls(tmp_path):
-  """The stages kind in a child (ours; no torch needed): each call times the four stages in
-  turn, and the record keeps exactly the timed calls' stage times (the warm-up's dropped)."""
-  import vs_reference as vr
-  config = config_lib.load_config(os.path.join(ROOT, "configs", "carla.py") + ":smoke")
-  config_json = tmp_path / "config.json"
-  config_json.write_text(config.to_json())
-  job = vr.make_job(config, "stages_f32", "ours", cpus=[sorted(os.sched_getaffinity(0))[0]],
-                    tmp=str(tmp_path), config_json=str(config_json), repo=str(tmp_path),
-                    warmup=1, runs={"stages": 2}, batches={"stages": 2}, round_i=0)
-  rec = vr.run_child(job, str(tmp_path), timeout=900)
-  assert "error" not in rec, rec.get("log_tail")
-  assert (rec["kind"], rec["batch"], len(rec["times_s"])) == ("stages", 2, 2)
-  assert list(rec["stage_s"]) == ["feature_extraction", "cost_vol_refine", "ster_bev_feats",
-                                  "bev_seg_head"]
-  for k in range(2):            # a call is its four stages, one after the other
-    parts = sum(t[k] for t in rec["stage_s"].values())
-    assert 0 < parts <= rec["times_s"][k]
+def test_stages_call_times_each_stage_and_keeps_the_last_calls():
+  """The stages kind's call (vs_reference_child.timed_stages): every stage once per call, in
+  order, each timed alone; the record keeps the stage times of the last n calls (the timed
+  ones; the warm-up's are dropped). The child itself runs in the torch smoke run above."""
+  import vs_reference_child as child
+  ran = []
+  stages = {name: (lambda name=name: ran.append(name)) for name in ("a", "b", "c")}
+  call, extra = child.timed_stages(stages)
+  for _ in range(3):
+    call()
+  assert ran == ["a", "b", "c"] * 3
+  rec = extra(2)["stage_s"]
+  assert list(rec) == ["a", "b", "c"] and all(len(t) == 2 and min(t) >= 0 for t in rec.values())
+  assert extra(3)["stage_s"]["a"][1:] == rec["a"]
 
 
 def test_stage_summary_and_table_pair_the_same_call_of_each_side():
