@@ -34,9 +34,10 @@ sbevnet_jax/host_malloc.py; SBEVNET_MALLOC=system for glibc's), theirs with
 
 Items: forward_{f32,bf16} (batch --forward_batch, eval mode, no gradients),
 train_{f32,bf16} (batch --train_batch: forward in train mode, masked NLL loss, backward, Adam
-step) and, not by default, stages_f32 (batch --train_batch, --train_runs calls: the four stages'
-forward in train mode + backward, each timed alone on random inputs of its shape, reported per
-stage in a second table: where the train step's ratio comes from); bf16 is ours with model.dtype=bfloat16, theirs under torch.autocast('cpu', bfloat16).
+step) and, not by default, stages_f32 (batch --train_batch, --train_runs calls: the four
+stages' forward in train mode + backward, each timed alone on random inputs of its shape,
+reported per stage in a second table: where the train step's ratio comes from); bf16 is ours
+with model.dtype=bfloat16, theirs under torch.autocast('cpu', bfloat16).
 Exactly what one call is: bench/vs_reference_child.py. Reported per item: the median over
 rounds of each side's per-process median call time, their ratio (ours / theirs, < 1 = we are
 faster), the median of the per-round ratios (with --pairs: of the per-pair ratios, and their

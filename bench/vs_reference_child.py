@@ -1,8 +1,8 @@
 """One measurement of bench/vs_reference.py in a fresh process: `vs_reference_child.py JOB.json`.
 
 The job (written by the parent) names the side (`ours` | `theirs`), the kind (`forward` |
-`train` | `stages`), the dtype, batch, warm-up and timed calls, the CPUs to run on, the config (a JSON
-file) and, for `theirs`, the checkout. The process pins itself to those CPUs before torch or
+`train` | `stages`), the dtype, batch, warm-up and timed calls, the CPUs to run on, the config
+(a JSON file) and, for `theirs`, the checkout. The process pins itself to those CPUs before torch or
 jax is imported (both size their thread pools from the affinity mask then), sets torch's
 intra-op threads, builds the network, makes `warmup` untimed calls and `runs` timed ones, and
 writes one JSON record to job["out"]: wall and CPU seconds per call, setup time, peak RSS

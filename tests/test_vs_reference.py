@@ -291,20 +291,27 @@ def test_child_env_gives_the_reference_the_allocator_asked_for(monkeypatch):
   assert "LD_PRELOAD" not in vr.child_env(dict(job, side="ours", malloc=None))
 
 
-def test_stages_call_times_each_stage_and_keeps_the_last_calls():
+def test_stages_call_times_each_stage_and_keeps_the_last_calls(monkeypatch):
   """The stages kind's call (vs_reference_child.timed_stages): every stage once per call, in
   order, each timed alone; the record keeps the stage times of the last n calls (the timed
-  ones; the warm-up's are dropped). The child itself runs in the torch smoke run above."""
+  ones; the warm-up's are dropped). A clock reading k*k at its k-th reading makes the j-th
+  timed interval 4j + 1 s, so every stage of every call has its own duration. The child itself
+  runs in the torch smoke run above."""
+  import itertools
   import vs_reference_child as child
+  ticks = (k * k for k in itertools.count())
+  monkeypatch.setattr(child.time, "perf_counter", lambda: float(next(ticks)))
   ran = []
   stages = {name: (lambda name=name: ran.append(name)) for name in ("a", "b", "c")}
   call, extra = child.timed_stages(stages)
   for _ in range(3):
     call()
+  monkeypatch.undo()
   assert ran == ["a", "b", "c"] * 3
-  rec = extra(2)["stage_s"]
-  assert list(rec) == ["a", "b", "c"] and all(len(t) == 2 and min(t) >= 0 for t in rec.values())
-  assert extra(3)["stage_s"]["a"][1:] == rec["a"]
+  # interval j (0-based, over calls x stages in order) lasts (2j + 1)^2 - (2j)^2 = 4j + 1
+  assert extra(2)["stage_s"] == {"a": [13.0, 25.0], "b": [17.0, 29.0], "c": [21.0, 33.0]}
+  assert list(extra(2)["stage_s"]) == ["a", "b", "c"]
+  assert extra(3)["stage_s"]["a"] == [1.0, 13.0, 25.0]
 
 
 def test_stage_summary_and_table_pair_the_same_call_of_each_side():
