@@ -102,6 +102,11 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.cmd_stop_grad_ipm = False  # True: the L1 pulls only the stereo features
   c.loss.disparity_weight = 0.0    # > 0: smooth-L1 disparity loss on a small head over the
                                    # refined volume (needs `disparity` in the data); 0 = paper
+  c.loss.photometric_weight = 0.0  # > 0: self-supervised stereo loss (losses.photometric_loss)
+                                   # on the same head's disparity; images only; 0 = paper
+  c.loss.photometric_ssim = 0.85   # its SSIM share (the rest is L1)
+  c.loss.photometric_automask = True  # count a pixel only where the warp beats no warp
+  c.loss.smoothness_weight = 1e-3  # its edge-aware disparity smoothness (relative weight)
   c.loss.pseudo_lidar_disparity_weight = 1.0  # pseudo_lidar_*: their depth network's smooth-L1
                                    # (loss.disparity_weight is for the SBEVNet variants only)
   c.loss.pseudo_lidar_seg_weight = 1.0  # pseudo_lidar_seg: front-view CE on the data's `rgb_seg`

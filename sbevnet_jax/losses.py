@@ -1,5 +1,5 @@
-"""Training losses: visibility-masked pixel-wise cross-entropy, the CMD feature L1 and the
-smooth-L1 disparity loss.
+"""Training losses: visibility-masked pixel-wise cross-entropy, the CMD feature L1, the
+smooth-L1 disparity loss and the self-supervised photometric stereo loss.
 
 Shapes: BEV arrays are [B, N, N, ...] in network order ([Y, X]); `log_probs` are
 log-softmax outputs [B, N, N, C]; `labels` int [B, N, N] raw dataset ids; `mask` bool [B, N, N]
@@ -13,6 +13,8 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 
+from sbevnet_jax import sampling
+from sbevnet_jax.data.authors_format import IMAGENET_MEAN, IMAGENET_STD
 from sbevnet_jax.models.pseudo_lidar import PSEUDO_LIDAR_VARIANTS
 
 
@@ -87,6 +89,100 @@ def disparity_loss(pred: jax.Array, target: jax.Array,
   return l1, epe, n
 
 
+def unnormalize(image: jax.Array) -> jax.Array:
+  """ImageNet-normalised [..., 3] images (the data's `left` / `right`) back to [0, 1]."""
+  return image.astype(jnp.float32) * jnp.asarray(IMAGENET_STD) + jnp.asarray(IMAGENET_MEAN)
+
+
+def _box3(x: jax.Array) -> jax.Array:
+  """3x3 mean over the two spatial axes of [B, H, W, C], edges reflected."""
+  p = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
+  h, w = x.shape[1], x.shape[2]
+  rows = p[:, 0:h] + p[:, 1:h + 1] + p[:, 2:h + 2]
+  return (rows[:, :, 0:w] + rows[:, :, 1:w + 1] + rows[:, :, 2:w + 2]) / 9.0
+
+
+def ssim_dissimilarity(x: jax.Array, y: jax.Array) -> jax.Array:
+  """(1 - SSIM) / 2 per pixel and channel, in [0, 1]: SSIM over 3x3 windows (reflected edges)
+  with the usual constants for images in [0, 1], C1 = 0.01^2, C2 = 0.03^2 (the
+  self-supervised depth literature's form). x, y: [B, H, W, C]."""
+  c1, c2 = 0.01 ** 2, 0.03 ** 2
+  mx, my = _box3(x), _box3(y)
+  sx = _box3(x * x) - mx * mx
+  sy = _box3(y * y) - my * my
+  sxy = _box3(x * y) - mx * my
+  ssim = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sx + sy + c2))
+  return jnp.clip((1.0 - ssim) / 2.0, 0.0, 1.0)
+
+
+def photometric_error(x: jax.Array, y: jax.Array, alpha: float = 0.85) -> jax.Array:
+  """Per-pixel alpha * (1 - SSIM) / 2 + (1 - alpha) * |x - y|, both averaged over channels.
+  x, y: [B, H, W, C] in [0, 1]; returns [B, H, W]."""
+  ssim = jnp.mean(ssim_dissimilarity(x, y), axis=-1)
+  l1 = jnp.mean(jnp.abs(x - y), axis=-1)
+  return alpha * ssim + (1.0 - alpha) * l1
+
+
+def edge_aware_smoothness(disparity: jax.Array, image: jax.Array) -> jax.Array:
+  """Mean of |d/dx d*| exp(-|d/dx I|) + |d/dy d*| exp(-|d/dy I|) with d* = d / mean(d) per
+  image (so the term does not shrink the disparities) and |dI| the channel mean of the image's
+  absolute gradient: disparity may change where the image has an edge. disparity [B, H, W],
+  image [B, H, W, C] in [0, 1]."""
+  d = disparity / (jnp.mean(disparity, axis=(1, 2), keepdims=True) + 1e-7)
+  ddx = jnp.abs(d[:, :, 1:] - d[:, :, :-1])
+  ddy = jnp.abs(d[:, 1:] - d[:, :-1])
+  idx = jnp.mean(jnp.abs(image[:, :, 1:] - image[:, :, :-1]), axis=-1)
+  idy = jnp.mean(jnp.abs(image[:, 1:] - image[:, :-1]), axis=-1)
+  return jnp.mean(ddx * jnp.exp(-idx)) + jnp.mean(ddy * jnp.exp(-idy))
+
+
+def photometric_loss(left: jax.Array, right: jax.Array, disparity: jax.Array, *,
+                     alpha: float = 0.85, automask: bool = True,
+                     smoothness_weight: float = 1e-3) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """The self-supervised stereo loss: how well `disparity` explains the left image by the
+  right one.
+
+  The right image is warped into the left view by the disparity (`sampling.warp_by_disparity`)
+  and compared with the left image by `photometric_error` over the pixels whose source lies in
+  the right image. With `automask`, a pixel also counts only where the warp explains it better
+  than the unwarped right image does (the per-pixel minimum of the self-supervised depth
+  literature: it drops pixels the warp cannot help, the sky and flat far regions, where
+  disparity is ~0 and any shift looks alike). Plus `smoothness_weight` times
+  `edge_aware_smoothness`. Reads no ground-truth disparity.
+
+  Args:
+    left, right: [B, H, W, 3] images in [0, 1] (`unnormalize` the data's).
+    disparity: float [B, H, W] px in the left image's frame.
+  Returns:
+    (loss, {'photo', 'photo_smooth', 'photo_frac'}): the photometric mean over counted pixels,
+    the smoothness term, the fraction of pixels counted.
+  """
+  warped, valid = sampling.warp_by_disparity(right, disparity)
+  err = photometric_error(warped, left, alpha)
+  count = valid
+  if automask:
+    identity = photometric_error(right.astype(jnp.float32), left, alpha)
+    count = count & jax.lax.stop_gradient(err < identity)
+  w = count.astype(jnp.float32)
+  photo = jnp.sum(err * w) / jnp.maximum(jnp.sum(w), 1.0)
+  smooth = edge_aware_smoothness(disparity, left)
+  return photo + smoothness_weight * smooth, {"photo": photo, "photo_smooth": smooth,
+                                              "photo_frac": jnp.mean(w)}
+
+
+def _photometric_parts(aux: Mapping[str, jax.Array], batch: Mapping[str, Any], config: Any
+                       ) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """`photometric_loss` of aux['disparity'] on the batch's images (config.loss's options)."""
+  if "disparity" not in aux:
+    raise KeyError("config.loss.photometric_weight > 0 needs aux['disparity'] from the model "
+                   f"(its disparity head); got {sorted(aux)}")
+  lw = config.loss
+  return photometric_loss(unnormalize(batch["left"]), unnormalize(batch["right"]),
+                          aux["disparity"], alpha=float(lw.get("photometric_ssim", 0.85)),
+                          automask=bool(lw.get("photometric_automask", True)),
+                          smoothness_weight=float(lw.get("smoothness_weight", 1e-3)))
+
+
 def _disparity_parts(aux: Mapping[str, jax.Array], batch: Mapping[str, Any], config: Any,
                      weight_field: str, weight: float) -> tuple[jax.Array, dict[str, jax.Array]]:
   """(smooth-L1, {'disp_l1', 'disp_epe'}) of aux['disparity'] against batch['disparity'];
@@ -147,7 +243,9 @@ def sbevnet_loss(log_probs: jax.Array, aux: Mapping[str, jax.Array], batch: Mapp
   the weights from `config.loss` (the paper: all 1). With `loss.disparity_weight > 0`, every
   variant with a cost volume (all but `ipm_unet`, which has none and ignores the weight) adds
   disparity_weight * smooth-L1(aux['disparity'], batch['disparity']) over the known pixels
-  (parts `disp_l1`, `disp_epe`); a batch without `disparity` is refused at trace time.
+  (parts `disp_l1`, `disp_epe`); a batch without `disparity` is refused at trace time. With
+  `loss.photometric_weight > 0` the same variants add photometric_weight * `photometric_loss`
+  of that head's disparity (self-supervised: reads the images only).
   The Pseudo-LiDAR variants: `pseudo_lidar_loss` (their own disparity weight).
   """
   labels, mask = batch["label"], batch["mask"]
@@ -161,6 +259,11 @@ def sbevnet_loss(log_probs: jax.Array, aux: Mapping[str, jax.Array], batch: Mapp
     l1_disp, disp_parts = _disparity_parts(aux, batch, config, "loss.disparity_weight", w_disp)
     extra = w_disp * l1_disp
     parts.update(disp_parts)
+  w_photo = float(config.loss.get("photometric_weight", 0.0))
+  if w_photo > 0 and config.model.variant != "ipm_unet":
+    photo, photo_parts = _photometric_parts(aux, batch, config)
+    extra = extra + w_photo * photo
+    parts.update(photo_parts)
   if config.model.variant != "cmd":
     return ce + extra, parts
   for key in ("log_probs_ipm", "bev_ipm_feats", "bev_stereo"):

@@ -202,3 +202,30 @@ def conv3x3_at(x, kernel, nbr):
   flat = jnp.concatenate([x, jnp.zeros((b, 1, c), x.dtype)], axis=1)
   patches = flat[:, jnp.asarray(nbr)].reshape(b, nbr.shape[0], 9 * c)
   return patches @ kernel.reshape(9 * c, o).astype(x.dtype)
+
+
+def warp_by_disparity(right, disparity):
+  """The right image seen from the left camera through a left-view disparity map.
+
+  `warped[b, v, u] = right[b, v, u - disparity[b, v, u]]`, linear along the row (rectified
+  images: a match lies on the same row), differentiable in both arguments.
+
+  Args:
+    right: [B, H, W, C] image.
+    disparity: float [B, H, W] px, in the left image's frame (column u of the left image
+      matches column u - d of the right one).
+  Returns:
+    (warped [B, H, W, C] float32, valid bool [B, H, W]: the source column lies inside the
+    right image, 0 <= u - d <= W - 1; elsewhere warped repeats the border column).
+  """
+  w = right.shape[2]
+  x = jnp.arange(w, dtype=jnp.float32)[None, None, :] - disparity.astype(jnp.float32)
+  x0 = jnp.floor(x)
+  frac = (x - x0)[..., None]
+  i0 = jnp.clip(x0, 0, w - 1).astype(jnp.int32)[..., None]
+  i1 = jnp.clip(x0 + 1, 0, w - 1).astype(jnp.int32)[..., None]
+  src = right.astype(jnp.float32)
+  g0 = jnp.take_along_axis(src, i0, axis=2)
+  g1 = jnp.take_along_axis(src, i1, axis=2)
+  valid = (x >= 0) & (x <= w - 1)
+  return g0 + (g1 - g0) * frac, valid

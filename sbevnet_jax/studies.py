@@ -80,7 +80,8 @@ def _variant(v: str, **more) -> dict:
 # The rendering and training levers of the embedded default (configs/synthetic.py; a test
 # checks they agree): a 0.8 m baseline and the disparity loss on the cost volume.
 DEFAULT_LEVERS = dict(tx=0.8, max_disp=32, width=192, epochs=3, exact=False,
-                      disparity_weight=1.0, texture=1.0, pitch_jitter=0.0)
+                      disparity_weight=1.0, photometric_weight=0.0, texture=1.0,
+                      pitch_jitter=0.0)
 
 
 def levers(variant: str = "stereo", **changes) -> dict:
@@ -110,6 +111,8 @@ def levers(variant: str = "stereo", **changes) -> dict:
           "geometry.cy": height / 2, "optim.num_epochs": int(v["epochs"]),
           "model.exact_geometry": bool(v["exact"]),
           "loss.disparity_weight": float(v["disparity_weight"]),
+          **({"loss.photometric_weight": float(v["photometric_weight"])}
+             if v["photometric_weight"] else {}),
           "data.synthetic.texture": float(v["texture"]),
           "data.synthetic.pitch_jitter": float(v["pitch_jitter"]),
           "data.synthetic.height_jitter": 0.1 if v["pitch_jitter"] else 0.0,
@@ -135,6 +138,18 @@ PARALLAX = (
 )
 
 
+# Depth signals of the stereo branch at the default rig (0.8 m): none (the paper), the
+# self-supervised photometric loss, the ground-truth disparity loss (the default).
+DEPTH_SIGNALS = {"no depth loss": dict(disparity_weight=0.0),
+                 "photometric loss": dict(disparity_weight=0.0, photometric_weight=1.0),
+                 "disparity loss": dict()}
+SELF_SUPERVISED = tuple(
+    Row(f"{v} ({name})", levers(v, **signal)) for v in ("stereo", "full")
+    for name, signal in DEPTH_SIGNALS.items()) + tuple(
+    Row(f"stereo ({name}, texture x2)", levers(texture=2.0, **signal))
+    for name, signal in DEPTH_SIGNALS.items() if name != "disparity loss")
+
+
 STUDIES: dict[str, tuple[Row, ...]] = {
     "ablation": tuple(Row(v, _variant(v)) for v in ABLATION_VARIANTS),
     # Below 100% the authors' collapse check (after every epoch) is off: at 10% an epoch is 20
@@ -155,6 +170,7 @@ STUDIES: dict[str, tuple[Row, ...]] = {
               Row("cmd, no disparity loss", _variant("cmd", **{"loss.disparity_weight": 0.0}),
                   kind="probe")),
     "parallax": PARALLAX,
+    "self_supervised": SELF_SUPERVISED,
 }
 
 # The paper's numbers (percent): CARLA (Table 1) and KITTI (Table 2), disparity probe 3-px
@@ -215,11 +231,31 @@ def _drop(d: dict, path: str) -> None:
   d.pop(leaf, None)
 
 
+# Optional features: while the switch has its off value, the switch and its options change
+# nothing and are left out of the hash (so a new optional feature renames no existing run).
+_OPTIONAL = {"loss.photometric_weight": (0.0, ("loss.photometric_ssim",
+                                               "loss.photometric_automask",
+                                               "loss.smoothness_weight"))}
+
+
+def _get_path(d: dict, path: str, default=None):
+  for p in path.split("."):
+    if not isinstance(d, dict) or p not in d:
+      return default
+    d = d[p]
+  return d
+
+
 def config_hash(config: ml_collections.ConfigDict) -> str:
-  """12 hex digits of sha1 over the config without seed and the `_NEUTRAL` fields."""
+  """12 hex digits of sha1 over the config without seed, the `_NEUTRAL` fields and the
+  `_OPTIONAL` features that are off."""
   d = json.loads(config.to_json())
   for path in _NEUTRAL:
     _drop(d, path)
+  for switch, (off, options) in _OPTIONAL.items():
+    if _get_path(d, switch, off) == off:
+      for path in (switch,) + options:
+        _drop(d, path)
   return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 

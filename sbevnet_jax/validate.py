@@ -151,6 +151,9 @@ def _check_training(p: _Problems, config: Any) -> None:
   p.number("optim.b2", lo=0, hi=1, hi_open=True)
   p.number("optim.grad_clip", lo=0, what="0 = off")
   p.number("train_fraction", lo=0, hi=1, lo_open=True)
+  for f in ("disparity_weight", "photometric_weight", "smoothness_weight"):
+    p.number(f"loss.{f}", lo=0, what="0 = off")
+  p.number("loss.photometric_ssim", lo=0, hi=1, what="the SSIM share of the photometric error")
   for f in ("log_every", "checkpoint_every", "keep_checkpoints", "eval_every_epochs"):
     p.number(f"train.{f}", lo=1, integer=True)
   p.number("train.collapse_samples", lo=1, integer=True)

@@ -76,7 +76,7 @@ class ModelSpec:
   cmd_k: int = 32
   dtype: str = "float32"
   exact_geometry: bool = False   # True: tables follow the documented geometry (docs/geometry.md)
-  disparity_head: bool = False      # loss.disparity_weight > 0: `disparity_head` on the volume
+  disparity_head: bool = False      # loss.disparity_weight or photometric_weight > 0: the head
   camera_height: float = 1.5        # pseudo_lidar_*: camera above the ground (m), for lifting
   pl_height_edges: Sequence[float] = (-1.0, 0.2, 1.0, 2.0, 4.0, 30.0)  # pseudo_lidar_*: bins (m)
 
@@ -142,8 +142,10 @@ def spec_from_config(config) -> ModelSpec:
       unet_widths=tuple(int(v) for v in m.unet_widths), head_res_blocks=int(m.head_res_blocks),
       cmd_k=int(m.cmd_k), dtype=str(m.dtype),
       exact_geometry=bool(m.get("exact_geometry", False)))
-  if (float(config.get("loss", {}).get("disparity_weight", 0.0)) > 0 and spec.uses_stereo
-      and not spec.is_pseudo_lidar):
+  lw = config.get("loss", {})
+  depth_loss = (float(lw.get("disparity_weight", 0.0)) > 0
+                or float(lw.get("photometric_weight", 0.0)) > 0)
+  if depth_loss and spec.uses_stereo and not spec.is_pseudo_lidar:
     spec = dataclasses.replace(spec, disparity_head=True)
   if spec.is_pseudo_lidar:
     spec = dataclasses.replace(spec, camera_height=float(g.camera_height), pl_height_edges=tuple(
