@@ -47,7 +47,7 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-from sbevnet_jax import config_lib, errors
+from sbevnet_jax import config_lib, errors, fileio
 
 CONFIG_FILE = config_lib.RUN_CONFIG_FILE
 CKPT_SUBDIR = "checkpoints"
@@ -71,13 +71,8 @@ def checkpoint_dir(run_dir: str) -> str:
 
 def save_config(run_dir: str, config: ml_collections.ConfigDict) -> str:
   """Writes `run_dir/config.json` atomically (temp file + rename) and returns its path."""
-  os.makedirs(run_dir, exist_ok=True)
-  path = os.path.join(run_dir, CONFIG_FILE)
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    f.write(config.to_json(indent=2, sort_keys=True))
-  os.replace(tmp, path)
-  return path
+  return fileio.atomic_write(os.path.join(run_dir, CONFIG_FILE),
+                             config.to_json(indent=2, sort_keys=True))
 
 
 def load_config(run_dir: str) -> ml_collections.ConfigDict:

@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 from absl import flags
 
-from sbevnet_jax import checkpoints, cli, errors, geometry, inference, models, xla_flags
+from sbevnet_jax import (checkpoints, cli, errors, fileio, geometry, inference, models,
+                         xla_flags)
 
 FORMAT = "sbevnet-jax exported predict function"
 FORMAT_VERSION = 1
@@ -180,12 +181,8 @@ def write(exported: jax.export.Exported, meta: dict, out: str) -> tuple[str, str
   os.makedirs(folder, exist_ok=True)
   data = exported.serialize()
   json_path = sidecar_path(out)
-  for path, payload, mode in ((out, data, "wb"),
-                              (json_path, json.dumps(meta, indent=2) + "\n", "w")):
-    tmp = path + ".tmp"
-    with open(tmp, mode) as f:
-      f.write(payload)
-    os.replace(tmp, path)
+  fileio.atomic_write(out, bytes(data))
+  fileio.atomic_write(json_path, json.dumps(meta, indent=2) + "\n")
   return out, json_path
 
 

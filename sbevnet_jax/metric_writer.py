@@ -15,6 +15,8 @@ from typing import Any, Mapping
 import numpy as np
 from tensorboardX import SummaryWriter
 
+from sbevnet_jax import fileio
+
 
 def _flat_hparams(config: Any) -> dict:
   """Config -> {'optim.lr': 0.001, ...} of scalars and strings (tuples as text)."""
@@ -65,10 +67,7 @@ class MetricWriter:
           continue
         if rec.get("step", 0) <= step:
           keep.append(line if line.endswith("\n") else line + "\n")
-    tmp = self.path + ".tmp"                 # atomic: a kill here loses no record
-    with open(tmp, "w") as f:
-      f.writelines(keep)
-    os.replace(tmp, self.path)
+    fileio.atomic_write(self.path, "".join(keep))   # a kill here loses no record
 
   def scalars(self, step: int, values: Mapping[str, float]) -> None:
     if not self.enabled:

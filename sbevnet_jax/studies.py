@@ -47,7 +47,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import ml_collections  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sbevnet_jax import (checkpoints, errors, eval_lib, metrics, probe,  # noqa: E402
+from sbevnet_jax import (checkpoints, errors, eval_lib, fileio, metrics, probe,  # noqa: E402
                          train_lib, validate)
 from sbevnet_jax.data import pipeline  # noqa: E402
 
@@ -686,12 +686,7 @@ def _skeleton(plan: Plan, results: Mapping) -> dict:
 
 
 def _save(plan: Plan, results: Mapping) -> None:
-  os.makedirs(plan.out_dir, exist_ok=True)
-  path = os.path.join(plan.out_dir, RESULTS_FILE)
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(results, f, indent=1, sort_keys=False)
-  os.replace(tmp, path)
+  fileio.atomic_write_json(os.path.join(plan.out_dir, RESULTS_FILE), results, indent=1)
 
 
 def finalize(plan: Plan, results: dict, *, log=print) -> dict:

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from sbevnet_jax import errors, geometry
+from sbevnet_jax import errors, fileio, geometry
 from sbevnet_jax.data.synthetic import render
 from sbevnet_jax.data.synthetic import scene as sc
 
@@ -276,24 +276,12 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
     json.dump(meta, fh, indent=1)
   index = {split: {key: [rel_path(split, key, i) for i in range(n)] for key in KEYS}
            for split, n in counts.items()}
-  with open(json_path + ".tmp", "w") as fh:
-    json.dump(index, fh)
-  os.replace(json_path + ".tmp", json_path)
+  fileio.atomic_write_json(json_path, index)
   return json_path
 
 
-class _NoBar:
-  def update(self, n):
-    pass
-
-  def close(self):
-    pass
-
-
 def _progress(total, enabled):
-  if not enabled:
-    return _NoBar()
-  return tqdm(total=total, desc="rendering", unit="sample", smoothing=0.1)
+  return tqdm(total=total, desc="rendering", unit="sample", smoothing=0.1, disable=not enabled)
 
 
 def ensure_dataset(config: Any) -> str:
