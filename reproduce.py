@@ -3,11 +3,13 @@
   python reproduce.py --config=configs/synthetic.py --study=ablation [--seeds=0,1,2]
                       [--variants=stereo,full] [--out=DIR] [--runs_root=DIR] [--dry_run]
                       [--max_runs=N] [--config.optim.num_epochs=6 ...]
+  python reproduce.py --report      # every study's tables from its results; docs/results.md
 
-Studies: ablation, data_amount, geometry, probe, parallax (see sbevnet_jax/studies.py and
-docs/studies.md). Run it again to continue: finished runs are skipped, an interrupted one
-resumes from its last checkpoint. Outputs: results.json, table.md and pictures in
---out (default results/<config.name>/<study>/).
+Studies: ablation, self_supervised, probe, parallax, data_amount, geometry (see
+sbevnet_jax/studies/ and docs/studies.md). Run it again to continue: finished runs are
+skipped, an interrupted one resumes from its last checkpoint. Outputs: results.json, table.md,
+claims.md and pictures in --out (default results/<config.name>/<study>/), every table headed
+by the training condition of its rows.
 """
 from sbevnet_jax import host_malloc
 
@@ -16,7 +18,10 @@ if __name__ == "__main__":           # run, not imported (tests import the modul
 
 from absl import app, flags  # noqa: E402
 
-from sbevnet_jax import cli, sharding, studies  # noqa: E402
+import os  # noqa: E402
+
+from sbevnet_jax import cli, fileio, sharding, studies  # noqa: E402
+from sbevnet_jax.studies import runner  # noqa: E402
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
@@ -24,6 +29,8 @@ _CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "base config file;
                             "overrides apply on top of it, and so do --config.X=... flags",
                             flag_values=FLAGS)
 flags.DEFINE_string("study", None, f"Which study: {', '.join(sorted(studies.STUDIES))}.", **_F)
+flags.DEFINE_boolean("report", False, "Rewrite every study's tables and pictures from its "
+                     "recorded results (nothing is trained) and write docs/results.md.", **_F)
 flags.DEFINE_list("seeds", ["0", "1", "2"], "Seeds of every row.", **_F)
 flags.DEFINE_list("variants", [], "Only these rows of the study (names as in its table; "
                   "default: all).", **_F)
@@ -34,12 +41,17 @@ flags.DEFINE_boolean("dry_run", False, "List what is done and what remains, with
                      "estimate, and exit.", **_F)
 flags.DEFINE_integer("max_runs", None, "Stop after this many new training runs.", **_F)
 flags.DEFINE_integer("probe_steps", 1000, "Training steps of each disparity probe.", **_F)
-flags.mark_flag_as_required("study", flag_values=FLAGS)
+REPORT_ORDER = ("ablation", "self_supervised", "probe", "parallax", "data_amount", "geometry")
+RESULTS_PAGE = "docs/results.md"
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
+  if FLAGS.report:
+    return write_report()
+  if not FLAGS.study:
+    raise app.UsageError("--study is required (or --report)")
   sharding.maybe_initialize_distributed()
   plan = studies.make_plan(_CONFIG.value, FLAGS.study, seeds=[int(s) for s in FLAGS.seeds],
                            variants=FLAGS.variants, runs_root=FLAGS.runs_root, out_dir=FLAGS.out)
@@ -50,6 +62,21 @@ def main(argv):
   with open(f"{plan.out_dir}/table.md") as f:
     print(f.read())
   print(studies.describe(plan, studies.load_results(plan.out_dir)))
+
+
+def write_report() -> None:
+  """Every study's outputs from its committed results, then the results page."""
+  pages = []
+  for study in REPORT_ORDER:
+    plan = studies.make_plan(_CONFIG.value, study, seeds=[int(s) for s in FLAGS.seeds],
+                             runs_root=FLAGS.runs_root)
+    if not os.path.exists(os.path.join(plan.out_dir, studies.RESULTS_FILE)):
+      print(f"{study}: no results in {plan.out_dir}; left out")
+      continue
+    pages.append((study, runner.rewrite_outputs(plan, log=print), plan.out_dir))
+    print(f"{study}: {plan.out_dir}/table.md")
+  fileio.atomic_write(RESULTS_PAGE, studies.results_page(pages, os.path.dirname(RESULTS_PAGE)))
+  print(f"wrote {RESULTS_PAGE}")
 
 
 if __name__ == "__main__":

@@ -277,10 +277,10 @@ def report(res: EvalResult) -> dict:
     return np.array([r["miou"]] + [r["iou"][n] for n in res.class_ids])
 
   if len(members) > 1:
-    vals = np.array([vec(rows[m]) for m in members])
-    out["seed_mean"] = dict(zip(keys, vals.mean(0).tolist()))
-    out["seed_std"] = dict(zip(keys, vals.std(0, ddof=1).tolist()))
-    out["ensemble_gain"] = dict(zip(keys, (vec(rows["ensemble"]) - vals.mean(0)).tolist()))
+    mean, std = metrics.seed_mean_std([vec(rows[m]) for m in members])
+    out["seed_mean"] = dict(zip(keys, mean.tolist()))
+    out["seed_std"] = dict(zip(keys, std.tolist()))
+    out["ensemble_gain"] = dict(zip(keys, (vec(rows["ensemble"]) - mean).tolist()))
   if res.controls:
     out["parallax_control"] = "right image replaced by the left one"
     out["stereo_gain"] = {n: stereo_gain(rows[n], rows[c]) for n, c in res.controls.items()}

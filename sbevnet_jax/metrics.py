@@ -192,3 +192,14 @@ def is_collapsed(pred_hist: np.ndarray, threshold: float = 0.85) -> tuple[bool, 
   hist = np.asarray(pred_hist, np.float64)
   frac = float(hist.max() / max(hist.sum(), 1.0))
   return frac > threshold, int(hist.argmax()), frac
+
+
+def seed_mean_std(values) -> tuple[np.ndarray, np.ndarray]:
+  """Mean and standard deviation over seeds (axis 0) of per-seed metric rows [n_seeds, ...]:
+  the sample deviation (ddof 1), 0 with a single seed (one run has no spread to estimate).
+  The one seed statistic of the project: the evaluator's report and the studies use it."""
+  vals = np.asarray(values, np.float64)
+  if vals.shape[0] == 0:
+    raise ValueError("seed_mean_std: no seeds")
+  std = vals.std(0, ddof=1) if vals.shape[0] > 1 else np.zeros(vals.shape[1:])
+  return vals.mean(0), std

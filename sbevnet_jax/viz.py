@@ -420,26 +420,145 @@ def save_gif(path: str, pictures: Sequence[np.ndarray], fps: float = 4.0) -> str
   return path
 
 
+def _distance_axes(fig, series) -> None:
+  """Two panels, mIoU within d and beyond d: one line per (label, d, within, beyond, band,
+  emphasis) in `series`; `band` (or None) holds the (within, beyond) spreads drawn around the
+  line; emphasis draws a thick solid line (an ensemble)."""
+  axes = fig.subplots(1, 2, sharey=True)
+  for k, (ax, title) in enumerate(((axes[0], "cells at most d from the camera"),
+                                   (axes[1], "cells more than d from the camera"))):
+    for label, d, within, beyond, band, emphasis in series:
+      y = np.array([np.nan if v is None else 100 * v for v in (within, beyond)[k]])
+      line = ax.plot(d, y, marker="o", lw=2.5 if emphasis else 1.2,
+                     ls="-" if emphasis else "--", label=label)[0]
+      if band is not None:
+        ax.fill_between(d, y - 100 * np.asarray(band[k]), y + 100 * np.asarray(band[k]),
+                        alpha=0.2, color=line.get_color())
+    ax.set_xlabel("d (m)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+  axes[0].set_ylabel("mIoU (%)")
+  axes[1].legend(fontsize=8)
+
+
 def plot_distance_curves(curves: Mapping[str, Mapping], path, *, title: str = "") -> None:
   """Writes a PNG: mIoU over cells within d (left) and beyond d (right), one line per model.
 
   Args:
-    curves: model name -> `eval_lib.distance_curves(...)` output ({'d', 'within', 'beyond'}).
+    curves: model name -> `metrics.distance_curves(...)` output ({'d', 'within', 'beyond'}).
   """
   fig = Figure(figsize=(10, 4))
-  axes = fig.subplots(1, 2, sharey=True)
-  for ax, side, label in ((axes[0], "within", "cells at most d from the camera"),
-                          (axes[1], "beyond", "cells more than d from the camera")):
-    for name, c in curves.items():
-      y = [np.nan if v is None else 100 * v for v in c[side]["miou"]]
-      ax.plot(c["d"], y, marker="o", lw=2.5 if name == "ensemble" else 1.2,
-              ls="-" if name == "ensemble" else "--", label=name)
-    ax.set_xlabel("d (m)")
-    ax.set_title(label)
-    ax.grid(alpha=0.3)
-  axes[0].set_ylabel("mIoU (%)")
-  axes[1].legend(fontsize=8)
+  _distance_axes(fig, [(name, c["d"], c["within"]["miou"], c["beyond"]["miou"], None,
+                        name == "ensemble") for name, c in curves.items()])
   if title:
     fig.suptitle(title)
   fig.tight_layout()
   fig.savefig(str(path), dpi=100)
+
+
+# ----------------------------------------------------------------------------- study plots
+# Inputs are a study's results.json (`sbevnet_jax.studies`): rows with per-seed records, the
+# seed mean / std and the ensemble; metrics are fractions.
+
+
+def _done_rows(results: Mapping) -> list:
+  return [r for r in results["rows"] if r.get("mean") and "miou" in r["mean"]]
+
+
+def plot_study_rows(results: Mapping, path, paper: Mapping = {}, title: str | None = None
+                    ) -> bool:
+  """mIoU per row (seed mean ± std as bars, one dot per seed), the ensembles (stars) and the
+  paper's CARLA / KITTI mIoU of rows named as in `paper`. False when no row has a result."""
+  rows = _done_rows(results)
+  if not rows:
+    return False
+  fig = Figure(figsize=(max(6, 1.1 * len(rows) + 2), 4.2))
+  ax = fig.subplots()
+  x = np.arange(len(rows))
+  ax.bar(x, [100 * r["mean"]["miou"] for r in rows], yerr=[100 * r["std"]["miou"] for r in rows],
+         capsize=4, color="#6a9fd4", label="ours: seed mean ± std")
+  first_ensemble = True
+  for i, r in enumerate(rows):
+    vals = [100 * s["miou"] for s in r["seeds"].values() if "miou" in s]
+    ax.scatter(np.full(len(vals), i) + np.linspace(-0.15, 0.15, len(vals)), vals, s=12,
+               color="#1b3b6f", zorder=3)
+    if r.get("ensemble"):
+      ax.scatter([i], [100 * r["ensemble"]["miou"]], marker="*", s=120, color="#e08a1e",
+                 zorder=4, label="ours: ensemble" if first_ensemble else None)
+      first_ensemble = False
+  for key, marker, color in (("carla", "D", "#c0392b"), ("kitti", "s", "#27ae60")):
+    pts = [(i, paper.get(r["name"], {}).get(key, {}).get("miou")) for i, r in enumerate(rows)]
+    pts = [(i, v) for i, v in pts if v is not None]
+    if pts:
+      ax.scatter(*zip(*pts), marker=marker, color=color, zorder=5, label=f"paper, {key.upper()}")
+  ax.set_xticks(x, [r["name"] for r in rows], rotation=25, ha="right")
+  ax.set_ylabel("mIoU (%)")
+  counts = sorted({sum(1 for v in r["seeds"].values() if "miou" in v) for r in rows})
+  n = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+  ax.set_title(title or f"{results['study']}: synthetic test town, {n} "
+               f"seed{'s' if counts[-1] > 1 else ''} per row")
+  ax.legend(fontsize=8, loc="best")
+  ax.grid(axis="y", alpha=0.3)
+  fig.tight_layout()
+  fig.savefig(str(path), dpi=120)
+  return True
+
+
+def plot_study_distance(results: Mapping, path, names: Sequence[str] = ("stereo", "full")
+                        ) -> bool:
+  """IoU within / beyond d of the rows in `names`: seed mean (band: ± std) and ensembles."""
+  rows = {r["name"]: r for r in _done_rows(results)}
+  series = []
+  for name in (n for n in names if n in rows):
+    r = rows[name]
+    curves = [s["distance"] for s in r["seeds"].values() if "distance" in s]
+    if not curves:
+      continue
+    stat = []
+    for side in ("within", "beyond"):
+      vals = np.array([[np.nan if v is None else v for v in c[side]] for c in curves], float)
+      stat.append((np.nanmean(vals, 0), np.nanstd(vals, 0, ddof=1) if len(vals) > 1
+                   else np.zeros(vals.shape[1])))
+    series.append((f"{name} ({len(curves)} seed{'s' if len(curves) > 1 else ''})",
+                   curves[0]["d"], list(stat[0][0]), list(stat[1][0]),
+                   (stat[0][1], stat[1][1]), False))
+    ens = r.get("ensemble")
+    if ens and "distance" in ens:
+      series.append((f"{name} ensemble", ens["distance"]["d"], ens["distance"]["within"],
+                     ens["distance"]["beyond"], None, True))
+  if not series:
+    return False
+  fig = Figure(figsize=(10, 3.8))
+  _distance_axes(fig, series)
+  fig.tight_layout()
+  fig.savefig(str(path), dpi=120)
+  return True
+
+
+def plot_data_amount(results: Mapping, path) -> bool:
+  """mIoU against the fraction of the training data used (seed mean ± std, seeds as dots),
+  with the paper's CARLA points (10%, 100%)."""
+  pts = sorted(((r["overrides"].get("train_fraction", 1.0), r) for r in _done_rows(results)),
+               key=lambda p: p[0])
+  if not pts:
+    return False
+  fig = Figure(figsize=(6, 4))
+  ax = fig.subplots()
+  f = [100 * p[0] for p in pts]
+  ax.errorbar(f, [100 * p[1]["mean"]["miou"] for p in pts],
+              yerr=[100 * p[1]["std"]["miou"] for p in pts], marker="o", capsize=4,
+              label="ours: seed mean ± std")
+  for x, (_, r) in zip(f, pts):
+    vals = [100 * v["miou"] for v in r["seeds"].values() if "miou" in v]
+    ax.scatter([x] * len(vals), vals, s=10, color="#1b3b6f")
+  ax.scatter([10, 100], [26.10, 44.36], marker="D", color="#c0392b", zorder=5,
+             label="paper, CARLA (10%, 100%)")
+  ax.set_xscale("log")
+  ax.set_xticks(f, [f"{v:g}%" for v in f])
+  ax.set_xlabel("training data used")
+  ax.set_ylabel("mIoU (%)")
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(str(path), dpi=120)
+  return True

@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 
 from sbevnet_jax import checkpoints, config_lib, studies, train_lib
+from sbevnet_jax.studies import runner
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
+COND = {"common": {"geometry.tx": {"ours": 0.8, "paper": 0.2}}, "rows": {}}
 
 
 def smoke_config(tmp):
@@ -69,7 +71,8 @@ def test_summaries_and_table_against_hand_values():
       {"name": "stereo", "seeds": seeds, "mean": mean, "std": std, "ensemble": None},
       {"name": "full", "seeds": seeds, "mean": {"miou": 0.5, "iou": dict.fromkeys(CLASSES, .5)},
        "std": std, "ensemble": None}], "paper": {"stereo": studies.PAPER["stereo"],
-                                                 "full": studies.PAPER["full"]}}
+                                                 "full": studies.PAPER["full"]},
+         "condition": COND}
   table = studies.markdown_table(res)
   full_line = next(line for line in table.splitlines() if line.startswith("| full |"))
   # ours: +20.00 over stereo; the paper's CARLA: 44.36 - 36.10 = +8.26; KITTI +1.35
@@ -181,7 +184,7 @@ def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
   # a stale record of this row (another config) gives way to the other study's record
   stale = studies.load_results(out_dir)
   stale["rows"][0]["seeds"]["0"].update(config_hash="stale", miou=0.5)
-  studies._save(p3, stale)
+  runner._save(p3, stale)
   res = studies.execute(p3, log=log.append)
   assert res["rows"][0]["seeds"]["0"]["miou"] == ref["0"]["miou"]
 
@@ -194,15 +197,15 @@ def test_ensemble_over_the_seeds_whose_runs_are_here(study, tmp_path):
   row["seeds"]["2"] = dict(row["seeds"]["0"], run_dir=str(tmp_path / "gone"), miou=0.9)
   p2 = studies.Plan(plan.study, plan.rows, plan.seeds, plan.base, plan.runs_root,
                     str(tmp_path / "o"))
-  studies._ensemble(p2, row, print)           # seeds 0,1 here, 2 gone: the recorded one stays
+  runner._ensemble(p2, row, print)           # seeds 0,1 here, 2 gone: the recorded one stays
   assert row["ensemble"] == kept
   row["ensemble"] = dict(kept, seeds=["0", "7"])   # it averaged a seed no longer recorded:
-  studies._ensemble(p2, row, print)                 # dropped, and the two seeds here evaluated
+  runner._ensemble(p2, row, print)                 # dropped, and the two seeds here evaluated
   ens = row["ensemble"]
   assert ens["seeds"] == ["0", "1"] and ens["miou"] == pytest.approx(orig) != 0.123
   assert ens["gain_over_mean"] == pytest.approx(
       ens["miou"] - np.mean([row["seeds"][s]["miou"] for s in ("0", "1")]))
-  line = next(x for x in studies.markdown_table({"rows": [row]}).splitlines()
+  line = next(x for x in studies.markdown_table({"rows": [row], "condition": COND}).splitlines()
               if "ensemble" in x)
   assert line.startswith("| stereo ensemble (seeds 0,1) | 2 |")
 
@@ -244,7 +247,7 @@ def test_claims_verdicts_from_seed_spreads():
     return r
   res = {"study": "ablation", "rows": [
       row("stereo", [0.30, 0.31, 0.29]), row("stereo+rgb_ipm", [0.30, 0.33, 0.28]),
-      row("full", [0.40, 0.41, 0.39], ens={"gain_over_mean": 0.03})]}
+      row("full", [0.40, 0.41, 0.39], ens={"gain_over_mean": 0.03})], "condition": COND}
   got = {c["claim"]: c for c in studies.claims(res)}
   assert got["full above stereo only"]["verdict"] == "supports"
   assert got["full above stereo only"]["ours"]["diff"] == pytest.approx(0.10)
@@ -288,7 +291,7 @@ def test_table_shows_spreads_only_for_several_seeds_and_paper_columns_only_for_p
     return {"name": name, "ensemble": None, "seeds": {
         str(i): {"miou": v, "iou": dict.fromkeys(CLASSES, v)} for i, v in enumerate(vals)}}
   res = {"study": "ablation", "rows": [row("stereo", [0.30]), row("full", [0.40, 0.42])],
-         "paper": {k: studies.PAPER[k] for k in ("stereo", "full")}}
+         "paper": {k: studies.PAPER[k] for k in ("stereo", "full")}, "condition": COND}
   for r in res["rows"]:
     r["mean"], r["std"] = studies.summarise(r["seeds"])
   lines = studies.markdown_table(res).splitlines()
@@ -298,13 +301,72 @@ def test_table_shows_spreads_only_for_several_seeds_and_paper_columns_only_for_p
   assert "41.00 ± 1.41" in full and "44.36" in full               # seeds' std; the paper's row
   res["rows"] = [dict(r, name=f"{r['name']}, a lever") for r in res["rows"]]
   res["paper"] = {}
-  table = studies.markdown_table(res)
-  assert "paper CARLA" not in table and "| Δ vs stereo |" in table.splitlines()[0]
-  assert all(line.count("|") == table.splitlines()[0].count("|")
-             for line in table.splitlines()[:4])
+  table = [ln for ln in studies.markdown_table(res).splitlines() if ln.startswith("|")]
+  assert "paper CARLA" not in "\n".join(table) and "| Δ vs stereo |" in table[0]
+  assert all(line.count("|") == table[0].count("|") for line in table[:4])
   res["rows"] = [row("stereo", [0.30]), row("full", [0.40])]
   claim = next(line for line in studies.claims_table(res).splitlines()
                if line.startswith("| full above stereo only"))
   assert "+10.00 |" in claim and "±" not in claim and "cannot resolve" in claim
   one = studies.compare(res["rows"][0], row("full", [0.40, 0.42]))
   assert one["se"] is None and one["verdict"] == "unresolved" and one["n"] == [1, 2]
+
+
+def test_every_committed_table_and_claims_file_is_headed_by_its_training_condition():
+  root = os.path.join(ROOT, "results", "synthetic")
+  for study in sorted(os.listdir(root)):
+    res = studies.load_results(os.path.join(root, study))
+    cond = res.get("condition", {}).get("common", {})
+    assert cond, f"{study}/results.json records no training condition"
+    for name in ("table.md", "claims.md"):
+      path = os.path.join(root, study, name)
+      if os.path.exists(path):
+        head = open(path).read().split("\n\n", 1)[0]
+        assert head.startswith("**Training condition.**"), path
+        assert head == studies.report.condition_text(res["condition"]), path
+    # the base config the runner recorded agrees with the condition it states
+    c = res["config"]
+    assert cond.get("geometry.tx", {}).get("ours", 0.2) == c["geometry"]["tx"]
+    assert cond.get("loss.disparity_weight", {}).get("ours", 0.0) == \
+        c["loss"]["disparity_weight"]
+
+
+def test_training_condition_names_what_differs_from_the_paper_and_each_rows_changes():
+  base = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
+  cond = studies.training_condition(base)
+  assert cond["geometry.tx"] == {"ours": 0.8, "paper": 0.2}
+  assert cond["loss.disparity_weight"] == {"ours": 1.0, "paper": 0.0}
+  assert cond["optim.num_epochs"]["ours"] == 3 and cond["image"]["ours"] == "192x112"
+  assert cond["data.dataset_json"]["ours"].startswith("synthetic towns (600 train")
+  assert cond["model"]["ours"].startswith("reduced")
+  assert "loss.photometric_weight" not in cond and "optim.batch_size" not in cond
+  carla = config_lib.load_config(os.path.join(ROOT, "configs/carla.py"))
+  assert set(studies.training_condition(carla)) == {"data.dataset_json"}   # PAPER_SETUP agrees
+  rows = {r.name: studies.apply_overrides(base, r.overrides)
+          for r in studies.STUDIES["self_supervised"]}
+  common, per_row = studies.report.study_condition(base, rows)
+  assert common == cond
+  assert per_row["stereo (disparity loss)"] == {}
+  assert per_row["stereo (photometric loss)"] == {"loss.disparity_weight": 0.0,
+                                                  "loss.photometric_weight": 1.0}
+  with pytest.raises(ValueError, match="no training condition"):
+    studies.markdown_table({"study": "x", "rows": []})
+
+
+def test_report_rewrites_outputs_from_results_alone(tmp_path, monkeypatch):
+  import shutil
+  out = tmp_path / "results" / "synthetic"
+  shutil.copytree(os.path.join(ROOT, "results", "synthetic", "ablation"), out / "ablation")
+  base = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
+  plan = studies.make_plan(base, "ablation", seeds=[0, 1, 2], out_dir=str(out / "ablation"),
+                           runs_root=str(tmp_path / "runs"))
+  monkeypatch.setattr(runner, "train_run", lambda *a: pytest.fail("trained"))
+  monkeypatch.setattr(runner, "evaluate_run", lambda *a: pytest.fail("evaluated"))
+  res = runner.rewrite_outputs(plan, log=lambda _: None)
+  committed = studies.load_results(os.path.join(ROOT, "results", "synthetic", "ablation"))
+  assert [r["mean"] for r in res["rows"]] == [r["mean"] for r in committed["rows"]]
+  assert open(out / "ablation" / "table.md").read() == open(
+      os.path.join(ROOT, "results", "synthetic", "ablation", "table.md")).read()
+  page = studies.results_page([("ablation", res, str(out / "ablation"))], str(tmp_path))
+  assert "## The paper's ablation" in page and "**Training condition.**" in page
+  assert "](results/synthetic/ablation/ablation.png)" in page

@@ -1,0 +1,21 @@
+"""The paper's comparisons as resumable studies (`reproduce.py`): one module per job.
+
+  rows      the studies' rows (`STUDIES`), the levers of the parallax study, the paper's numbers
+  identity  run identity: a row's config -> its hash and run directory (runs are shared)
+  runner    the plan, training / evaluating / probing what is not done, seed ensembles, the
+            dry run (`describe`)
+  stats     seed statistics and the comparison of two rows (difference, SE, verdict)
+  report    the tables, the claims, the training condition, and the files they go to
+The pictures are drawn by `sbevnet_jax.viz` (`plot_study_rows`, `plot_study_distance`,
+`plot_data_amount`). docs/studies.md describes the studies and how to run them.
+"""
+from sbevnet_jax.studies.identity import (apply_overrides, config_hash, run_dir, uses_stereo,
+                                          with_seed)
+from sbevnet_jax.studies.report import (PLOTS, RESULTS_FILE, claims, claims_table,
+                                        markdown_table, results_page, training_condition,
+                                        write_outputs)
+from sbevnet_jax.studies.rows import (ABLATION_VARIANTS, DEFAULT_LEVERS, DEPTH_SIGNALS, PAPER,
+                                      PAPER_SETUP, STUDIES, Row, levers)
+from sbevnet_jax.studies.runner import (Plan, Task, describe, execute, finalize, load_results,
+                                        make_plan, status, tasks)
+from sbevnet_jax.studies.stats import compare, summarise

@@ -1,0 +1,455 @@
+"""The studies' report: the paper-style tables, the paper's claims with our verdicts, the
+training condition every table is headed by, and the files they are written to."""
+from __future__ import annotations
+
+import math
+import os
+from typing import Any, Mapping
+
+import numpy as np
+
+from sbevnet_jax import config_lib, fileio, metrics, viz
+from sbevnet_jax.studies.rows import PAPER, PAPER_SETUP
+from sbevnet_jax.studies.stats import compare
+
+CLASSES = metrics.NAMED_ORDER
+RESULTS_FILE = "results.json"
+
+
+def row_entry(results: Mapping, name: str) -> dict:
+  """The results.json row called `name` ({} when absent)."""
+  for r in results.get("rows", []):
+    if r["name"] == name:
+      return r
+  return {}
+
+
+def _pct(x) -> str:
+  return "–" if x is None else f"{100 * x:.2f}"
+
+
+def _pm(mean, std, key=None, n: int = 2) -> str:
+  """mean ± std in percent; the bare value for one seed (a spread of one run is not 0)."""
+  if mean is None:
+    return "–"
+  m = mean["miou"] if key is None else mean["iou"].get(key)
+  s = std["miou"] if key is None else std["iou"].get(key)
+  return f"{100 * m:.2f}" if n < 2 else f"{100 * m:.2f} ± {100 * s:.2f}"
+
+
+# ----------------------------------------------------------------------------- condition
+
+_WIDTHS = ("backbone_widths", "backbone_blocks", "spp_channels", "lastconv_channels",
+           "feat_channels", "refine_channels", "refine_blocks", "bev_channels", "unet_widths",
+           "head_res_blocks")
+_LABELS = {"data.dataset_json": "data", "geometry.tx": "stereo baseline (m)",
+           "image": "image size", "geometry.max_disp": "disparity range (px)",
+           "geometry.n_hmap": "BEV cells per side", "loss.disparity_weight":
+           "ground-truth disparity loss weight", "loss.photometric_weight":
+           "photometric loss weight", "optim.num_epochs": "epochs",
+           "optim.batch_size": "batch size", "model": "widths",
+           "model.exact_geometry": "exact geometry", "train_fraction": "training data used"}
+
+
+def _at(d: Mapping, path: str, default: Any = None) -> Any:
+  for p in path.split("."):
+    if not isinstance(d, Mapping) or p not in d:
+      return default
+    d = d[p]
+  return d
+
+
+def _data_text(c: Mapping) -> str:
+  syn = _at(c, "data.synthetic") or {}
+  if not syn:
+    return str(_at(c, "data.dataset_json", ""))
+  extras = [f"texture x{syn['texture']:g}"] if syn.get("texture", 1.0) != 1.0 else []
+  if syn.get("pitch_jitter"):
+    extras.append(f"pitch jitter {syn['pitch_jitter']:g} rad")
+  return (f"synthetic towns ({syn.get('num_train')} train / {syn.get('num_test')} test samples"
+          + "".join(f", {e}" for e in extras) + ")")
+
+
+def _widths_text(m: Mapping) -> str:
+  ref = config_lib.base_config().model
+  if all(list(_as_tuple(m.get(k))) == list(_as_tuple(ref[k])) for k in _WIDTHS):
+    return "the reference's"
+  return (f"reduced (backbone {tuple(m['backbone_widths'])}, BEV {m['bev_channels']} channels, "
+          f"U-Net {tuple(m['unet_widths'])})")
+
+
+def _as_tuple(v) -> tuple:
+  return tuple(v) if isinstance(v, (list, tuple)) else (v,)
+
+
+def _readable(config: Any) -> tuple[dict, dict]:
+  """(ours, the paper's) readable values of every `_LABELS` field of a training config."""
+  c = config.to_dict() if hasattr(config, "to_dict") else dict(config)
+  ours = {"data.dataset_json": _data_text(c),
+          "image": f"{_at(c, 'geometry.image_w')}x{_at(c, 'geometry.image_h')}",
+          "model": _widths_text(c.get("model", {}))}
+  paper = {"data.dataset_json": PAPER_SETUP["data.dataset_json"],
+           "image": f"{PAPER_SETUP['geometry.image_w']}x{PAPER_SETUP['geometry.image_h']}",
+           "model": "the reference's"}
+  for path in ("geometry.tx", "geometry.max_disp", "geometry.n_hmap", "loss.disparity_weight",
+               "loss.photometric_weight", "optim.num_epochs", "optim.batch_size",
+               "model.exact_geometry", "train_fraction"):
+    ours[path], paper[path] = _at(c, path, PAPER_SETUP[path]), PAPER_SETUP[path]
+  return ours, paper
+
+
+def training_condition(config: Any) -> dict:
+  """Where a training config differs from the paper's CARLA setup (`PAPER_SETUP`): field ->
+  {'ours', 'paper'} (readable values), in a fixed order. `config`: a ConfigDict or its dict."""
+  ours, paper = _readable(config)
+  return {k: {"ours": ours[k], "paper": paper[k]} for k in _LABELS if ours[k] != paper[k]}
+
+
+def study_condition(base: Any, row_configs: Mapping[str, Any]) -> tuple[dict, dict[str, dict]]:
+  """(`training_condition` of the study's base config, row name -> {field: value} where that
+  row's training config differs from the base) over a study's rows (name -> config)."""
+  ref, _ = _readable(base)
+  rows = {}
+  for name, c in row_configs.items():
+    ours, _ = _readable(c)
+    rows[name] = {k: ours[k] for k in _LABELS if ours[k] != ref[k]}
+  return training_condition(base), rows
+
+
+def _fmt(v: Any) -> str:
+  if isinstance(v, bool):
+    return "on" if v else "off"
+  return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def condition_text(condition: Mapping) -> str:
+  """One paragraph: the training condition of a results file (`results['condition']`)."""
+  common = condition.get("common", {})
+  parts = [f"{_LABELS[k]} {_fmt(v['ours'])} (paper: {_fmt(v['paper'])})"
+           for k, v in common.items()]
+  text = ("**Training condition.** Every row is the study's base config except where its "
+          "name (and the list below) says otherwise; the base differs from the paper's CARLA "
+          "setup in: " + ("; ".join(parts) if parts else "nothing") + ".")
+  rows = {n: d for n, d in condition.get("rows", {}).items() if d}
+  if rows:
+    text += " Rows that differ from the base: " + "; ".join(
+        f"*{n}*: " + ", ".join(f"{_LABELS[k]} {_fmt(v)}" for k, v in d.items())
+        for n, d in rows.items()) + "."
+  return text
+
+
+def _with_condition(results: Mapping, body: str) -> str:
+  if not results.get("condition"):
+    raise ValueError(f"results of study {results.get('study')!r} carry no training condition "
+                     "(the runner writes it: python reproduce.py --study=NAME)")
+  return condition_text(results["condition"]) + "\n\n" + body
+
+
+def markdown_table(results: Mapping) -> str:
+  """The paper-style table, headed by the training condition (`condition_text`): mean ± std
+  over seeds (percent), ensembles, stereo gain, and the paper's CARLA / KITTI mIoU with each
+  row's difference to stereo-only, ours and theirs."""
+  return _with_condition(results, _table(results))
+
+
+def _without(cells: list, cut: slice) -> list:
+  del cells[cut]
+  return cells
+
+
+def _probe_cell(p: Mapping | None) -> str:
+  if not p:
+    return "–"
+  return f"{p['mean']:.2f}" if p["n"] < 2 else f"{p['mean']:.2f} ± {p['std']:.2f} ({p['n']})"
+
+
+def _table(results: Mapping) -> str:
+  rows = results["rows"]
+  if any("bad3_pct" in r.get("mean", {}) or {} for r in rows if r.get("mean")):
+    return _probe_table(results)
+  base = next((r for r in rows if r["name"] == "stereo" and r.get("mean")), None)
+  head = ("| row | seeds | mIoU | " + " | ".join(CLASSES) + " | stereo gain | Δ vs stereo | "
+          "paper CARLA | Δ CARLA | paper KITTI | Δ KITTI |")
+  lines = [head, "|" + "---|" * (len(CLASSES) + 9)]
+  probed = any(r.get("probe") for r in rows)
+  if probed:                          # the probe of each row's runs (the probe study's records)
+    lines = [lines[0][:-1] + "| probe 3-px error (%) |", lines[1] + "---|"]
+  paper = results.get("paper", {})
+  p_st = PAPER.get("stereo", {})
+  for r in rows:
+    mean, std = r.get("mean"), r.get("std")
+    n = sum(1 for s in r.get("seeds", {}).values() if "miou" in s)
+    n_gain = sum(1 for s in r.get("seeds", {}).values() if "stereo_gain" in s)
+    gain = ("–" if "stereo_gain_mean" not in r else
+            f"{100 * r['stereo_gain_mean']:+.2f}" if n_gain < 2 else
+            f"{100 * r['stereo_gain_mean']:+.2f} ± {100 * r['stereo_gain_std']:.2f}")
+    delta = (f"{100 * (mean['miou'] - base['mean']['miou']):+.2f}"
+             if base is not None and mean is not None and r is not base else "–")
+    pc, pk = paper.get(r["name"], {}).get("carla"), paper.get(r["name"], {}).get("kitti")
+    dc = (f"{pc['miou'] - p_st['carla']['miou']:+.2f}" if pc and r["name"] != "stereo"
+          and "carla" in p_st and "iou" in pc else "–")
+    dk = (f"{pk['miou'] - p_st['kitti']['miou']:+.2f}" if pk and r["name"] != "stereo" else "–")
+    cells = [r["name"], str(n), _pm(mean, std, n=n)] + [_pm(mean, std, c, n) for c in CLASSES] + [
+        gain, delta, f"{pc['miou']:.2f}" if pc else "–", dc, f"{pk['miou']:.2f}" if pk else "–",
+        dk] + ([_probe_cell(r.get("probe"))] if probed else [])
+    lines.append("| " + " | ".join(cells) + " |")
+    ens = r.get("ensemble")
+    if ens:
+        pe = paper.get(r["name"], {})
+        subset = ("" if len(ens["seeds"]) == n else
+                  f" (seeds {','.join(ens['seeds'])})")     # the others' runs were not here
+        cells = [f"{r['name']} ensemble{subset}", str(len(ens["seeds"])), _pct(ens["miou"])] + [
+            _pct(ens["iou"].get(c)) for c in CLASSES] + [
+            f"{100 * ens['stereo_gain']['miou']:+.2f}" if "stereo_gain" in ens else "–",
+            f"{100 * ens['gain_over_mean']:+.2f} over its seeds",
+            f"{pe['carla_ensemble']['miou']:.2f}" if "carla_ensemble" in pe else "–",
+            (f"{pe['carla_ensemble']['miou'] - pe['carla']['miou']:+.2f} over the model"
+             if "carla_ensemble" in pe else "–"),
+            f"{pe['kitti_ensemble']['miou']:.2f}" if "kitti_ensemble" in pe else "–",
+            (f"{pe['kitti_ensemble']['miou'] - pe['kitti']['miou']:+.2f} over the model"
+             if "kitti_ensemble" in pe else "–")] + (["–"] if probed else [])
+        lines.append("| " + " | ".join(cells) + " |")
+  if not any(r["name"] in paper for r in rows):   # a study the paper has no rows of
+    cut = slice(-6, -2) if probed else slice(-5, -1)          # the four paper columns
+    lines = ["|".join(_without(line.split("|"), cut)) for line in lines]
+  failed = [f"{r['name']} seed {k}" for r in rows for k, v in r.get("seeds", {}).items()
+            if "failed" in v]
+  lines += ["", _wall_line(results)] + ([f"Failed (left out): {', '.join(failed)}."]
+                                         if failed else [])
+  return "\n".join(lines) + "\n"
+
+
+def _wall_line(results: Mapping) -> str:
+  walls = [v["wall_s"] for r in results["rows"] for v in r.get("seeds", {}).values()
+           if isinstance(v, Mapping) and v.get("wall_s")]
+  if not walls:
+    return "No run time recorded."
+  return (f"{len(walls)} runs, {sum(walls) / 3600:.1f} h of training and evaluation in all "
+          f"({np.median(walls) / 60:.1f} min median per run) on the machine that ran them.")
+
+
+def _probe_table(results: Mapping) -> str:
+  lines = ["| probed run | seeds | EPE (px) | 3-px error (%) | KITTI D1 (%) | paper 3-px error, "
+           "CARLA (%) |", "|---|---|---|---|---|---|"]
+  for r in results["rows"]:
+    m, s = r.get("mean") or {}, r.get("std") or {}
+    n = sum(1 for x in r.get("seeds", {}).values() if "bad3_pct" in x)
+    cell = lambda k: ("–" if k not in m else f"{m[k]:.2f}" if n < 2 else
+                      f"{m[k]:.2f} ± {s.get(k, 0):.2f}")
+    variant = r.get("overrides", {}).get("model.variant", r["name"])
+    p = PAPER.get(variant, {}).get("probe_carla_bad3_pct")
+    lines.append(f"| {r['name']} | {n} | {cell('epe')} | {cell('bad3_pct')} | {cell('d1_pct')} "
+                 f"| {p if p is not None else '–'} |")
+  lines += ["", "Probe wall times: " + _wall_line(results)]
+  return "\n".join(lines) + "\n"
+
+
+def write_outputs(plan: Any, results: Mapping) -> dict:
+  """table.md and the study's pictures in the output folder."""
+  os.makedirs(plan.out_dir, exist_ok=True)
+  paths = {"results": os.path.join(plan.out_dir, RESULTS_FILE),
+           "table": os.path.join(plan.out_dir, "table.md")}
+  fileio.atomic_write(paths["table"], markdown_table(results))
+  text = claims_table(results)
+  if text:
+    paths["claims"] = fileio.atomic_write(os.path.join(plan.out_dir, "claims.md"), text)
+  if plan.study in PLOTS:
+    for name, fn in PLOTS[plan.study].items():
+      path = os.path.join(plan.out_dir, name)
+      if fn(results, path):
+        paths[name] = path
+  return paths
+
+
+
+def _row(results: Mapping, name: str) -> Mapping | None:
+  r = row_entry(results, name)
+  return r if r and any("miou" in s for s in r.get("seeds", {}).values()) else None
+
+
+def _paper_delta(low: str, high: str) -> str:
+  """The paper's mIoU of `high` minus `low` on each dataset it reports both for (`PAPER`)."""
+  out = [f"{PAPER[high][k]['miou'] - PAPER[low][k]['miou']:+.2f} {k.upper()}"
+         for k in ("carla", "kitti") if k in PAPER.get(low, {}) and k in PAPER.get(high, {})]
+  return ", ".join(out) or "not in the paper"
+
+
+def _pair_claim(results, claim: str, low: str, high: str,
+                beyond: float | None = None) -> dict | None:
+  """'`high` above `low`': ours (difference of seed means, SE, verdict) and the paper's;
+  `beyond=d`: on the cells beyond d metres only."""
+  a, b = _row(results, low), _row(results, high)
+  if a is None or b is None:
+    return None
+  c = compare(a, b, beyond=beyond)
+  if c["diff"] is None:
+    return None
+  paper = _paper_delta(low, high)
+  verdict = {"higher": "supports", "lower": "contradicts"}.get(c["verdict"], "cannot resolve")
+  return {"claim": claim, "ours": c, "paper": paper, "verdict": verdict}
+
+
+def _ensemble_claim(results) -> dict | None:
+  r = _row(results, "full")
+  if r is None or not r.get("ensemble"):
+    return None
+  seeds = [s["miou"] for s in r["seeds"].values() if "miou" in s]
+  gain = r["ensemble"]["gain_over_mean"]
+  sd = float(np.std(seeds, ddof=1)) if len(seeds) > 1 else None
+  # an ensemble gain is resolved when it exceeds the standard error of the seed mean twice
+  se = sd / math.sqrt(len(seeds)) if sd else None
+  verdict = ("cannot resolve" if se is None else "supports" if gain > 2 * se else
+             "contradicts" if gain < -2 * se else "cannot resolve")
+  return {"claim": "an ensemble of seeds beats the seed mean (full)",
+          "ours": {"diff": gain, "se": se, "n": [len(seeds)]},
+          "paper": "+3.56 (CARLA, 8 seeds), +2.49 (KITTI)", "verdict": verdict}
+
+
+def _distance_claim(results, name: str = "full") -> dict | None:
+  r = _row(results, name)
+  if r is None:
+    return None
+  curves = [s["distance"] for s in r["seeds"].values() if "distance" in s]
+  if not curves:
+    return None
+  near = [c["within"][0] for c in curves if c["within"][0] is not None]
+  far = [c["beyond"][-1] for c in curves if c["beyond"][-1] is not None]
+  if not near or not far:
+    return None
+  d0, d1 = curves[0]["d"][0], curves[0]["d"][-1]
+  diff = float(np.mean(far) - np.mean(near))
+  sd = np.sqrt(np.var(near, ddof=1) / len(near) + np.var(far, ddof=1) / len(far)) if min(
+      len(near), len(far)) > 1 else None
+  verdict = ("cannot resolve" if sd is None else "supports" if diff < -2 * sd else
+             "contradicts" if diff > 2 * sd else "cannot resolve")
+  return {"claim": f"IoU falls with distance ({name}: cells beyond {d1:g} m vs within {d0:g} m)",
+          "ours": {"diff": diff, "se": None if sd is None else float(sd), "n": [len(near)]},
+          "paper": "falls for every method (Sec. 4.6.1)", "verdict": verdict}
+
+
+def claims(results: Mapping) -> list[dict]:
+  """The paper's comparative claims this study's results can speak to, each with our
+  difference of seed means, its standard error and a verdict (`compare`: resolved when the
+  difference exceeds two standard errors)."""
+  study = results.get("study")
+  out = []
+  if study == "ablation":
+    pairs = [("stereo + RGB IPM above stereo only", "stereo", "stereo+rgb_ipm"),
+             ("stereo + feature IPM above stereo only", "stereo", "stereo+feat_ipm"),
+             ("full above stereo + RGB IPM", "stereo+rgb_ipm", "full"),
+             ("full above stereo + feature IPM", "stereo+feat_ipm", "full"),
+             ("full above stereo only", "stereo", "full"),
+             ("CMD above stereo only", "stereo", "cmd"),
+             ("full above CMD", "cmd", "full"),
+             ("full above IPM + BEV U-Net", "ipm_unet", "full"),
+             ("stereo only above IPM + BEV U-Net", "ipm_unet", "stereo"),
+             ("full above Pseudo-LiDAR + BEV U-Net", "pseudo_lidar_unet", "full"),
+             ("Pseudo-LiDAR + BEV U-Net above Pseudo-LiDAR + segmentation", "pseudo_lidar_seg",
+              "pseudo_lidar_unet")]
+    out += [c for c in (_pair_claim(results, *p) for p in pairs) if c]
+    out += [c for c in (_ensemble_claim(results), _distance_claim(results, "full"),
+                        _distance_claim(results, "stereo")) if c]
+  elif study == "data_amount":
+    c = _pair_claim(results, "100% of the data above 10%", "full, 10% of the data",
+                    "full, 100% of the data")
+    out += [c] if c else []
+  elif study == "geometry":
+    out += [c for c in (
+        _pair_claim(results, "exact geometry above faithful (full)", "full",
+                    "full + exact geometry"),
+        _pair_claim(results, "exact geometry above faithful (stereo)", "stereo",
+                    "stereo + exact geometry"),
+        _pair_claim(results, "exact geometry above faithful beyond 20 m (full)", "full",
+                    "full + exact geometry", beyond=20.0),
+        _pair_claim(results, "exact geometry above faithful beyond 20 m (stereo)", "stereo",
+                    "stereo + exact geometry", beyond=20.0)) if c]
+  return out
+
+
+def claims_table(results: Mapping) -> str:
+  """The claims (`claims`) as a markdown table headed by the training condition; "" when the
+  study's results speak to none."""
+  rows = claims(results)
+  if not rows:
+    return ""
+  return _with_condition(results, _claims_lines(rows))
+
+
+def _claims_lines(rows: list[dict]) -> str:
+  lines = ["| claim (paper) | paper | ours: difference ± SE (mIoU points) | seeds | verdict |",
+           "|---|---|---|---|---|"]
+  for c in rows:
+    o = c["ours"]
+    se = "" if o.get("se") is None else f" ± {100 * o['se']:.2f}"
+    lines.append(f"| {c['claim']} | {c['paper']} | {100 * o['diff']:+.2f}{se} | "
+                 f"{'/'.join(str(n) for n in o.get('n', []))} | {c['verdict']} |")
+  lines.append("")
+  lines.append("A verdict is *supports* / *contradicts* when our difference exceeds two standard "
+               "errors (from the seed spreads, Welch), else *cannot resolve*; a row with one "
+               "seed on either side has no standard error and cannot resolve.")
+  return "\n".join(lines) + "\n"
+
+
+
+
+def _distance_plot(names):
+  return lambda results, path: viz.plot_study_distance(results, path, names)
+
+
+# The pictures of each study: file name -> writer(results, path) -> bool (False: nothing to draw).
+PLOTS = {
+    "ablation": {"ablation.png": lambda r, p: viz.plot_study_rows(r, p, PAPER),
+                 "distance.png": _distance_plot(("stereo", "full"))},
+    "data_amount": {"data_amount.png": viz.plot_data_amount},
+    "geometry": {"geometry.png": lambda r, p: viz.plot_study_rows(r, p, PAPER),
+                 "distance.png": _distance_plot(("stereo", "stereo + exact geometry", "full",
+                                                 "full + exact geometry"))},
+    "self_supervised": {"self_supervised.png": lambda r, p: viz.plot_study_rows(r, p, PAPER)},
+}
+
+
+# ----------------------------------------------------------------------------- results page
+
+TITLES = {
+    "ablation": ("The paper's ablation",
+                 "Every variant of the paper and the two Pseudo-LiDAR baselines, with the paper's "
+                 "CARLA and KITTI numbers beside ours."),
+    "self_supervised": ("Depth without labels",
+                        "The stereo branch's depth signal: none (the paper), the "
+                        "self-supervised photometric loss, the ground-truth disparity loss. "
+                        "The stereo gain is mIoU with parallax minus mIoU with the right image "
+                        "replaced by the left one."),
+    "probe": ("The disparity probe",
+              "A disparity head trained on each run's frozen cost volume: how much depth the "
+              "volume holds (3-px error: percent of pixels off by more than 3 px)."),
+    "parallax": ("Does the stereo branch use parallax?",
+                 "The stereo gain against the rig and training levers; one seed per lever row."),
+    "data_amount": ("Data amount", "`full` trained on a seeded fraction of the training split."),
+    "geometry": ("Exact geometry",
+                 "The reference's sampling against `model.exact_geometry` (docs/geometry.md)."),
+}
+
+
+def results_page(studies: list[tuple[str, Mapping, str]], page_dir: str) -> str:
+  """docs/results.md: for each (study, results, its output folder), the table and claims the
+  runner wrote, each headed by its training condition, and the study's pictures (linked
+  relative to `page_dir`)."""
+  out = ["# Results", "",
+         "Written by `python reproduce.py --report` from the committed `results/` (every table "
+         "and claim below is the runner's own, headed by how its rows were trained). Metrics in "
+         "percent on the synthetic test town; mean ± std over seeds. Training is deterministic on "
+         "one CPU and library version, not across CPUs: a rerun elsewhere gives other numbers "
+         "within the seed spreads.", ""]
+  for study, results, folder in studies:
+    title, what = TITLES.get(study, (study, ""))
+    out += [f"## {title}", "", what, "", f"`python reproduce.py --study={study}` · "
+            f"[results.json]({os.path.relpath(os.path.join(folder, RESULTS_FILE), page_dir)})", ""]
+    out += [markdown_table(results).rstrip(), ""]
+    claims = claims_table(results)
+    if claims:
+      out += [claims.split("\n\n", 1)[1].rstrip(), ""]
+    for name in PLOTS.get(study, {}):
+      if os.path.exists(os.path.join(folder, name)):
+        out += [f"![{study}: {name}]({os.path.relpath(os.path.join(folder, name), page_dir)})",
+                ""]
+  return "\n".join(out)

@@ -1,0 +1,495 @@
+"""The study runner: plans a study's (row, seed) runs, trains and evaluates what is not done,
+records every run as it finishes, then the seed summaries, the ensembles and the outputs.
+
+Done. A (row, seed) is done when `results.json` in the output folder records it under the
+same config hash (a clean clone with committed results has nothing to do), when another
+study's results beside it record the same run, or when its run directory holds the final
+checkpoint and its evaluation (`eval/metrics.json`), which is then harvested. Anything else
+is trained (an interrupted run resumes from its last checkpoint) and evaluated;
+`results.json` is rewritten after every run, atomically. `max_runs` stops after that many new
+runs. `describe` is the dry run: what is done and what remains, with a time estimate.
+
+Outputs (`report.write_outputs`): `results.json` (metrics as fractions; each row's config
+overrides, records per seed, mean and std over seeds, ensemble; the training condition),
+`table.md`, `claims.md` and pictures.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Callable, Mapping, Sequence
+
+import ml_collections
+import numpy as np
+
+from sbevnet_jax import (checkpoints, errors, eval_lib, fileio, metrics, probe, train_lib,
+                         validate)
+from sbevnet_jax.data import pipeline
+from sbevnet_jax.studies import report
+from sbevnet_jax.studies.identity import apply_overrides, config_hash, run_dir, uses_stereo, with_seed
+from sbevnet_jax.studies.rows import PAPER, STUDIES, Row
+from sbevnet_jax.studies.stats import summarise
+
+RESULTS_FILE = report.RESULTS_FILE
+
+
+def _final_step(run_path: str) -> int | None:
+  try:
+    return checkpoints.latest_step(run_path)
+  except Exception:   # a damaged directory: train_lib decides what to do with it
+    return None
+
+
+def _eval_file(run_path: str) -> str:
+  return os.path.join(run_path, "eval", "metrics.json")
+
+
+def _seed_record(rep: Mapping, name: str, run_path: str, chash: str, wall_s: float | None
+                 ) -> dict:
+  """The per-seed entry of results.json from an evaluation report."""
+  row = rep["models"][name]
+  rec = {"miou": row["miou"], "iou": dict(row["iou"]), "config_hash": chash,
+         "run_dir": run_path}
+  if "stereo_gain" in rep and name in rep["stereo_gain"]:
+    rec["stereo_gain"] = rep["stereo_gain"][name]
+    ctrl = rep["models"][name + eval_lib.NO_PARALLAX]
+    rec["no_parallax"] = {"miou": ctrl["miou"], "iou": dict(ctrl["iou"])}
+  curves = rep.get("distance_curves", {}).get(name)
+  if curves:
+    rec["distance"] = {"d": curves["d"], "within": curves["within"]["miou"],
+                       "beyond": curves["beyond"]["miou"]}
+  if wall_s is not None:
+    rec["wall_s"] = float(wall_s)
+  return rec
+
+
+def evaluate_run(run_path: str, config) -> dict:
+  """Scores one run on the test split (parallax control for stereo variants) into
+  `<run>/eval/`; returns the report."""
+  return eval_lib.evaluate_run_dirs([run_path], out_dir=os.path.join(run_path, "eval"),
+                                    parallax_control=uses_stereo(config), progress=False)
+
+
+def train_run(config, run_path: str) -> float:
+  """Trains (or resumes) one run; returns the wall time of this call."""
+  t0 = time.time()
+  train_lib.train_and_evaluate(config, run_path)
+  return time.time() - t0
+
+
+def harvest(run_path: str, chash: str) -> dict | None:
+  """The seed record of a finished run directory (final checkpoint + eval), else None."""
+  path = _eval_file(run_path)
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    rep = json.load(f)
+  name = rep["members"][0]
+  rep["distance_curves"] = _load_curves(os.path.join(run_path, "eval"))
+  wall = None
+  timing = os.path.join(run_path, "eval", "study_wall_s.json")
+  if os.path.exists(timing):
+    with open(timing) as f:
+      wall = json.load(f)["wall_s"]
+  return _seed_record(rep, name, run_path, chash, wall)
+
+
+def _load_curves(out_dir: str) -> dict:
+  path = os.path.join(out_dir, "distance_curves.json")
+  if not os.path.exists(path):
+    return {}
+  with open(path) as f:
+    return json.load(f)
+
+
+def _is_finished(run_path: str, config) -> bool:
+  """The run directory holds the final step (its config's total) and its evaluation."""
+  if not os.path.exists(_eval_file(run_path)):
+    return False
+  step = _final_step(run_path)
+  meta = os.path.join(checkpoints.checkpoint_dir(run_path), str(step), "meta", "metadata")
+  if step is None:
+    return False
+  if os.path.exists(meta):
+    with open(meta) as f:
+      total = json.load(f).get("total_steps")
+    return total is None or int(total) == int(step)
+  return True
+
+
+
+@dataclasses.dataclass
+class Plan:
+  """What a study has to do: one entry per (row, seed)."""
+  study: str
+  rows: list[Row]
+  seeds: list[int]
+  base: ml_collections.ConfigDict
+  runs_root: str
+  out_dir: str
+
+  def row_config(self, row: Row) -> ml_collections.ConfigDict:
+    return apply_overrides(self.base, row.overrides)
+
+
+def make_plan(base, study: str, *, seeds: Sequence[int], variants: Sequence[str] | None = None,
+              runs_root: str | None = None, out_dir: str | None = None,
+              studies: Mapping[str, Sequence[Row]] | None = None) -> Plan:
+  studies = STUDIES if studies is None else studies
+  if study not in studies:
+    raise errors.UserInputError(f"--study={study!r} is not one of {sorted(studies)}")
+  rows = list(studies[study])
+  if variants:
+    names = {r.name for r in rows}
+    unknown = [v for v in variants if v not in names]
+    if unknown:
+      raise errors.UserInputError(f"--variants: {unknown} are not rows of study {study!r} "
+                       f"(rows: {[r.name for r in rows]})")
+    rows = [r for r in rows if r.name in variants]
+  if not seeds:
+    raise errors.UserInputError("--seeds is empty")
+  for r in rows:                      # every override names a real field, before any work
+    try:                              # and every row's config can train (validate.py)
+      validate.check_config(apply_overrides(base, r.overrides), training=True)
+    except errors.ConfigError as e:
+      raise errors.ConfigError(f"study {study!r}, row {r.name!r}: {e}") from e
+  name = str(base.name)
+  return Plan(study, rows, [int(s) for s in seeds], base,
+              runs_root or os.path.join("runs", name, "studies"),
+              out_dir or os.path.join("results", name, study))
+
+
+def load_results(out_dir: str) -> dict:
+  path = os.path.join(out_dir, RESULTS_FILE)
+  if not os.path.exists(path):
+    return {}
+  with open(path) as f:
+    return json.load(f)
+
+
+
+
+@dataclasses.dataclass
+class Task:
+  row: Row
+  seed: int
+  config: ml_collections.ConfigDict     # with the seed
+  run_dir: str
+  chash: str
+
+
+def tasks(plan: Plan) -> list[Task]:
+  """Every (row, seed), seed by seed (all rows of the first seed first, so a partial study
+  already covers every row)."""
+  configs = [(row, rc, config_hash(rc)) for row in plan.rows for rc in [plan.row_config(row)]]
+  out = []
+  for s in plan.seeds:
+    for row, rc, chash in configs:
+      out.append(Task(row, s, with_seed(rc, s), run_dir(plan.runs_root, rc, s), chash))
+  return out
+
+
+def _recorded(results: Mapping, task: Task) -> dict | None:
+  rec = report.row_entry(results, task.row.name).get("seeds", {}).get(str(task.seed))
+  if rec and rec.get("config_hash") == task.chash:
+    return rec
+  return None
+
+
+def recorded_elsewhere(plan: Plan) -> dict[tuple[str, str], dict]:
+  """(config hash, seed) -> the trained run's record in the other studies' results next to
+  this study's output folder (the same run under another row name: the data-amount 1.0 row
+  is the ablation's `full`; the geometry study's faithful rows are the ablation's). Probe
+  records are not runs and are never borrowed."""
+  parent = os.path.dirname(os.path.abspath(plan.out_dir))
+  own = os.path.abspath(plan.out_dir)
+  out = {}
+  if not os.path.isdir(parent):
+    return out
+  for name in sorted(os.listdir(parent)):
+    d = os.path.join(parent, name)
+    if d == own or not os.path.isfile(os.path.join(d, RESULTS_FILE)):
+      continue
+    for row in load_results(d).get("rows", []):
+      for seed, rec in row.get("seeds", {}).items():
+        if isinstance(rec, Mapping) and "miou" in rec and rec.get("config_hash"):
+          out.setdefault((rec["config_hash"], seed), {**rec, "recorded_in": name})
+  return out
+
+
+def status(plan: Plan, results: Mapping) -> list[tuple[Task, str, dict | None]]:
+  """(task, 'recorded' | 'finished' | 'partial' | 'todo', record or None) per task; a run
+  recorded by another study (same configuration and seed) counts as recorded."""
+  out = []
+  elsewhere = recorded_elsewhere(plan)
+  for t in tasks(plan):
+    rec = _recorded(results, t)
+    if rec is None and t.row.kind != "probe":
+      rec = elsewhere.get((t.chash, str(t.seed)))
+    if rec is not None:
+      out.append((t, "recorded", rec))
+    elif t.row.kind == "probe":
+      p = os.path.join(t.run_dir, "probe", probe.PROBE_FILE)
+      out.append((t, "finished" if os.path.exists(p) else "todo", None))
+    elif _is_finished(t.run_dir, t.config):
+      out.append((t, "finished", None))
+    elif _final_step(t.run_dir) is not None:
+      out.append((t, "partial", None))
+    else:
+      out.append((t, "todo", None))
+  return out
+
+
+def estimate_s(results: Mapping, plan: Plan) -> float | None:
+  """Mean wall time of the runs already finished (any row of this study's results)."""
+  walls = [r["wall_s"] for row in results.get("rows", []) for r in row.get("seeds", {}).values()
+           if isinstance(r, Mapping) and r.get("wall_s")]
+  return float(np.mean(walls)) if walls else None
+
+
+def _probe_record(task: Task, out: Mapping, chash: str, wall: float | None) -> dict:
+  keys = ("epe", "bad3_pct", "d1_pct")
+  rec = {k: float(out[k]) for k in keys if k in out}
+  rec.update(config_hash=chash, run_dir=task.run_dir)
+  if wall is not None:
+    rec["wall_s"] = wall
+  return rec
+
+
+def check_datasets(configs: Sequence[ml_collections.ConfigDict]) -> None:
+  """Before any run of a study starts: every dataset the runs read opens and lists only
+  present, readable files (`pipeline.open_split`, what each run checks again at its start),
+  so a bad file stops the study before its first run, not in its tenth."""
+  seen = set()
+  for c in configs:
+    key = (str(c.data.dataset_json), bool(c.data.get("allow_outside_paths", False)))
+    if key not in seen:
+      seen.add(key)
+      for split in ("train", "test"):
+        pipeline.open_split(c, split)
+
+
+def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 1000,
+            log: Callable[[str], None] = print) -> dict:
+  """Runs what is not done (at most `max_runs` new runs), recording after each; then seed
+  summaries, ensembles and outputs. Returns the results dict."""
+  results = load_results(plan.out_dir)
+  results = _skeleton(plan, results)
+  new = 0
+  t_start = time.time()
+  todo = status(plan, results)
+  remaining = sum(1 for _, s, _ in todo if s not in ("recorded",))
+  check_datasets([t.config for t, s, _ in todo if s in ("todo", "partial")
+                  and t.row.kind != "probe"])
+  for task, state, rec in todo:
+    entry = report.row_entry(results, task.row.name)
+    if state == "recorded":
+      if _recorded(results, task) is None:          # another study's record of this run
+        entry.setdefault("seeds", {})[str(task.seed)] = dict(rec)
+        log(f"[{plan.study}] {task.row.name} seed {task.seed}: the same run as in "
+            f"{rec['recorded_in']}, mIoU {100 * rec['miou']:.2f}")
+      continue
+    if task.row.kind == "probe":
+      record = _do_probe(task, state, probe_steps, plan, log)
+    else:
+      if state != "finished":
+        if max_runs is not None and new >= max_runs:
+          continue
+        new += 1
+        log(f"[{plan.study}] {task.row.name} seed {task.seed}: training in {task.run_dir} "
+            f"({'resuming' if state == 'partial' else 'new'}; {remaining} not done)")
+        try:
+          wall = train_run(task.config, task.run_dir)
+          evaluate_run(task.run_dir, task.config)
+        except (train_lib.TrainingCollapsed, train_lib.NonFiniteError) as e:
+          entry.setdefault("seeds", {})[str(task.seed)] = {
+              "failed": f"{type(e).__name__}: {e}", "config_hash": task.chash,
+              "run_dir": task.run_dir}
+          _save(plan, results)
+          log(f"[{plan.study}] {task.row.name} seed {task.seed}: FAILED ({e})")
+          continue
+        _write_wall(task.run_dir, wall)
+      record = harvest(task.run_dir, task.chash)
+      if record is None:
+        record = _seed_record(evaluate_run(task.run_dir, task.config),
+                              os.path.basename(task.run_dir), task.run_dir, task.chash, None)
+    entry.setdefault("seeds", {})[str(task.seed)] = record
+    remaining -= 1
+    _save(plan, results)
+    score = (f"mIoU {100 * record['miou']:.2f}" if "miou" in record else
+             f"3-px error {record.get('bad3_pct', float('nan')):.2f}%")
+    gain = (f", stereo gain {100 * record['stereo_gain']['miou']:+.2f}"
+            if "stereo_gain" in record else "")
+    log(f"[{plan.study}] {task.row.name} seed {task.seed}: {score}{gain} "
+        f"(run {record.get('wall_s', 0) / 60:.1f} min; {(time.time() - t_start) / 60:.1f} min "
+        f"so far, {remaining} left)")
+  finalize(plan, results, log=log)
+  return results
+
+
+def _probe_of(plan: Plan, seeds: Mapping[str, Mapping]) -> dict | None:
+  """The probe study's 3-px error of these seeds' runs (same config hash and seed), from
+  its results beside this study's: {'mean', 'std', 'n'}, or None when none is probed."""
+  probes = load_results(os.path.join(os.path.dirname(os.path.abspath(plan.out_dir)), "probe"))
+  found = {(rec.get("config_hash"), s): rec["bad3_pct"] for row in probes.get("rows", [])
+           for s, rec in row.get("seeds", {}).items() if "bad3_pct" in rec}
+  vals = [found[(r.get("config_hash"), s)] for s, r in seeds.items()
+          if (r.get("config_hash"), s) in found]
+  if not vals:
+    return None
+  mean, std = metrics.seed_mean_std(vals)
+  return {"mean": float(mean), "std": float(std), "n": len(vals)}
+
+
+def rewrite_outputs(plan: Plan, *, log: Callable[[str], None] = print) -> dict:
+  """The study's summaries, tables and pictures from what its results (and the other studies'
+  beside it) record; nothing is trained, evaluated or probed."""
+  results = _skeleton(plan, load_results(plan.out_dir))
+  for task, state, rec in status(plan, results):
+    if state == "recorded" and _recorded(results, task) is None:
+      report.row_entry(results, task.row.name).setdefault("seeds", {})[str(task.seed)] = dict(rec)
+  return finalize(plan, results, log=log, ensembles=False)
+
+
+def _do_probe(task: Task, state: str, steps: int, plan: Plan, log) -> dict:
+  """Trains the probed run when it is missing, then probes it."""
+  out_dir = os.path.join(task.run_dir, "probe")
+  path = os.path.join(out_dir, probe.PROBE_FILE)
+  wall = None
+  if state != "finished":
+    if not _is_finished(task.run_dir, task.config):
+      log(f"[{plan.study}] {task.row.name} seed {task.seed}: training the probed run first")
+      _write_wall(task.run_dir, train_run(task.config, task.run_dir))
+      evaluate_run(task.run_dir, task.config)
+    t0 = time.time()
+    probe.run_probe(task.run_dir, steps=steps, out_dir=out_dir)
+    wall = time.time() - t0
+  with open(path) as f:
+    return _probe_record(task, json.load(f), task.chash, wall)
+
+
+def _write_wall(run_path: str, wall: float) -> None:
+  os.makedirs(os.path.join(run_path, "eval"), exist_ok=True)
+  path = os.path.join(run_path, "eval", "study_wall_s.json")
+  prev = 0.0
+  if os.path.exists(path):            # a resumed run adds to its earlier part
+    with open(path) as f:
+      prev = json.load(f)["wall_s"]
+  with open(path, "w") as f:
+    json.dump({"wall_s": prev + float(wall)}, f)
+
+
+def _skeleton(plan: Plan, results: Mapping) -> dict:
+  """results with this plan's rows present (earlier rows of other selections kept)."""
+  out = dict(results)
+  out["study"] = plan.study
+  out["config"] = json.loads(plan.base.to_json())
+  rows = list(out.get("rows", []))
+  have = {r["name"] for r in rows}
+  for row in plan.rows:
+    if row.name not in have:
+      rows.append({"name": row.name, "overrides": dict(row.overrides), "seeds": {}})
+  order = [r.name for r in STUDIES.get(plan.study, plan.rows)]
+  rows.sort(key=lambda r: order.index(r["name"]) if r["name"] in order else len(order))
+  for r in rows:
+    r["overrides"] = dict(next((x.overrides for x in plan.rows if x.name == r["name"]),
+                               r.get("overrides", {})))
+  out["rows"] = rows
+  out["paper"] = {r["name"]: PAPER[r["name"]] for r in rows if r["name"] in PAPER}
+  every = STUDIES.get(plan.study, plan.rows)
+  common, per_row = report.study_condition(plan.base, {r.name: plan.row_config(r) for r in every})
+  out["condition"] = {"common": common,
+                      "rows": {n: d for n, d in per_row.items() if n in have | {
+                          r.name for r in plan.rows}}}
+  return out
+
+
+def _save(plan: Plan, results: Mapping) -> None:
+  fileio.atomic_write_json(os.path.join(plan.out_dir, RESULTS_FILE), results, indent=1)
+
+
+def finalize(plan: Plan, results: dict, *, log=print, ensembles: bool = True) -> dict:
+  """Seed means/stds, the seed ensembles (rows with >= 2 seeds whose run directories are
+  here; `ensembles=False` keeps the recorded ones), and the outputs."""
+  for row in results["rows"]:
+    seeds = row.get("seeds", {})
+    if any("bad3_pct" in r for r in seeds.values()):
+      vals = {k: [r[k] for r in seeds.values() if k in r] for k in ("epe", "bad3_pct", "d1_pct")}
+      stat = {k: metrics.seed_mean_std(v) for k, v in vals.items() if v}
+      row["mean"] = {k: float(m) for k, (m, _) in stat.items()}
+      row["std"] = {k: float(s) for k, (_, s) in stat.items()}
+      row.setdefault("ensemble", None)
+      continue
+    row["mean"], row["std"] = summarise(seeds)
+    if plan.study == "self_supervised":
+      row["probe"] = _probe_of(plan, seeds)
+    gains = [r["stereo_gain"]["miou"] for r in seeds.values() if "stereo_gain" in r]
+    if gains:
+      mean, std = metrics.seed_mean_std(gains)
+      row["stereo_gain_mean"], row["stereo_gain_std"] = float(mean), float(std)
+    if ensembles:
+      _ensemble(plan, row, log)
+  _save(plan, results)
+  report.write_outputs(plan, results)
+  return results
+
+
+def _ensemble(plan: Plan, row: dict, log) -> None:
+  """Evaluates the seed ensemble of a row over the recorded seeds whose run directories are
+  here, when that is more seeds than the recorded ensemble has (a clean clone has no run
+  directories and keeps the committed ensemble; a checkout that lost some keeps the larger
+  one). The ensemble's gain is over the mean of its own seeds."""
+  ok = {s: r for s, r in row.get("seeds", {}).items() if "miou" in r}
+  row.setdefault("ensemble", None)
+  if len(ok) < 2:
+    row["ensemble"] = None
+    return
+  prev = row.get("ensemble")
+  if prev and not set(prev["seeds"]) <= set(ok):
+    prev = row["ensemble"] = None         # a seed it averaged is no longer recorded
+  seeds = sorted((s for s in ok if os.path.exists(ok[s]["run_dir"])), key=int)
+  if len(seeds) < 2 or (prev and len(prev["seeds"]) >= len(seeds)):
+    return
+  dirs = [ok[s]["run_dir"] for s in seeds]
+  out_dir = os.path.join(os.path.dirname(os.path.dirname(dirs[0])),
+                         f"ensemble_{os.path.basename(os.path.dirname(dirs[0]))}")
+  config = checkpoints.load_config(dirs[0])
+  rep = eval_lib.evaluate_run_dirs(dirs, out_dir=out_dir, progress=False,
+                                   parallax_control=uses_stereo(config))
+  rec = _seed_record(rep, "ensemble", out_dir, ok[seeds[0]]["config_hash"], None)
+  rec.pop("run_dir")
+  rec["seeds"] = seeds
+  rec["gain_over_mean"] = rec["miou"] - float(np.mean([ok[s]["miou"] for s in seeds]))
+  row["ensemble"] = rec
+  log(f"[{plan.study}] {row['name']} ensemble of seeds {','.join(seeds)}: mIoU "
+      f"{100 * rec['miou']:.2f} ({100 * rec['gain_over_mean']:+.2f} over the seed mean)")
+
+
+
+def describe(plan: Plan, results: Mapping) -> str:
+  """What is done and what remains, with a time estimate from the finished runs."""
+  st = status(plan, results)
+  lines = [f"study {plan.study}: {len(plan.rows)} rows x seeds {plan.seeds}; runs under "
+           f"{plan.runs_root}, results in {plan.out_dir}"]
+  for t, s, rec in st:
+    score = ""
+    if rec and "miou" in rec:
+      score = f" mIoU {100 * rec['miou']:.2f}"
+    elif rec and "bad3_pct" in rec:
+      score = f" 3-px error {rec['bad3_pct']:.2f}%"
+    elif rec and "failed" in rec:
+      score = f" FAILED: {rec['failed'][:80]}"
+    if rec and "recorded_in" in rec and _recorded(results, t) is None:
+      score += f" (recorded in {rec['recorded_in']})"
+    lines.append(f"  {t.row.name:28s} seed {t.seed}: {s:9s}{score}  ({t.run_dir})")
+  n_todo = sum(1 for _, s, _ in st if s in ("todo", "partial"))
+  n_done = len(st) - n_todo
+  est = estimate_s(results, plan)
+  eta = (f"about {n_todo * est / 3600:.1f} h at {est / 60:.1f} min per run (the mean of the "
+         "finished runs)" if est and n_todo else "no estimate (no finished run records a wall "
+         "time)" if n_todo else "nothing to do")
+  lines.append(f"{n_done} done, {n_todo} remaining: {eta}")
+  return "\n".join(lines)
+

@@ -1,0 +1,63 @@
+"""Seed statistics of study rows: the mean and spread over seeds (`summarise`) and the
+difference of two rows with its standard error and a verdict (`compare`)."""
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import numpy as np
+
+from sbevnet_jax import metrics
+
+CLASSES = metrics.NAMED_ORDER
+
+
+def _vec(rec: Mapping) -> np.ndarray:
+  return np.array([rec["miou"]] + [rec["iou"].get(c, np.nan) for c in CLASSES], np.float64)
+
+
+def _unvec(v: np.ndarray) -> dict:
+  return {"miou": float(v[0]), "iou": {c: float(x) for c, x in zip(CLASSES, v[1:])}}
+
+
+def summarise(seeds: Mapping[str, Mapping]) -> tuple[dict | None, dict | None]:
+  """(mean, std over seeds (ddof 1; 0 with one seed)) of the successful seeds' metrics."""
+  ok = [r for r in seeds.values() if "miou" in r]
+  if not ok:
+    return None, None
+  mean, std = metrics.seed_mean_std(np.stack([_vec(r) for r in ok]))
+  return _unvec(mean), _unvec(std)
+
+
+def compare(a: Mapping, b: Mapping, key: str = "miou", beyond: float | None = None) -> dict:
+  """`b - a` on the seed means of two rows, its standard error (Welch, from the seed spreads)
+  and a verdict: 'higher' / 'lower' when |diff| > 2 SE (about 95% with few seeds), else
+  'unresolved'. Rows are results.json rows. `beyond=d` compares the mIoU of the cells beyond
+  d metres (a distance of the seeds' `distance` curves) instead of the whole grid's."""
+  def values(row):
+    out = []
+    for r in row["seeds"].values():
+      if beyond is not None:
+        c = r.get("distance")
+        v = c["beyond"][c["d"].index(beyond)] if c and beyond in c["d"] else None
+        if v is not None:
+          out.append(v)
+      elif key == "miou" and "miou" in r:
+        out.append(r["miou"])
+      elif key == "stereo_gain" and "stereo_gain" in r:
+        out.append(r["stereo_gain"]["miou"])
+    return np.asarray(out, np.float64)
+
+  va, vb = values(a), values(b)
+  if len(va) == 0 or len(vb) == 0:
+    return {"diff": None, "se": None, "verdict": "missing"}
+  diff = float(vb.mean() - va.mean())
+  var = (va.var(ddof=1) / len(va) if len(va) > 1 else 0.0) + (
+      vb.var(ddof=1) / len(vb) if len(vb) > 1 else 0.0)
+  if len(va) < 2 or len(vb) < 2:           # one run has no spread: no standard error
+    se, verdict = None, "unresolved"
+  else:
+    se = float(math.sqrt(var))
+    verdict = "higher" if diff > 2 * se else "lower" if diff < -2 * se else "unresolved"
+  return {"diff": diff, "se": se, "verdict": verdict, "n": [len(va), len(vb)]}
+
