@@ -10,7 +10,7 @@ usage:
 The camera is the checkpoint's unless --camera (f,cx,cy,tx in the given images' pixels) or
 --calib (KITTI P2/P3) is given. Writes per frame NAME_ids.png (class ids, the authors'
 orientation), NAME_layout.png (colourised top view + legend), NAME_panel.png, and for a folder
-sequence.gif. See docs/predict.md; the runner is sbevnet_jax/predict_cli.py.
+sequence.gif. See docs/predict.md; the runner is sbevnet_jax/predict/runner.py.
 """
 from sbevnet_jax import host_malloc
 
@@ -19,7 +19,8 @@ if __name__ == "__main__":           # run, not imported (tests import the modul
 
 from absl import app, flags, logging  # noqa: E402
 
-from sbevnet_jax import cli, predict_cli  # noqa: E402
+from sbevnet_jax import cli  # noqa: E402
+from sbevnet_jax.predict import runner  # noqa: E402
 
 # Own FlagValues: this module imports next to evaluate.py (which defines --out and --step too).
 FLAGS = flags.FlagValues()
@@ -61,7 +62,7 @@ def pairs_from_flags() -> tuple[list[tuple[str, str]], bool]:
     raise app.UsageError("give one pair (--left, --right) or two folders (--left_dir, --right_dir)")
   if FLAGS.left:
     return [(FLAGS.left, FLAGS.right)], False
-  return predict_cli.pair_folders(FLAGS.left_dir, FLAGS.right_dir)[:FLAGS.max_frames], True
+  return runner.pair_folders(FLAGS.left_dir, FLAGS.right_dir)[:FLAGS.max_frames], True
 
 
 def main(argv):
@@ -72,7 +73,7 @@ def main(argv):
   pairs, folder = pairs_from_flags()
   # A bad checkpoint, camera, calibration file or image pair raises an errors.UserInputError
   # before any work starts; cli.run prints it as one message and exits 2.
-  rep = predict_cli.run(FLAGS.checkpoint, pairs, FLAGS.out, camera=FLAGS.camera,
+  rep = runner.run(FLAGS.checkpoint, pairs, FLAGS.out, camera=FLAGS.camera,
                         calib=FLAGS.calib, camera_height=FLAGS.camera_height,
                         pitch_deg=FLAGS.pitch, ipm=FLAGS.ipm, resize=FLAGS.resize,
                         step=FLAGS.step, gif=folder, gif_fps=FLAGS.gif_fps,

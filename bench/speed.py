@@ -13,7 +13,7 @@ record holds the median, FLOPs from XLA's cost analysis, the achieved GFLOP/s, p
 (process RSS; device peak on accelerators), the device and the library versions. A float32
 2048^3 matmul is timed in the same process (`--matmul`, default on) so CPU results can be
 expressed as a ratio to the authors' PyTorch network measured on this machine (`bench/common.py`
-REFERENCE_CPU). `forward` times `sbevnet_jax.inference.make_predict_fn`, `train` the jitted
+REFERENCE_CPU). `forward` times `sbevnet_jax.predict.inference.make_predict_fn`, `train` the jitted
 `train_lib.compile_train_step` that train.py runs (loss, gradients, Adam update, BatchNorm
 statistics), `pipeline` the grain input pipeline alone (`data.pipeline.train_dataset` over the
 authors'-layout reader), with and without worker processes. Model sizes and dtype come from
@@ -38,8 +38,9 @@ import jax  # noqa: E402
 
 import common as bc  # noqa: E402  (bench/common.py)
 import mixed_precision  # noqa: E402  (bench/mixed_precision.py)
-from sbevnet_jax import (cli, config_lib, inference, models, parity, sharding,  # noqa: E402
+from sbevnet_jax import (cli, config_lib, models, parity, sharding,  # noqa: E402
                          train_lib)
+from sbevnet_jax.predict import inference  # noqa: E402
 from sbevnet_jax.data import authors_format as af  # noqa: E402
 from sbevnet_jax.data import pipeline as pl  # noqa: E402
 from sbevnet_jax.data import synthetic  # noqa: E402

@@ -117,7 +117,8 @@ def setup_ours(job: dict):
   sys.path.insert(0, os.path.dirname(HERE))
   import sbevnet_jax  # noqa: F401  (the CPU XLA flags, before jax is imported)
   import jax
-  from sbevnet_jax import config_lib, inference, models, train_lib
+  from sbevnet_jax import config_lib, models, train_lib
+  from sbevnet_jax.predict import inference
   config = config_lib.load_config(job["config_json"])
   with config.unlocked():
     config.model.dtype = job["dtype"]

@@ -6,15 +6,15 @@ into a short message on stderr and exit status 2 (`cli.run`), never a traceback.
                            take (config_lib, models.validate_spec, validate.check_config)
       DatasetError         a dataset problem, located: split[index] key: file: reason
                            (data/authors_format.py)
-      CameraError          a camera or calibration the checkpoint cannot use (cameras.py)
+      CameraError          a camera or calibration the checkpoint cannot use (predict/cameras.py)
       ShardingError        a batch the devices cannot split (sharding.py)
       CheckpointError      a missing, empty, truncated or foreign run directory, ensemble
                            members that disagree (checkpoints.py, eval_lib.py)
         CheckpointNotFoundError  nothing there (also a FileNotFoundError)
         CheckpointSaveError  a save that failed (disk full, ...): the previous step is intact
       InputFileError       an image pair, weights file or other file the user handed us
-                           (predict_cli, convert_torch); also a FileNotFoundError
-      ExportError, FixtureError  (export.py, parity.py)
+                           (predict/runner.py, convert_torch.py); also a FileNotFoundError
+      ExportError, FixtureError  (predict/export.py, parity.py)
 
 Only these are caught: anything else is a bug and keeps its traceback. A message must say
 what is wrong, where (file, field, value) and, when there is one, what would work.

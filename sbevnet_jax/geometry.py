@@ -429,12 +429,31 @@ def _exact_ipm_table(ipm_m, m, n, src_h, src_w, stride, xnp):
   return idx.reshape(lead + (n * n, 4)), w.reshape(lead + (n * n, 4))
 
 
-def fov_mask(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
-             height: float = 1.5) -> np.ndarray:
-  """BEV cells whose ground point is inside the left image and within max_disp (bool [n, n])."""
-  x, y = bev_cell_points(grid)
-  u, v, d = project_points(cam, grid, x, y, 0.0, height)
-  return (u >= 0) & (u < image_w) & (v >= 0) & (v < image_h) & (d <= max_disp)
+def rgb_ipm_table(m: np.ndarray, n: int, image_h: int, image_w: int, valid=None):
+  """Sampling table of the RGB IPM picture, as the datasets' `top_ipm` files are made.
+
+  Warp pixel (q, r) = (n-1-Y, X) reads the left image at the continuous point M^-1 (q, r, 1),
+  bilinearly at index position (u - 0.5, v - 0.5), black outside: what
+  `cv2.warpPerspective(left, M @ translate(0.5, 0.5), (n, n))` computes (the synthetic writer's
+  `ipm_picture`): `ipm_table(..., exact=True, stride=1)` plus `valid`, whatever
+  `model.exact_geometry` says. The default `ipm_table` reproduces torchgeometry's
+  normalisation quirk of the network's *feature* warp, which the stored IPM pictures do not have.
+
+  Args:
+    m: float64 (3, 3) homography for an image of size image_w x image_h.
+    valid: optional bool [n, n] ([Y, X]); cells outside it read nothing (behind the camera).
+  Returns: (idx int32 [n*n, 4], w float32 [n*n, 4]) into the flattened [image_h, image_w] image.
+  """
+  yy, xx = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")          # cell (Y, X)
+  pts = np.stack([n - 1 - yy, xx, np.ones_like(xx)], -1).reshape(-1, 3).astype(np.float64)
+  p = pts @ np.linalg.inv(np.asarray(m, np.float64)).T
+  with np.errstate(divide="ignore", invalid="ignore"):
+    u, v = p[:, 0] / p[:, 2] - 0.5, p[:, 1] / p[:, 2] - 0.5
+  ok = np.isfinite(u) & np.isfinite(v)
+  if valid is not None:
+    ok &= np.asarray(valid, bool).reshape(-1)
+  u, v = np.where(ok, u, -10.0), np.where(ok, v, -10.0)                    # outside: weight 0
+  return bilinear_table(v, u, image_h, image_w)
 
 
 def cell_disparities(cam: Camera, grid: BEVGrid, image_w: int):

@@ -3,8 +3,8 @@ compiled, each refusal naming the field, the value and what would work.
 
 `check_config(config, training=...)` is called by training (`train_lib.setup_run`, so also by
 the study runner for every row), evaluation (`eval_lib.load_members`), prediction
-(`predictor.make_setup` through the checkpoint's config) and `data.check --config`. It raises
-one `errors.ConfigError` listing every problem found (one line each), or an
+(`predict.predictor.make_setup` through the checkpoint's config) and `data.check --config`. It
+raises one `errors.ConfigError` listing every problem found (one line each), or an
 `errors.ShardingError` for a batch the devices cannot split (`sharding.check_divisible`, the
 nearest batch sizes that work). The network's own constraints (variant, widths, image size,
 max_disp, n_hmap, the stereo geometry) are `models.validate_spec`'s, reached through
@@ -12,7 +12,7 @@ max_disp, n_hmap, the stereo geometry) are `models.validate_spec`'s, reached thr
 
 Datasets are validated where they are opened (`data/authors_format.py`: paths inside the
 dataset folder, every listed file present and readable); cameras and calibration files in
-`cameras.py`; run directories in `checkpoints.py`. docs/reliability.md has the whole list.
+`predict/cameras.py`; run directories in `checkpoints.py`. docs/reliability.md has the whole list.
 """
 from __future__ import annotations
 

@@ -287,7 +287,7 @@ def _cases(f):
        [f["misfit"], "do not fit this model", "another config"]),
       ("step that does not exist", "evaluate.py", ev("--ensemble", f["run"], "--step", "7"),
        ["no step 7", "[0]"]),
-      ("export of a truncated checkpoint", "sbevnet_jax.export",
+      ("export of a truncated checkpoint", "sbevnet_jax.predict.export",
        ["--checkpoint", f["truncated"], "--out", os.path.join(f["out"], "m.jax")],
        [f["truncated_step"], "cannot be read"]),
       ("probe of a missing run dir", "sbevnet_jax.probe", ["--checkpoint", "/no/such/run"],

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from sbevnet_jax import cameras, config_lib, geometry
+from sbevnet_jax import config_lib, geometry
+from sbevnet_jax.predict import cameras
 
 KITTI_OBJECT_CALIB = """\
 P0: 7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00

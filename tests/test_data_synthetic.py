@@ -6,6 +6,7 @@ import pytest
 from sbevnet_jax import geometry
 from sbevnet_jax.data import authors_format as af
 from sbevnet_jax.data.synthetic import render, scene as sc, textures, writer
+from sbevnet_jax.predict import cameras
 
 # CARLA's field of view at 128 x 72, a 32 x 32 BEV over CARLA's range.
 GEOM = writer.resolve_geometry(None, 128, 72, 32)
@@ -174,7 +175,7 @@ def test_cells_behind_a_building_are_masked():
   behind = (x > 16) & (np.abs(y + 0.1) < 1.0)
   front = (x > 3) & (x < 9) & (np.abs(y + 0.1) < 1.0)
   v = _view()
-  fov = geometry.fov_mask(v.cam, g, v.image_w, v.image_h, 10 ** 6, v.height)
+  fov, _ = cameras.field_of_view(v.cam, g, v.image_w, v.image_h, v.height)
   aside = (x > 4) & (x < 12) & (y > 6) & (y < 9) & fov      # clear of the building's shadow
   assert behind.sum() > 10 and front.sum() > 3 and aside.sum() > 5
   assert not mask[behind].any()
@@ -191,7 +192,7 @@ def test_cells_behind_a_building_are_masked():
 def test_visibility_is_within_image():
   s = _sample(sc.empty_scene(_straight_road(), light=_light()))
   v, g = _view(), _grid()
-  fov = geometry.fov_mask(v.cam, g, v.image_w, v.image_h, 10 ** 6, v.height)
+  fov, _ = cameras.field_of_view(v.cam, g, v.image_w, v.image_h, v.height)
   np.testing.assert_array_equal(s["mask"], fov)     # flat ground: visible = inside the image
 
 

@@ -139,12 +139,11 @@ def test_exact_rgb_ipm_is_the_synthetic_top_ipm():
   assert (w.sum(-1) > 0).mean() > 0.3
 
 
-def test_predictor_rgb_ipm_table_is_the_exact_table():
+def test_rgb_ipm_table_is_the_exact_table():
   """The predictor computes the RGB IPM as the data's `top_ipm` files are made, whatever
   model.exact_geometry says (the pictures never had the feature warp's slip)."""
-  from sbevnet_jax import predictor
   m = G.ground_homography(CAM, GRID, HEIGHT)
-  idx, w = predictor.rgb_ipm_table(m, GRID.n, H, W)
+  idx, w = G.rgb_ipm_table(m, GRID.n, H, W)
   idx2, w2 = G.ipm_table(G.ipm_m_vector(m, H, W).astype(np.float64), GRID.n, H, W, exact=True)
   img = np.random.default_rng(1).uniform(size=H * W).astype(np.float64)
   a, b = (img[idx] * w).sum(-1), (img[idx2] * w2).sum(-1)

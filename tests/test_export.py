@@ -1,4 +1,4 @@
-"""sbevnet_jax.export: the serialized predict function equals make_predict_fn, its sidecar
+"""sbevnet_jax.predict.export: the serialized predict function equals make_predict_fn, its sidecar
 describes the call, the docs' consumer snippet runs without sbevnet_jax, and the CLI."""
 import json
 import os
@@ -12,8 +12,9 @@ import jax
 import numpy as np
 import pytest
 
-from sbevnet_jax import checkpoints, config_lib, export, geometry, inference, models, predictor
+from sbevnet_jax import checkpoints, config_lib, geometry, models
 from sbevnet_jax.data import authors_format
+from sbevnet_jax.predict import export, inference, predictor
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -187,7 +188,7 @@ def test_per_sample_cameras_are_inputs():
 
 
 def _cli(*args, timeout=600):
-  return subprocess.run([sys.executable, "-m", "sbevnet_jax.export", *args], cwd=ROOT,
+  return subprocess.run([sys.executable, "-m", "sbevnet_jax.predict.export", *args], cwd=ROOT,
                         capture_output=True, text=True, timeout=timeout)
 
 

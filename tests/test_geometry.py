@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from sbevnet_jax import geometry as G
+from sbevnet_jax.predict import cameras
 
 CAM = G.Camera(179.2531, 256.0, 144.0, 0.2)
 GRID = G.BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
@@ -157,8 +158,9 @@ def test_ipm_of_ground_texture_matches_its_bev_picture():
   assert corr > 0.95 and abs(wrong) < 0.3, (corr, wrong)
 
 
-def test_fov_mask_and_check_geometry():
-  m = G.fov_mask(CAM, GRID, W, H, MAXD, HEIGHT)
+def test_field_of_view_and_check_geometry():
+  in_view, disp = cameras.field_of_view(CAM, GRID, W, H, HEIGHT)
+  m = in_view & (disp <= MAXD)
   assert m[50, 50] and not m[0, 5] and not m[50, 0]          # far left near: outside the image
   G.check_geometry(CAM, GRID, W, H, MAXD)
   with pytest.raises(ValueError, match="stereo table would be empty"):

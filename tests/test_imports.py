@@ -105,10 +105,11 @@ def test_the_cycle_finder_finds_a_cycle():
 
 def test_the_import_graph_reads_the_package():
   graph = import_graph(package_modules())
-  assert "sbevnet_jax.models" in graph["sbevnet_jax.inference"]          # from sbevnet_jax import models
-  assert "sbevnet_jax.inference" in graph["sbevnet_jax.predictor"]
-  assert "sbevnet_jax.models.torch_port" in graph["sbevnet_jax.parity"]  # from pkg.models import x
-  assert "sbevnet_jax.cameras" not in graph["sbevnet_jax.inference"]
+  inference, predictor = "sbevnet_jax.predict.inference", "sbevnet_jax.predict.predictor"
+  assert "sbevnet_jax.models" in graph[inference]                  # from sbevnet_jax import models
+  assert inference in graph[predictor]                             # from pkg.predict import x
+  assert "sbevnet_jax.models.torch_port" in graph["sbevnet_jax.parity"]   # from pkg.models import x
+  assert "sbevnet_jax.predict.cameras" not in graph[inference]
 
 
 def test_the_package_has_no_import_cycle():
@@ -118,7 +119,7 @@ def test_the_package_has_no_import_cycle():
 
 def test_no_cycle_hides_behind_an_import_inside_a_function():
   graph = import_graph(package_modules(), top_level_only=False)
-  assert "sbevnet_jax.inference" in graph["sbevnet_jax"]   # __init__'s lazy make_predict_fn
+  assert "sbevnet_jax.predict.inference" in graph["sbevnet_jax"]   # the lazy make_predict_fn
   cycle = find_cycle(graph)
   assert cycle is None, "import cycle through a function-level import: " + " -> ".join(cycle)
 

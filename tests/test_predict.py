@@ -1,5 +1,5 @@
-"""predict.py (predict_cli) and the numpy API (predictor) end to end: a tiny real model saved
-as a run dir, three frames of a tiny synthetic test split on disk."""
+"""predict.py (predict.runner) and the numpy API (predict.predictor) end to end: a tiny real
+model saved as a run dir, three frames of a tiny synthetic test split on disk."""
 import copy
 import dataclasses
 import os
@@ -14,8 +14,8 @@ from PIL import Image
 import fakes
 import predict
 import sbevnet_jax
-from sbevnet_jax import (cameras, checkpoints, cli, eval_lib, geometry, models, predict_cli,
-                         predictor, viz)
+from sbevnet_jax import checkpoints, cli, eval_lib, geometry, models, viz
+from sbevnet_jax.predict import cameras, inference, predictor, runner
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +68,9 @@ def test_predict_gives_the_same_prediction_as_evaluate(setup, capsys):
   setup = predictor.make_setup(c, None, 64, 32)
   ids = predictor.class_ids_of(c)
   want = viz.layout_with_legend(ours, setup.fov, ids, viz.palette_for(ids), grid=setup.grid,
-                                height=predict_cli.LAYOUT_HEIGHT)
+                                height=runner.LAYOUT_HEIGHT)
   np.testing.assert_array_equal(layout, want)
-  assert layout.shape[0] == predict_cli.LAYOUT_HEIGHT
+  assert layout.shape[0] == runner.LAYOUT_HEIGHT
 
 
 def test_folder_of_three_frames_writes_three_panels_and_one_gif(setup, capsys):
@@ -94,13 +94,13 @@ def test_folder_of_three_frames_writes_three_panels_and_one_gif(setup, capsys):
 def test_numpy_api_reuses_one_compiled_function_per_camera(setup):
   c, variables, _, _, split = setup
   pred_fn = predictor.Predictor(c, variables)
-  left = [predict_cli.load_rgb(frame(split, i)[0]) for i in range(3)]
-  right = [predict_cli.load_rgb(frame(split, i)[1]) for i in range(3)]
+  left = [runner.load_rgb(frame(split, i)[0]) for i in range(3)]
+  right = [runner.load_rgb(frame(split, i)[1]) for i in range(3)]
   cam = geometry.Camera.from_config(c.geometry)
   cam = dataclasses.replace(cam, f=cam.f * 1.0625)          # a camera no other test uses
-  before = predictor.TRACE_COUNTS["predict_frame"]
+  before = inference.TRACE_COUNTS["class_predict"]
   outs = [pred_fn(l, r, cam) for l, r in zip(left, right)]
-  assert predictor.TRACE_COUNTS["predict_frame"] == before + 1        # 3 frames, one trace
+  assert inference.TRACE_COUNTS["class_predict"] == before + 1        # 3 frames, one trace
   o = outs[0]
   assert o.probs.shape == (16, 16, 25) and o.probs.dtype == np.float32
   np.testing.assert_allclose(o.probs.sum(-1), 1.0, rtol=1e-5)
@@ -113,10 +113,10 @@ def test_numpy_api_reuses_one_compiled_function_per_camera(setup):
   cam2 = geometry.Camera(cam.f * 2, cam.cx * 2, cam.cy * 2, cam.tx)
   o2 = predictor.predict_frame(c, variables, *big, cam2)
   assert o2.setup.camera == o.setup.camera and o2.setup.resize.scale == (0.5, 0.5)
-  assert predictor.TRACE_COUNTS["predict_frame"] == before + 1
+  assert inference.TRACE_COUNTS["class_predict"] == before + 1
   # a new camera is a new stereo table: one more trace, and a warning that says by how much
   far = predictor.predict_frame(c, variables, left[0], right[0], dataclasses.replace(cam, tx=0.3))
-  assert predictor.TRACE_COUNTS["predict_frame"] == before + 2
+  assert inference.TRACE_COUNTS["class_predict"] == before + 2
   assert any("baseline 0.300 m vs 0.200 m (+50.0%" in w for w in far.setup.warnings)
 
 
@@ -168,7 +168,7 @@ def test_a_pair_of_two_sizes_is_an_error_naming_the_files(setup, tmp_path):
   _, _, run_dir, _, split = setup
   right = str(tmp_path / "small_right.png")
   Image.open(frame(split, 0)[1]).resize((32, 16)).save(right)
-  # refused before the checkpoint is restored (predict_cli.check_pairs)
+  # refused before the checkpoint is restored (runner.check_pairs)
   with pytest.raises(ValueError, match=r"000000\.png is 64x32 but .*small_right\.png is 32x16: "
                      r"the two images of a stereo pair must have one size"):
     run_cli("--checkpoint", run_dir, "--left", frame(split, 0)[0], "--right", right,
@@ -184,7 +184,7 @@ def test_cmd_predicts_from_the_stereo_branch_without_any_ipm(setup, capsys):
   with fakes.fast_compile():
     v = models.init_variables(models.build_model(cmd), jax.random.key(1), cmd)
     run_dir = checkpoints.save_for_inference(str(root / "runs" / "cmd"), cmd, v)
-    left, right = (predict_cli.load_rgb(p) for p in frame(split, 0))
+    left, right = (runner.load_rgb(p) for p in frame(split, 0))
     out = predictor.Predictor(cmd, v)(left, right)
     assert out.ipm_rgb is None and "ipm_rgb" not in out.setup.input_keys
     assert out.setup.ipm_table is None and out.setup.ipm_m is None
@@ -206,11 +206,11 @@ def test_cmd_predicts_from_the_stereo_branch_without_any_ipm(setup, capsys):
 
 def test_precomputed_ipm_found_next_to_authors_layout(setup, tmp_path):
   split = setup[4]
-  found = predict_cli.precomputed_ipm(os.path.join(split, "rgb_left", "000000.png"))
+  found = runner.precomputed_ipm(os.path.join(split, "rgb_left", "000000.png"))
   assert found is not None and found[0].shape == (16, 16, 3) and found[1].shape == (11,)
   img = tmp_path / "000000.png"
   Image.new("RGB", (64, 32)).save(img)
-  assert predict_cli.precomputed_ipm(str(img)) is None
+  assert runner.precomputed_ipm(str(img)) is None
 
 
 def test_pair_folders(tmp_path):
@@ -218,18 +218,18 @@ def test_pair_folders(tmp_path):
     (tmp_path / side).mkdir()
     for n in names:
       (tmp_path / side / n).write_bytes(b"")
-  pairs = predict_cli.pair_folders(str(tmp_path / "l"), str(tmp_path / "r"))
+  pairs = runner.pair_folders(str(tmp_path / "l"), str(tmp_path / "r"))
   assert [(os.path.basename(a), os.path.basename(b)) for a, b in pairs] == [
       ("a.png", "x.png"), ("b.png", "y.png")]
   (tmp_path / "r" / "z.png").write_bytes(b"")
   with pytest.raises(ValueError, match="has 2 images but --right_dir .* has 3"):
-    predict_cli.pair_folders(str(tmp_path / "l"), str(tmp_path / "r"))
+    runner.pair_folders(str(tmp_path / "l"), str(tmp_path / "r"))
 
 
 def test_load_rgb_names_the_file(tmp_path):
   bad = tmp_path / "bad.png"
   bad.write_bytes(b"not a png")
   with pytest.raises(ValueError, match=r"bad\.png: unreadable image"):
-    predict_cli.load_rgb(str(bad))
+    runner.load_rgb(str(bad))
   with pytest.raises(FileNotFoundError, match=r"gone\.png: image not found"):
-    predict_cli.load_rgb(str(tmp_path / "gone.png"))
+    runner.load_rgb(str(tmp_path / "gone.png"))

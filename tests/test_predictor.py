@@ -10,8 +10,9 @@ import os
 import numpy as np
 import pytest
 
-from sbevnet_jax import cameras, config_lib, geometry, predict_cli, predictor
+from sbevnet_jax import config_lib, geometry
 from sbevnet_jax.data import authors_format, synthetic
+from sbevnet_jax.predict import cameras, predictor, runner
 
 
 def tiny_config(variant="full"):
@@ -30,7 +31,7 @@ def tiny_config(variant="full"):
 def test_resize_scales_intrinsics_like_the_image():
   """A ground point drawn into a 2x image lands, after resizing, where the scaled camera
   projects it (continuous pixel convention: u' = u / 2)."""
-  r = predictor.Resize.plan(128, 64, 64, 32)
+  r = cameras.Resize.plan(128, 64, 64, 32)
   assert not r.cropped and r.scale == (0.5, 0.5)
   cam = geometry.Camera(44.8, 64.0, 32.0, 0.2)
   small = r.camera(cam)
@@ -47,21 +48,21 @@ def test_resize_scales_intrinsics_like_the_image():
 
 
 def test_resize_crops_to_the_aspect_ratio_and_shifts_the_principal_point():
-  r = predictor.Resize.plan(100, 32, 64, 32)                 # too wide: 64 of 100 columns
+  r = cameras.Resize.plan(100, 32, 64, 32)                 # too wide: 64 of 100 columns
   assert (r.x0, r.y0, r.crop_w, r.crop_h) == (18, 0, 64, 32) and r.scale == (1.0, 1.0)
   cam = r.camera(geometry.Camera(22.4, 50.0, 16.0, 0.2))
   assert cam == geometry.Camera(22.4, 32.0, 16.0, 0.2)
   img = np.zeros((32, 100, 3), np.uint8)
   img[10, 60] = 255
   assert np.argwhere(r.image(img)[..., 0] == 255).tolist() == [[10, 42]]
-  tall = predictor.Resize.plan(64, 64, 64, 32)               # too tall: centre 32 rows
+  tall = cameras.Resize.plan(64, 64, 64, 32)               # too tall: centre 32 rows
   assert (tall.x0, tall.y0, tall.crop_w, tall.crop_h) == (0, 16, 64, 32)
   assert tall.camera(geometry.Camera(22.4, 32.0, 32.0, 0.2)).cy == 16.0
 
 
 def test_stretch_scales_fx_and_fy_apart_and_the_ipm_follows_fy():
   c = tiny_config()
-  r = predictor.Resize.plan(64, 64, 64, 32, "stretch")
+  r = cameras.Resize.plan(64, 64, 64, 32, "stretch")
   assert not r.cropped and r.scale == (1.0, 0.5)
   cam = geometry.Camera(22.4, 32.0, 32.0, 0.2)
   assert r.camera(cam) == geometry.Camera(22.4, 32.0, 16.0, 0.2) and r.fy(cam) == 11.2
@@ -107,7 +108,7 @@ def synthetic_sample(tmp_path_factory):
 
 def test_computed_ipm_reproduces_the_stored_top_ipm(synthetic_sample):
   c, split = synthetic_sample
-  left = predict_cli.load_rgb(os.path.join(split, "rgb_left", "000000.png"))
+  left = runner.load_rgb(os.path.join(split, "rgb_left", "000000.png"))
   setup = predictor.make_setup(c, None, left.shape[1], left.shape[0])
   stored = authors_format.decode_ipm(os.path.join(split, "top_ipm", "000000.png"))
   stored_m = authors_format.decode_ipm_m(os.path.join(split, "top_ipm_m", "000000.npy"))
@@ -163,7 +164,8 @@ def test_impossible_cameras_are_refused():
 def test_fov_counts_cells_in_view_and_within_max_disp():
   c = tiny_config()
   s = predictor.make_setup(c, None, 64, 32)
-  want = geometry.fov_mask(s.camera, s.grid, 64, 32, 16, 1.5)
+  in_view, disp = cameras.field_of_view(s.camera, s.grid, 64, 32, 1.5)
+  want = in_view & (disp <= 16)
   np.testing.assert_array_equal(s.fov, want)
   assert 0.2 < s.fov.mean() < 1.0
 

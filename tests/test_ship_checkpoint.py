@@ -17,7 +17,8 @@ from PIL import Image
 import fakes
 import predict
 import test_shipped_model as shipped_checks
-from sbevnet_jax import checkpoints, cli, eval_lib, predict_cli, predictor
+from sbevnet_jax import checkpoints, cli, eval_lib
+from sbevnet_jax.predict import predictor, runner
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TOOL = os.path.join(ROOT, "tools", "ship_checkpoint.py")
@@ -94,10 +95,10 @@ def test_the_examples_are_the_dataset_pairs_and_the_reference_its_prediction(run
   for i, (name, (label, cam)) in enumerate(ref["examples"].items()):
     pair = [str(root / "data" / "test" / k / f"{i:06d}.png") for k in ("rgb_left", "rgb_right")]
     for side, src in zip(("left", "right"), pair):
-      np.testing.assert_array_equal(predict_cli.load_rgb(os.path.join(examples, side, name)),
-                                    predict_cli.load_rgb(src))
+      np.testing.assert_array_equal(runner.load_rgb(os.path.join(examples, side, name)),
+                                    runner.load_rgb(src))
     # the run's own weights on the dataset's own files, through the numpy API
-    want = pred(predict_cli.load_rgb(pair[0]), predict_cli.load_rgb(pair[1])).label
+    want = pred(runner.load_rgb(pair[0]), runner.load_rgb(pair[1])).label
     assert cam is None and label.dtype == np.uint8 and label.shape == (16, 16)
     np.testing.assert_array_equal(label, want)
   info = ref["info"]
@@ -141,7 +142,7 @@ def test_a_fresh_clone_evaluates_and_predicts_with_the_shipped_files(run, tmp_pa
     assert np.isfinite(rep["models"][rep["members"][0]]["miou"])
     assert os.path.exists(clone / "data" / "dataset.json")
     rendered = clone / "data" / "test" / "rgb_left" / "000001.png"
-    np.testing.assert_array_equal(predict_cli.load_rgb(str(rendered)), predict_cli.load_rgb(
+    np.testing.assert_array_equal(runner.load_rgb(str(rendered)), runner.load_rgb(
         str(run["root"] / "data" / "test" / "rgb_left" / "000001.png")))
     rest = cli.parse_flags(predict.FLAGS, [
         "predict.py", "--checkpoint", "checkpoints/tiny", "--left", "examples/left/000000.png",
@@ -171,7 +172,7 @@ def test_an_example_with_its_own_camera_is_predicted_with_it(tmp_path):
     (name, (label, cam)), = shipped_checks.load_reference(str(tmp_path / "ex"))["examples"].items()
     confs = np.load(tmp_path / "data" / "test" / "confs" / "000000.npy")
     np.testing.assert_allclose(cam, confs)
-    left, right = (predict_cli.load_rgb(str(tmp_path / "ex" / s / name)) for s in ("left", "right"))
+    left, right = (runner.load_rgb(str(tmp_path / "ex" / s / name)) for s in ("left", "right"))
     pred = predictor.Predictor(c, variables)
     with_cam = pred(left, right, cam)
     np.testing.assert_array_equal(label, with_cam.label)

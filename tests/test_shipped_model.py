@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sbevnet_jax import checkpoints, predict_cli, predictor
+from sbevnet_jax import checkpoints
+from sbevnet_jax.predict import predictor, runner
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CHECKPOINT = os.environ.get("SBEVNET_SHIPPED_CHECKPOINT",
@@ -66,7 +67,7 @@ def agreement(checkpoint: str, examples: str, variables=None) -> dict[str, float
   pred = predictor.Predictor(config, restored if variables is None else variables)
   out = {}
   for name, (want, cam) in ref.items():
-    left, right = (predict_cli.load_rgb(p) for p in example_pair(examples, name))
+    left, right = (runner.load_rgb(p) for p in example_pair(examples, name))
     got = pred(left, right, cam).label
     assert got.shape == want.shape, (
         f"{checkpoint}: predicts a {got.shape} BEV grid for {name}, reference.npz has {want.shape}")
@@ -95,7 +96,7 @@ def assert_layout_written(out_dir: str, name: str, want: np.ndarray) -> None:
   layout = os.path.join(out_dir, f"{stem}_layout.png")
   assert os.path.exists(layout), f"predict.py wrote no {layout}"
   pic = np.asarray(Image.open(layout))
-  assert pic.ndim == 3 and pic.shape[0] == predict_cli.LAYOUT_HEIGHT and pic.std() > 0
+  assert pic.ndim == 3 and pic.shape[0] == runner.LAYOUT_HEIGHT and pic.std() > 0
   ids = cv2.imread(os.path.join(out_dir, f"{stem}_ids.png"), cv2.IMREAD_UNCHANGED).T  # [Y, X]
   assert ids.shape == want.shape
   assert np.mean(ids == want) >= MIN_AGREEMENT

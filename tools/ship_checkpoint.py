@@ -35,9 +35,10 @@ import numpy as np
 from absl import app, flags, logging
 from PIL import Image
 
-from sbevnet_jax import cameras, checkpoints, cli, config_lib, predictor
+from sbevnet_jax import checkpoints, cli, config_lib
 from sbevnet_jax.data import authors_format
 from sbevnet_jax.data.synthetic import writer
+from sbevnet_jax.predict import cameras, predictor
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # the repository root
 REFERENCE = "reference.npz"
@@ -332,7 +333,7 @@ How they were made: from the run `{info['run']}` at step {info['step']}
 ```
 
 which writes `{ckpt}` with `checkpoints.save_for_inference` (variables only), copies
-the pairs and predicts each one through `sbevnet_jax.predictor.Predictor` (the numpy-in path predict.py
+the pairs and predicts each one through `sbevnet_jax.predict.predictor.Predictor` (the numpy-in path predict.py
 uses, with the IPM computed from the camera as predict.py does for images outside the
 dataset's layout). `tests/test_shipped_model.py` predicts them again and requires the arg-max
 to agree with `reference.npz` on at least {100 * TEST_MIN_AGREEMENT:.0f}% of the cells of every pair, so a change that

@@ -1,15 +1,20 @@
-"""Cameras for prediction: how the user states one, calibration files, and what it can see.
+"""Cameras for prediction: how the user states one, calibration files, resizing, what it sees.
 
 The network's geometry is camera-explicit: the stereo table and the IPM homography follow
 from (f, cx, cy, tx), the camera height (and pitch) and the checkpoint's BEV grid, so a new
-camera is a new table, not a new model. This module says which camera to use and whether it
-is usable; `predictor.py` builds the tables from it.
+camera is a new table, not a new model. This module says which camera to use, how the images
+and their intrinsics are brought to the network size and whether the camera is usable;
+`predictor.py` builds the tables from it (with `geometry`).
 
 * `CameraSpec(camera, size, height, pitch_deg, source)`: intrinsics in the pixels of `size`
   (W, H), or of the input images themselves when `size` is None (`--camera`, `--calib`).
   The checkpoint's camera (`spec_from_config`) is given at the network's input size
   (`geometry.image_w x image_h`) with `geometry.camera_height`, level (pitch 0).
 * `read_kitti_calib`: f, cx, cy from P2; the baseline from the P2/P3 translations.
+* `Resize`: images of another size are centre-cropped to the network's aspect ratio (only when
+  it differs), then resized to the network size (PIL's default filter, as the dataset reader);
+  the intrinsics follow (`Resize.camera`).
+* `field_of_view`: the BEV cells whose ground point the left image sees, and their disparity.
 * `validate_spec` refuses values no camera can have, `check_view` a camera that cannot see the
   BEV grid (`CameraError`, naming the values); `camera_warnings` says how far a usable camera
   is from the one the checkpoint was trained with.
@@ -27,6 +32,7 @@ import re
 from typing import Any, Sequence
 
 import numpy as np
+from PIL import Image
 
 from sbevnet_jax import errors, geometry
 
@@ -220,6 +226,81 @@ def ipm_homography(cam: geometry.Camera, grid: geometry.BEVGrid, spec: CameraSpe
                       f"height {spec.height:g} m, pitch {spec.pitch_deg:g} deg): its IPM ground "
                       f"homography {problem}")
   return m
+
+
+# ----------------------------------------------------------------------------- resizing
+
+
+@dataclasses.dataclass(frozen=True)
+class Resize:
+  """Centre crop of the input to the output aspect ratio (x0, y0, crop_w, crop_h), then a
+  resize to (out_w, out_h). The crop is the whole image when the aspect ratios agree."""
+  in_w: int
+  in_h: int
+  x0: int
+  y0: int
+  crop_w: int
+  crop_h: int
+  out_w: int
+  out_h: int
+
+  @classmethod
+  def plan(cls, in_w: int, in_h: int, out_w: int, out_h: int, mode: str = "crop") -> "Resize":
+    """mode 'crop': centre crop to the output aspect ratio, then resize (square pixels stay
+    square); 'stretch': resize the whole image (fx and fy scale differently)."""
+    if in_w < 1 or in_h < 1:
+      raise ValueError(f"image size {in_w}x{in_h} is empty")
+    if mode not in ("crop", "stretch"):
+      raise ValueError(f"--resize={mode!r}: expected 'crop' or 'stretch'")
+    if mode == "stretch" or math.isclose(in_w / in_h, out_w / out_h, rel_tol=1e-3):
+      return cls(in_w, in_h, 0, 0, in_w, in_h, out_w, out_h)
+    if in_w / in_h > out_w / out_h:                       # too wide: crop columns
+      cw, ch = min(in_w, round(in_h * out_w / out_h)), in_h
+    else:                                                 # too tall: crop rows
+      cw, ch = in_w, min(in_h, round(in_w * out_h / out_w))
+    return cls(in_w, in_h, (in_w - cw) // 2, (in_h - ch) // 2, cw, ch, out_w, out_h)
+
+  @property
+  def identity(self) -> bool:
+    return (self.crop_w, self.crop_h, self.x0, self.y0) == (self.out_w, self.out_h, 0, 0) and (
+        self.in_w, self.in_h) == (self.out_w, self.out_h)
+
+  @property
+  def cropped(self) -> bool:
+    return (self.crop_w, self.crop_h) != (self.in_w, self.in_h)
+
+  @property
+  def scale(self) -> tuple[float, float]:
+    return self.out_w / self.crop_w, self.out_h / self.crop_h
+
+  def camera(self, cam: geometry.Camera) -> geometry.Camera:
+    """The camera of the cropped and resized image. f is fx: it scales with the horizontal
+    factor (the one disparities and lateral positions live in); fy is `fy(cam)`."""
+    sx, sy = self.scale
+    return geometry.Camera(cam.f * sx, (cam.cx - self.x0) * sx, (cam.cy - self.y0) * sy, cam.tx)
+
+  def fy(self, cam: geometry.Camera) -> float:
+    """The vertical focal length of the resized image: fx unless stretched (a crop to the
+    aspect ratio leaves a rounding difference under 1%, ignored)."""
+    sx, sy = self.scale
+    return cam.f * (sy if abs(sy - sx) > 1e-2 * sx else sx)
+
+  def image(self, img: np.ndarray) -> np.ndarray:
+    """uint8 [in_h, in_w, 3] -> uint8 [out_h, out_w, 3] (PIL default filter, as the reader)."""
+    if img.shape[:2] != (self.in_h, self.in_w):
+      raise ValueError(f"image is {img.shape[1]}x{img.shape[0]}, this resize expects "
+                       f"{self.in_w}x{self.in_h}")
+    if self.identity:
+      return img
+    pil = Image.fromarray(img)
+    if self.cropped:
+      pil = pil.crop((self.x0, self.y0, self.x0 + self.crop_w, self.y0 + self.crop_h))
+    return np.asarray(pil.resize((self.out_w, self.out_h)))
+
+  def describe(self) -> str:
+    crop = (f"centre crop to {self.crop_w}x{self.crop_h} at ({self.x0}, {self.y0}), "
+            if self.cropped else "")
+    return f"{self.in_w}x{self.in_h} -> {crop}resize to {self.out_w}x{self.out_h}"
 
 
 # ----------------------------------------------------------------------------- what it sees

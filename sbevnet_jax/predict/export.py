@@ -1,6 +1,6 @@
 """Exports a checkpoint's inference function as one jax.export file plus a JSON sidecar.
 
-  python -m sbevnet_jax.export --checkpoint runs/synthetic/ckpt_0 --out model.jax [--batch N]
+  python -m sbevnet_jax.predict.export --checkpoint runs/synthetic/ckpt_0 --out model.jax [--batch N]
 
 model.jax holds `make_predict_fn(config)` with the checkpoint's variables baked in as
 constants, serialized with jax.export (StableHLO), lowered for every platform in --platforms.
@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 from absl import flags
 
-from sbevnet_jax import (checkpoints, cli, errors, fileio, geometry, inference, models,
-                         xla_flags)
+from sbevnet_jax import checkpoints, cli, errors, fileio, geometry, models, xla_flags
+from sbevnet_jax.predict import inference
 
 FORMAT = "sbevnet-jax exported predict function"
 FORMAT_VERSION = 1

@@ -1,7 +1,7 @@
 """Numpy in, numpy out: BEV layouts of your own stereo pairs with a checkpoint.
 
     from sbevnet_jax import checkpoints
-    from sbevnet_jax.predictor import Predictor
+    from sbevnet_jax.predict.predictor import Predictor
     config, variables = checkpoints.restore_for_inference("runs/synthetic/ckpt_0")
     predictor = Predictor(config, variables)
     out = predictor(left_u8, right_u8, camera=(f, cx, cy, tx), camera_height=1.5)
@@ -19,132 +19,26 @@ none is computed for them (the paper's SBEVNet-CMD predicts from the stereo bran
 
 Images of another size: centre-cropped to the network's aspect ratio (only when it differs),
 then resized to the network size with PIL's default filter (bicubic, as the dataset reader);
-the intrinsics follow (`Resize.camera`: cx, cy shift by the crop, then f, cx scale by
+the intrinsics follow (`cameras.Resize.camera`: cx, cy shift by the crop, then f, cx scale by
 sx = out_w / crop_w and cy by sy = out_h / crop_h, continuous pixel convention).
 
-One jitted function per model spec and input shape is shared by all frames (no recompilation
-per frame); a new camera with `geometry.fixed_cam` is a new stereo table, so one new compile.
+One jitted function per model spec and input shape is shared by all frames
+(`inference.class_predict_fn`, the one cache; no recompilation per frame); a new camera with
+`geometry.fixed_cam` is a new stereo table, so one new compile.
 """
 from __future__ import annotations
 
-import collections
 import dataclasses
-import math
-from typing import Callable
 
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
-from PIL import Image
 
-from sbevnet_jax import cameras, geometry, inference, models, sampling, viz
+from sbevnet_jax import geometry, models, sampling, viz
 from sbevnet_jax.data import authors_format
-
-# ----------------------------------------------------------------------------- resizing
-
-
-@dataclasses.dataclass(frozen=True)
-class Resize:
-  """Centre crop of the input to the output aspect ratio (x0, y0, crop_w, crop_h), then a
-  resize to (out_w, out_h). The crop is the whole image when the aspect ratios agree."""
-  in_w: int
-  in_h: int
-  x0: int
-  y0: int
-  crop_w: int
-  crop_h: int
-  out_w: int
-  out_h: int
-
-  @classmethod
-  def plan(cls, in_w: int, in_h: int, out_w: int, out_h: int, mode: str = "crop") -> "Resize":
-    """mode 'crop': centre crop to the output aspect ratio, then resize (square pixels stay
-    square); 'stretch': resize the whole image (fx and fy scale differently)."""
-    if in_w < 1 or in_h < 1:
-      raise ValueError(f"image size {in_w}x{in_h} is empty")
-    if mode not in ("crop", "stretch"):
-      raise ValueError(f"--resize={mode!r}: expected 'crop' or 'stretch'")
-    if mode == "stretch" or math.isclose(in_w / in_h, out_w / out_h, rel_tol=1e-3):
-      return cls(in_w, in_h, 0, 0, in_w, in_h, out_w, out_h)
-    if in_w / in_h > out_w / out_h:                       # too wide: crop columns
-      cw, ch = min(in_w, round(in_h * out_w / out_h)), in_h
-    else:                                                 # too tall: crop rows
-      cw, ch = in_w, min(in_h, round(in_w * out_h / out_w))
-    return cls(in_w, in_h, (in_w - cw) // 2, (in_h - ch) // 2, cw, ch, out_w, out_h)
-
-  @property
-  def identity(self) -> bool:
-    return (self.crop_w, self.crop_h, self.x0, self.y0) == (self.out_w, self.out_h, 0, 0) and (
-        self.in_w, self.in_h) == (self.out_w, self.out_h)
-
-  @property
-  def cropped(self) -> bool:
-    return (self.crop_w, self.crop_h) != (self.in_w, self.in_h)
-
-  @property
-  def scale(self) -> tuple[float, float]:
-    return self.out_w / self.crop_w, self.out_h / self.crop_h
-
-  def camera(self, cam: geometry.Camera) -> geometry.Camera:
-    """The camera of the cropped and resized image. f is fx: it scales with the horizontal
-    factor (the one disparities and lateral positions live in); fy is `fy(cam)`."""
-    sx, sy = self.scale
-    return geometry.Camera(cam.f * sx, (cam.cx - self.x0) * sx, (cam.cy - self.y0) * sy, cam.tx)
-
-  def fy(self, cam: geometry.Camera) -> float:
-    """The vertical focal length of the resized image: fx unless stretched (a crop to the
-    aspect ratio leaves a rounding difference under 1%, ignored)."""
-    sx, sy = self.scale
-    return cam.f * (sy if abs(sy - sx) > 1e-2 * sx else sx)
-
-  def image(self, img: np.ndarray) -> np.ndarray:
-    """uint8 [in_h, in_w, 3] -> uint8 [out_h, out_w, 3] (PIL default filter, as the reader)."""
-    if img.shape[:2] != (self.in_h, self.in_w):
-      raise ValueError(f"image is {img.shape[1]}x{img.shape[0]}, this resize expects "
-                       f"{self.in_w}x{self.in_h}")
-    if self.identity:
-      return img
-    pil = Image.fromarray(img)
-    if self.cropped:
-      pil = pil.crop((self.x0, self.y0, self.x0 + self.crop_w, self.y0 + self.crop_h))
-    return np.asarray(pil.resize((self.out_w, self.out_h)))
-
-  def describe(self) -> str:
-    crop = (f"centre crop to {self.crop_w}x{self.crop_h} at ({self.x0}, {self.y0}), "
-            if self.cropped else "")
-    return f"{self.in_w}x{self.in_h} -> {crop}resize to {self.out_w}x{self.out_h}"
-
+from sbevnet_jax.predict import cameras, inference
 
 # ----------------------------------------------------------------------------- RGB IPM
-
-
-def rgb_ipm_table(m: np.ndarray, n: int, image_h: int, image_w: int, valid=None):
-  """Sampling table of the RGB IPM picture, as the datasets' `top_ipm` files are made.
-
-  Warp pixel (q, r) = (n-1-Y, X) reads the left image at the continuous point M^-1 (q, r, 1),
-  bilinearly at index position (u - 0.5, v - 0.5), black outside: what
-  `cv2.warpPerspective(left, M @ translate(0.5, 0.5), (n, n))` computes (the synthetic writer's
-  `ipm_picture`): `geometry.ipm_table(..., exact=True, stride=1)` plus `valid`, whatever
-  `model.exact_geometry` says. The default `geometry.ipm_table` reproduces torchgeometry's
-  normalisation quirk of the network's *feature* warp, which the stored IPM pictures do not have.
-
-  Args:
-    m: float64 (3, 3) homography for an image of size image_w x image_h.
-    valid: optional bool [n, n] ([Y, X]); cells outside it read nothing (behind the camera).
-  Returns: (idx int32 [n*n, 4], w float32 [n*n, 4]) into the flattened [image_h, image_w] image.
-  """
-  yy, xx = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")          # cell (Y, X)
-  pts = np.stack([n - 1 - yy, xx, np.ones_like(xx)], -1).reshape(-1, 3).astype(np.float64)
-  p = pts @ np.linalg.inv(np.asarray(m, np.float64)).T
-  with np.errstate(divide="ignore", invalid="ignore"):
-    u, v = p[:, 0] / p[:, 2] - 0.5, p[:, 1] / p[:, 2] - 0.5
-  ok = np.isfinite(u) & np.isfinite(v)
-  if valid is not None:
-    ok &= np.asarray(valid, bool).reshape(-1)
-  u, v = np.where(ok, u, -10.0), np.where(ok, v, -10.0)                    # outside: weight 0
-  return geometry.bilinear_table(v, u, image_h, image_w)
-
 
 _apply_table = jax.jit(sampling.apply_table)
 
@@ -152,8 +46,8 @@ _apply_table = jax.jit(sampling.apply_table)
 def compute_ipm_rgb(left_u8: np.ndarray, table, n: int) -> np.ndarray:
   """The normalised RGB IPM picture float32 [n, n, 3] ([Y, X]) of a network-size left image.
 
-  Sampled through `table` (`rgb_ipm_table`), rounded to uint8 like a stored `top_ipm` PNG,
-  then ImageNet-normalised (black outside the image, as in the datasets)."""
+  Sampled through `table` (`geometry.rgb_ipm_table`), rounded to uint8 like a stored `top_ipm`
+  PNG, then ImageNet-normalised (black outside the image, as in the datasets)."""
   idx, w = table
   src = np.asarray(left_u8, np.float32)[None]                               # (1, H, W, 3)
   out = np.asarray(_apply_table(src, idx, w))[0].reshape(n, n, 3)
@@ -174,13 +68,13 @@ class Setup:
     when the variant uses stereo). warnings: what differs from the training camera.
   input_keys: the batch keys the variant reads at inference (`models.ModelSpec.input_keys`).
   ipm_m: float32 (11,) homography vector, None when the variant reads no `ipm_m`.
-  ipm_table: RGB IPM sampling table (`rgb_ipm_table`), None when it reads no `ipm_rgb`.
+  ipm_table: RGB IPM sampling table (`geometry.rgb_ipm_table`), None when it reads no `ipm_rgb`.
   fy: the vertical focal length (differs from f when the images are stretched).
   """
   config: ml_collections.ConfigDict
   camera: geometry.Camera
   spec: cameras.CameraSpec
-  resize: Resize
+  resize: cameras.Resize
   fov: np.ndarray
   warnings: list
   input_keys: tuple
@@ -212,7 +106,7 @@ def make_setup(config, spec: cameras.CameraSpec | None, in_w: int, in_h: int,
   spec = spec or train
   cameras.validate_spec(spec)
   width, height_px = int(g.image_w), int(g.image_h)
-  resize = Resize.plan(in_w, in_h, width, height_px, resize_mode)
+  resize = cameras.Resize.plan(in_w, in_h, width, height_px, resize_mode)
   cam_in = cameras.camera_at_input(spec, in_w, in_h)
   cam, fy = resize.camera(cam_in), resize.fy(cam_in)
   grid = geometry.BEVGrid.from_config(g)
@@ -236,7 +130,7 @@ def make_setup(config, spec: cameras.CameraSpec | None, in_w: int, in_h: int,
     if "ipm_rgb" in keys:
       x, y = geometry.bev_cell_points(grid)
       depth = cameras.project_ground(cam, grid, x, y, spec.height, spec.pitch_deg, fy)[2]
-      setup.ipm_table = rgb_ipm_table(m, grid.n, height_px, width, valid=depth > 1e-6)
+      setup.ipm_table = geometry.rgb_ipm_table(m, grid.n, height_px, width, valid=depth > 1e-6)
   return setup
 
 
@@ -288,35 +182,6 @@ def prepare_batch(setup: Setup, left_u8: np.ndarray, right_u8: np.ndarray, *,
 
 
 # ----------------------------------------------------------------------------- prediction
-
-TRACE_COUNTS: collections.Counter = collections.Counter()   # tests: traces of the numpy API
-_CLASS_FNS: collections.OrderedDict = collections.OrderedDict()
-_MAX_CLASS_FNS = 16
-
-
-def class_predict_fn(config) -> Callable:
-  """Jitted `f(variables, batch) -> (probs [B, N, N, C], label int32 [B, N, N])` over
-  `inference.make_predict_fn(config)`, shared by every config with the same model spec
-  (architecture, image size, BEV grid, and the camera when `geometry.fixed_cam`;
-  per-sample-camera models read `cam` from the batch, so one function serves every camera).
-  The last 16 specs are kept."""
-  spec = models.spec_from_config(config)
-  if not spec.fixed_cam:
-    spec = dataclasses.replace(spec, camera=models.ModelSpec.camera)
-  if spec in _CLASS_FNS:
-    _CLASS_FNS.move_to_end(spec)
-    return _CLASS_FNS[spec]
-  log_probs_fn = inference.make_predict_fn(config)
-
-  def predict(variables, batch):
-    TRACE_COUNTS["predict_frame"] += 1                     # runs once per trace, not per call
-    log_probs = log_probs_fn(variables, batch)
-    return jnp.exp(log_probs), jnp.argmax(log_probs, axis=-1).astype(jnp.int32)
-
-  _CLASS_FNS[spec] = jax.jit(predict)
-  while len(_CLASS_FNS) > _MAX_CLASS_FNS:
-    _CLASS_FNS.popitem(last=False)
-  return _CLASS_FNS[spec]
 
 
 @dataclasses.dataclass
@@ -386,7 +251,7 @@ class Predictor:
     spec = self.camera_spec(camera, camera_height, pitch_deg)
     setup = self.setup(spec, left.shape[1], left.shape[0])
     batch, left_u8 = prepare_batch(setup, left, right, ipm_rgb=ipm_rgb, ipm_m=ipm_m)
-    probs, label = class_predict_fn(setup.config)(self.variables, batch)
+    probs, label = inference.class_predict_fn(setup.config)(self.variables, batch)
     label = np.asarray(label[0])
     used_ipm = batch["ipm_rgb"][0] if "ipm_rgb" in batch else None
     return Prediction(np.asarray(probs[0]), label, viz.colorize(label, self.palette),

@@ -23,8 +23,9 @@ import numpy as np
 from PIL import Image
 from tqdm.auto import tqdm
 
-from sbevnet_jax import cameras, checkpoints, errors, predictor, validate, viz
+from sbevnet_jax import checkpoints, errors, validate, viz
 from sbevnet_jax.data import authors_format
+from sbevnet_jax.predict import cameras, predictor
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
 PANEL_HEIGHT = 192                   # rows of each panel tile (px)
