@@ -16,7 +16,7 @@ if __name__ == "__main__":           # run, not imported (tests import the modul
 
 from absl import app, flags  # noqa: E402
 
-from sbevnet_jax import cli, eval_lib  # noqa: E402
+from sbevnet_jax import cli, eval_lib, eval_runs  # noqa: E402
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
@@ -37,7 +37,7 @@ flags.mark_flag_as_required("ensemble", flag_values=FLAGS)
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
-  rep = eval_lib.evaluate_run_dirs(
+  rep = eval_runs.evaluate_run_dirs(
       FLAGS.ensemble, split=FLAGS.split, out_dir=FLAGS.out, dataset_json=FLAGS.dataset_json,
       batch_size=FLAGS.batch_size, save_predictions=FLAGS.save_predictions,
       num_panels=FLAGS.num_panels, max_samples=FLAGS.max_samples, step=FLAGS.step,

@@ -9,7 +9,7 @@ into a short message on stderr and exit status 2 (`cli.run`), never a traceback.
       CameraError          a camera or calibration the checkpoint cannot use (predict/cameras.py)
       ShardingError        a batch the devices cannot split (sharding.py)
       CheckpointError      a missing, empty, truncated or foreign run directory, ensemble
-                           members that disagree (checkpoints.py, eval_lib.py)
+                           members that disagree (checkpoints.py, eval_runs.py)
         CheckpointNotFoundError  nothing there (also a FileNotFoundError)
         CheckpointSaveError  a save that failed (disk full, ...): the previous step is intact
       InputFileError       an image pair, weights file or other file the user handed us

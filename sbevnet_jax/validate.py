@@ -2,7 +2,7 @@
 compiled, each refusal naming the field, the value and what would work.
 
 `check_config(config, training=...)` is called by training (`train_lib.setup_run`, so also by
-the study runner for every row), evaluation (`eval_lib.load_members`), prediction
+the study runner for every row), evaluation (`eval_runs.load_members`), prediction
 (`predict.predictor.make_setup` through the checkpoint's config) and `data.check --config`. It
 raises one `errors.ConfigError` listing every problem found (one line each), or an
 `errors.ShardingError` for a batch the devices cannot split (`sharding.check_divisible`, the

@@ -243,22 +243,6 @@ def test_padding_rows_with_real_content_are_not_counted():
   assert res.frames == 2 and res.split_confusion(0).sum() == 2 * N * N
 
 
-def test_members_must_share_grid_and_classes():
-  a, b = _config(), _config()
-  b.geometry.n_hmap = 8
-  with pytest.raises(ValueError, match="geometry.n_hmap=4, ckpt_1 has geometry.n_hmap=8"):
-    eval_lib.check_compatible([a, b], ["ckpt_0", "ckpt_1"])
-  b = _config()
-  b.eval.class_ids = dict(common.KITTI_CLASSES)
-  with pytest.raises(ValueError, match="eval.class_ids"):
-    eval_lib.check_compatible([a, b], ["ckpt_0", "ckpt_1"])
-  b = _config()
-  b.model.n_classes = 12
-  with pytest.raises(ValueError, match="model.n_classes"):
-    eval_lib.check_compatible([a, b], ["ckpt_0", "ckpt_1"])
-  eval_lib.check_compatible([a, _config()], ["ckpt_0", "ckpt_1"])
-
-
 # ---------------------------------------------------------------------------- distance curves
 
 
@@ -317,16 +301,6 @@ def test_flushing_int32_counts_to_the_host_total_loses_nothing(monkeypatch):
   monkeypatch.setattr(eval_lib, "_INT32_SAFE", 2)        # flush after every batch
   np.testing.assert_array_equal(run().confusion, ref)
   assert ref.sum() == masks.sum()
-
-
-def test_expand_dirs_globs_in_natural_order(tmp_path):
-  for s in (10, 2, 1):
-    (tmp_path / f"ckpt_{s}").mkdir()
-  got = eval_lib.expand_dirs([str(tmp_path / "ckpt_*"), "plain/dir"])
-  assert [p.rsplit("/", 1)[-1] for p in got] == ["ckpt_1", "ckpt_2", "ckpt_10", "dir"]
-  with pytest.raises(FileNotFoundError, match="no directory matches"):
-    eval_lib.expand_dirs([str(tmp_path / "run_*")])
-  assert eval_lib.member_names(["a/x/ckpt_0", "b/y/ckpt_0"]) == ["x/ckpt_0", "y/ckpt_0"]
 
 
 # ---------------------------------------------------------------------------- parallax control

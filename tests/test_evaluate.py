@@ -1,4 +1,5 @@
-"""evaluate.py end to end: a tiny real model saved as run dirs, a tiny synthetic split on disk."""
+"""evaluate.py and eval_runs (the run-directory driver) end to end: a tiny real model saved as
+run dirs, a tiny synthetic split on disk; members, globs and names of run directories."""
 import json
 import os
 import subprocess
@@ -10,7 +11,7 @@ from PIL import Image
 
 import evaluate
 from sbevnet_jax.data import pipeline
-from sbevnet_jax import checkpoints, cli, eval_lib, models, viz
+from sbevnet_jax import checkpoints, cli, config_lib, eval_lib, eval_runs, models, viz
 import fakes
 
 
@@ -48,7 +49,7 @@ def cli_run(setup):
   evaluate.FLAGS.unparse_flags()
   evaluate.FLAGS(argv)
   try:
-    rep = eval_lib.evaluate_run_dirs(
+    rep = eval_runs.evaluate_run_dirs(
         evaluate.FLAGS.ensemble, out_dir=evaluate.FLAGS.out, progress=False,
         save_predictions=evaluate.FLAGS.save_predictions, num_panels=evaluate.FLAGS.num_panels)
   finally:
@@ -74,7 +75,7 @@ def test_cli_writes_table_curves_and_pictures(cli_run, capsys):
 def test_ensemble_of_two_copies_equals_the_single_model(setup, cli_run):
   c, model, variables, dirs, root = setup
   out, ens_rep = cli_run
-  names, configs, mods, var = eval_lib.load_members(dirs[:1])
+  names, configs, mods, var = eval_runs.load_members(dirs[:1])
   batches, total = pipeline.eval_batches(configs[0], pipeline.open_split(configs[0], "test"), 2)
   preds = {}
 
@@ -101,7 +102,7 @@ def test_ensemble_of_two_copies_equals_the_single_model(setup, cli_run):
 
 def test_main_prints_table_and_throughput(setup, cli_run, capsys, monkeypatch):
   out, rep = cli_run
-  monkeypatch.setattr(eval_lib, "evaluate_run_dirs", lambda *a, **k: rep)
+  monkeypatch.setattr(eval_runs, "evaluate_run_dirs", lambda *a, **k: rep)
   evaluate.FLAGS(["evaluate.py", "--ensemble=x,y"])
   try:
     evaluate.main(["evaluate.py"])
@@ -117,7 +118,7 @@ def test_members_with_another_grid_are_refused(setup):
   other.geometry.n_hmap = 32
   bad = checkpoints.save_for_inference(str(root / "runs" / "ckpt_9"), other, variables)
   with pytest.raises(ValueError, match="geometry.n_hmap=16, ckpt_9 has geometry.n_hmap=32"):
-    eval_lib.evaluate_run_dirs([dirs[0], bad], out_dir=str(root / "bad"), progress=False)
+    eval_runs.evaluate_run_dirs([dirs[0], bad], out_dir=str(root / "bad"), progress=False)
 
 
 def test_two_devices_give_the_one_device_counts(setup, cli_run, tmp_path):
@@ -138,3 +139,38 @@ def test_two_devices_give_the_one_device_counts(setup, cli_run, tmp_path):
   for name in ("ckpt_0", "ckpt_1", "ensemble"):
     for k in ("tp", "fp", "fn"):
       assert rep2["models"][name][k] == rep1["models"][name][k], (name, k)
+
+
+# ----------------------------------------------------------------------------- run directories
+
+
+def _grid_config():
+  c = config_lib.base_config()
+  c.geometry.n_hmap = 4
+  return c
+
+
+def test_members_must_share_grid_and_classes():
+  a, b = _grid_config(), _grid_config()
+  b.geometry.n_hmap = 8
+  with pytest.raises(ValueError, match="geometry.n_hmap=4, ckpt_1 has geometry.n_hmap=8"):
+    eval_runs.check_compatible([a, b], ["ckpt_0", "ckpt_1"])
+  b = _grid_config()
+  b.eval.class_ids = dict(config_lib.KITTI_CLASSES)
+  with pytest.raises(ValueError, match="eval.class_ids"):
+    eval_runs.check_compatible([a, b], ["ckpt_0", "ckpt_1"])
+  b = _grid_config()
+  b.model.n_classes = 12
+  with pytest.raises(ValueError, match="model.n_classes"):
+    eval_runs.check_compatible([a, b], ["ckpt_0", "ckpt_1"])
+  eval_runs.check_compatible([a, _grid_config()], ["ckpt_0", "ckpt_1"])
+
+
+def test_expand_dirs_globs_in_natural_order(tmp_path):
+  for s in (10, 2, 1):
+    (tmp_path / f"ckpt_{s}").mkdir()
+  got = eval_runs.expand_dirs([str(tmp_path / "ckpt_*"), "plain/dir"])
+  assert [p.rsplit("/", 1)[-1] for p in got] == ["ckpt_1", "ckpt_2", "ckpt_10", "dir"]
+  with pytest.raises(FileNotFoundError, match="no directory matches"):
+    eval_runs.expand_dirs([str(tmp_path / "run_*")])
+  assert eval_runs.member_names(["a/x/ckpt_0", "b/y/ckpt_0"]) == ["x/ckpt_0", "y/ckpt_0"]

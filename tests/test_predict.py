@@ -14,7 +14,7 @@ from PIL import Image
 import fakes
 import predict
 import sbevnet_jax
-from sbevnet_jax import checkpoints, cli, eval_lib, geometry, models, viz
+from sbevnet_jax import checkpoints, cli, eval_runs, geometry, models, viz
 from sbevnet_jax.predict import cameras, inference, predictor, runner
 
 
@@ -48,7 +48,7 @@ def read_ids(path):
 def test_predict_gives_the_same_prediction_as_evaluate(setup, capsys):
   c, variables, run_dir, root, split = setup
   ev_out = str(root / "eval")
-  eval_lib.evaluate_run_dirs([run_dir], out_dir=ev_out, save_predictions=True, num_panels=0,
+  eval_runs.evaluate_run_dirs([run_dir], out_dir=ev_out, save_predictions=True, num_panels=0,
                              max_samples=1, progress=False)
   out = str(root / "pred_one")
   left, right = frame(split, 0)

@@ -17,7 +17,7 @@ from PIL import Image
 import fakes
 import predict
 import test_shipped_model as shipped_checks
-from sbevnet_jax import checkpoints, cli, eval_lib
+from sbevnet_jax import checkpoints, cli, eval_runs
 from sbevnet_jax.predict import predictor, runner
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -136,7 +136,7 @@ def test_a_fresh_clone_evaluates_and_predicts_with_the_shipped_files(run, tmp_pa
         shutil.copy(os.path.join(d, f), dst)
   monkeypatch.chdir(clone)
   with fakes.fast_compile():
-    rep = eval_lib.evaluate_run_dirs(["checkpoints/tiny"], out_dir=str(tmp_path / "eval"),
+    rep = eval_runs.evaluate_run_dirs(["checkpoints/tiny"], out_dir=str(tmp_path / "eval"),
                                      progress=False)
     assert rep["frames"] == 3 and len(rep["members"]) == 1
     assert np.isfinite(rep["models"][rep["members"][0]]["miou"])

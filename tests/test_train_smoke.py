@@ -6,7 +6,7 @@ import pytest
 
 from configs import synthetic
 from sbevnet_jax import checkpoints
-from sbevnet_jax import eval_lib
+from sbevnet_jax import eval_runs
 from sbevnet_jax import train_lib
 
 
@@ -21,7 +21,7 @@ def test_synthetic_smoke_trains_and_evaluate_can_load_it(tmp_path):
   run_dir = checkpoints.default_run_dir(c)
   assert out["run_dir"] == run_dir and out["step"] == 2
   assert np.isfinite(out["miou"])
-  names, configs, models_, variables = eval_lib.load_members([run_dir])
+  names, configs, models_, variables = eval_runs.load_members([run_dir])
   assert configs[0].to_dict() == c.to_dict()
   for a, b in zip(jax.tree.leaves(variables[0]["params"]), jax.tree.leaves(out["state"].params),
                   strict=True):
