@@ -40,7 +40,8 @@ flags.DEFINE_string("runs_root", None, "Where run directories go (default: "
 flags.DEFINE_boolean("dry_run", False, "List what is done and what remains, with a time "
                      "estimate, and exit.", **_F)
 flags.DEFINE_integer("max_runs", None, "Stop after this many new training runs.", **_F)
-flags.DEFINE_integer("probe_steps", 1000, "Training steps of each disparity probe.", **_F)
+flags.DEFINE_integer("probe_steps", 600, "Training steps of each disparity probe (the committed "
+                     "probe rows used 600).", **_F)
 REPORT_ORDER = ("ablation", "self_supervised", "probe", "parallax", "data_amount", "geometry")
 RESULTS_PAGE = "docs/results.md"
 

@@ -2,7 +2,7 @@
 
 Tables come from `geometry` (`idx` int32 [..., P, 4], `w` float32 [..., P, 4]); a four-term
 sum is written out rather than reduced over the tap axis, which XLA's CPU backend runs ~100x
-faster (see ../shared/design/jax-stack.md).
+faster.
 """
 from __future__ import annotations
 

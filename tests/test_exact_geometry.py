@@ -1,4 +1,4 @@
-"""Issue 13: `model.exact_geometry` tables in closed form, and the reference's slips without it.
+"""`model.exact_geometry` tables in closed form, and the reference's slips without it.
 
 The convention under test (geometry.feature_index): feature index o is centred on image pixel
 4o (continuous 4o + 0.5), which is where the backbone's stride-2 layers put it; the stereo-BEV

@@ -1,4 +1,4 @@
-"""Issue 18: the stereo path carries parallax, in the training-mode forward (closed form).
+"""The stereo path carries parallax, in the training-mode forward (closed form).
 
 (a) the cost volume of a right feature map shifted by k responds at level k (borders as
     documented); (b) the refinement's first convolution, which reads F_L and F_R without the

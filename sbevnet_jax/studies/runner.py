@@ -253,6 +253,8 @@ def _probe_record(task: Task, out: Mapping, chash: str, wall: float | None) -> d
   keys = ("epe", "bad3_pct", "d1_pct")
   rec = {k: float(out[k]) for k in keys if k in out}
   rec.update(config_hash=chash, run_dir=task.run_dir)
+  if "steps" in out:
+    rec["steps"] = int(out["steps"])
   if wall is not None:
     rec["wall_s"] = wall
   return rec
@@ -271,7 +273,7 @@ def check_datasets(configs: Sequence[ml_collections.ConfigDict]) -> None:
         pipeline.open_split(c, split)
 
 
-def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 1000,
+def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
             log: Callable[[str], None] = print) -> dict:
   """Runs what is not done (at most `max_runs` new runs), recording after each; then seed
   summaries, ensembles and outputs. Returns the results dict."""
