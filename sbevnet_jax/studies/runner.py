@@ -24,11 +24,12 @@ from typing import Callable, Mapping, Sequence
 import ml_collections
 import numpy as np
 
-from sbevnet_jax import (checkpoints, errors, eval_lib, fileio, metrics, probe, train_lib,
-                         validate)
+from sbevnet_jax import (checkpoints, errors, eval_lib, eval_runs, fileio, metrics, probe,
+                         train_lib, validate)
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.studies import report
-from sbevnet_jax.studies.identity import apply_overrides, config_hash, run_dir, uses_stereo, with_seed
+from sbevnet_jax.studies.identity import (apply_overrides, config_hash, run_dir, uses_stereo,
+                                          with_seed)
 from sbevnet_jax.studies.rows import PAPER, STUDIES, Row
 from sbevnet_jax.studies.stats import summarise
 
@@ -68,7 +69,7 @@ def _seed_record(rep: Mapping, name: str, run_path: str, chash: str, wall_s: flo
 def evaluate_run(run_path: str, config) -> dict:
   """Scores one run on the test split (parallax control for stereo variants) into
   `<run>/eval/`; returns the report."""
-  return eval_lib.evaluate_run_dirs([run_path], out_dir=os.path.join(run_path, "eval"),
+  return eval_runs.evaluate_run_dirs([run_path], out_dir=os.path.join(run_path, "eval"),
                                     parallax_control=uses_stereo(config), progress=False)
 
 
@@ -458,7 +459,7 @@ def _ensemble(plan: Plan, row: dict, log) -> None:
   out_dir = os.path.join(os.path.dirname(os.path.dirname(dirs[0])),
                          f"ensemble_{os.path.basename(os.path.dirname(dirs[0]))}")
   config = checkpoints.load_config(dirs[0])
-  rep = eval_lib.evaluate_run_dirs(dirs, out_dir=out_dir, progress=False,
+  rep = eval_runs.evaluate_run_dirs(dirs, out_dir=out_dir, progress=False,
                                    parallax_control=uses_stereo(config))
   rec = _seed_record(rep, "ensemble", out_dir, ok[seeds[0]]["config_hash"], None)
   rec.pop("run_dir")
