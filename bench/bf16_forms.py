@@ -3,9 +3,9 @@
   python bench/bf16_forms.py [--flag_sets=project,default,onednn] [--shapes=carla] [--runs 5] \
       [--json out/bf16_forms.json]
 
-The experiment of issue 16 item 3: XLA's CPU backend reaches a CPU's bf16 matrix units (AMX)
-only for some formulations (a bf16 x bf16 -> float32 `dot` of large operands did, on the
-issue's machine; bf16 `conv_general_dilated` and small im2col dots did not in a quick try).
+XLA's CPU backend reaches a CPU's bf16 matrix units (AMX) only for some formulations: a large
+bf16 x bf16 -> float32 `dot` does, its bf16 convolutions may not. This is the measurement to
+run on a CPU with AMX or AVX512-BF16 to find out which form `model.dtype=bfloat16` should use.
 For each convolution shape of the CARLA model (batch 1, stride 1, padding 1; the refinement's
 as the 2-D convolution it runs as) this times the forward of:
 
@@ -27,19 +27,18 @@ set, each in a fresh process (XLA reads its flags when jax starts):
 Reports each form's GFLOP/s (median of --runs calls after one untimed call), its largest
 error against the float32 convolution at HIGHEST precision relative to that output's largest
 value, and the CPU's matrix features from /proc/cpuinfo (amx_bf16, amx_tile, avx512_bf16,
-avx512f). On a CPU without AMX or AVX512-BF16, XLA computes bf16 in float32 and every bf16
-form is expected to be slower than conv_f32. Results: docs/benchmarks.md, "Mixed precision".
+avx512f). The record adds the commit, CPU and date of `bench/common.py`'s provenance. On a
+CPU without AMX or AVX512-BF16, XLA computes bf16 in float32 and every bf16 form is expected
+to be slower than conv_f32. Results: docs/benchmarks.md.
 """
 from __future__ import annotations
 
-import datetime
 import json
 import os
 import platform
 import statistics
 import subprocess
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
@@ -229,14 +228,13 @@ def main(argv) -> int:
                     else run_set(s, _SHAPES.value, runs, matmul, tmp))
   table = markdown(results)
   print("\n" + table)
-  rec = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "host": platform.node(),
-         "cpu_features": cpu_features(), "cpu_count": os.cpu_count(), "runs": runs,
+  rec = {"host": platform.node(), "cpu_features": cpu_features(), "cpu_count": os.cpu_count(),
+         "runs": runs,
          "shapes": _SHAPES.value, "flag_sets": {s: FLAG_SETS.get(s, {}) for s in _SETS.value},
          "results": results, "table": table, "load_avg": list(os.getloadavg())}
   if _JSON.value:
-    os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
-    with open(_JSON.value, "w") as f:
-      json.dump(rec, f, indent=1)
+    import common as bc  # noqa: PLC0415  (bench/common.py; imports jax, so only here)
+    bc.write_record(_JSON.value, rec, on_device=False)
     print(f"wrote {_JSON.value}")
   failed = [s for s, r in results.items() if "error" in r]
   for s in failed:

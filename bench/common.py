@@ -1,15 +1,22 @@
-"""Shared helpers for the benchmarks in bench/: timing, machine facts, XLA cost analysis.
+"""Shared helpers for the benchmarks in bench/: timing, machine facts, XLA cost analysis, and
+`write_record`, which every benchmark writes its JSON through.
 
-Measurement plumbing, plus `random_batch` (a model batch of random values). Importing it
-imports `sbevnet_jax` first, which sets the CPU XLA flags before jax is first imported.
+Measurement plumbing, plus `random_batch` (a model batch of random values). Every record a
+benchmark writes carries its provenance (`provenance`): the commit of the checkout (`git
+rev-parse HEAD`, "unknown" outside a git checkout) and whether tracked files differed from it,
+the CPU model (/proc/cpuinfo's model name) and the accelerator's device kind when the
+measurement ran on one, and the UTC date. Importing this module imports `sbevnet_jax` first,
+which sets the CPU XLA flags before jax is first imported.
 """
 from __future__ import annotations
 
+import datetime
 import importlib.metadata
 import os
 import platform
 import resource
 import statistics
+import subprocess
 import sys
 import time
 from typing import Any, Callable, Sequence
@@ -21,18 +28,85 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import tqdm  # noqa: E402
 
-from sbevnet_jax import host_malloc, models, sharding  # noqa: E402
+from sbevnet_jax import fileio, host_malloc, models, sharding  # noqa: E402
 
-# The authors' PyTorch network on this 2-core CPU (torch 2.13, 2 threads, CARLA config,
-# float32), from ../shared/design/jax-stack.md, with the float32 2048^3 matmul rate measured in
-# JAX on the same machine at the time; ratios divide by this rate so machine drift cancels.
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The keys `provenance` adds to every record.
+PROVENANCE_KEYS = ("commit", "dirty", "cpu", "accelerator", "date")
+
+# The authors' PyTorch network timed once on the project's 2-core AMD EPYC (torch 2.13, 2
+# threads, CARLA config, float32), with JAX's float32 2048^3 matmul at 345 GFLOP/s on the same
+# machine at the time. `ratio_to_reference` divides by that rate, so a slower or busier machine
+# cancels; bench/vs_reference.py measures the reference itself instead.
 REFERENCE_CPU = {
     "forward": {"batch": 1, "seconds": 1.44, "gflop": 441.6},
     "train": {"batch": 3, "seconds": 21.0},
     "matmul_gflops": 345.0,
 }
-# The issue's CPU targets, as a fraction of the reference's matmul-normalised time.
+# The CPU targets, as a fraction of the reference's matmul-normalised time.
 TARGETS = {"forward": 0.95, "train": 1.0}
+
+
+def git_commit(root: str = ROOT) -> tuple[str, bool | None]:
+  """(HEAD's commit, whether tracked files differ from it) of the git checkout whose top level
+  is `root`; ("unknown", None) when `root` is not one (an unpacked archive, no git)."""
+  def git(*args):
+    return subprocess.run(["git", "-C", root, *args], capture_output=True, text=True,
+                          timeout=60)
+  try:
+    top = git("rev-parse", "--show-toplevel", "HEAD")
+    lines = top.stdout.splitlines()
+    if top.returncode != 0 or len(lines) != 2 or (
+        os.path.realpath(lines[0]) != os.path.realpath(root)):
+      return "unknown", None
+    status = git("status", "--porcelain", "--untracked-files=no")
+  except (OSError, subprocess.SubprocessError):
+    return "unknown", None
+  return lines[1], (bool(status.stdout.strip()) if status.returncode == 0 else None)
+
+
+def cpu_model(path: str = "/proc/cpuinfo") -> str:
+  """The CPU's model name (the first `model name` line of `path`; else what `platform` says)
+  and the number of CPUs, e.g. "AMD EPYC 7B13, 2 CPUs"."""
+  name = ""
+  try:
+    with open(path) as f:
+      name = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), "")
+  except OSError:
+    pass
+  name = name or platform.processor() or platform.machine() or "unknown"
+  return f"{name}, {os.cpu_count()} CPUs"
+
+
+def accelerator() -> str | None:
+  """The device kind of jax's default device when it is an accelerator (None on the CPU)."""
+  d = jax.devices()[0]
+  return None if d.platform == "cpu" else str(getattr(d, "device_kind", d.platform))
+
+
+def provenance(on_device: bool = True) -> dict:
+  """{commit, dirty, cpu, accelerator, date}: what a record needs to say where and when it was
+  measured. `on_device`: the measurement ran on jax's default device (a tool that only runs
+  CPU work, or other processes, passes False, so jax's backend is not started for this)."""
+  commit, dirty = git_commit()
+  return {"commit": commit, "dirty": dirty, "cpu": cpu_model(),
+          "accelerator": accelerator() if on_device else None,
+          "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+
+
+def with_provenance(record: dict, on_device: bool = True) -> dict:
+  """`provenance()` first, then the record's own keys (a record cannot override them)."""
+  out = provenance(on_device)
+  out.update((k, v) for k, v in record.items() if k not in PROVENANCE_KEYS)
+  return out
+
+
+def write_record(path: str, record: dict, on_device: bool = True) -> dict:
+  """Writes `with_provenance(record)` to `path` as JSON (atomically, folders made); returns
+  what was written."""
+  out = with_provenance(record, on_device)
+  fileio.atomic_write_json(path, out, indent=1)
+  return out
 
 
 def versions() -> dict:

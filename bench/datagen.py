@@ -6,8 +6,9 @@ usage:
 
 Prints one JSON line (wall seconds, samples per second, CPU seconds of the process and its
 workers, the wall time that CPU work takes on an otherwise idle machine, sizes, workers, load
-average); --json also writes it to a file. On a shared machine the wall time includes other
-jobs' load; the CPU seconds do not.
+average, and the commit, CPU and date of `bench/common.py`'s provenance); --json also writes
+it to a file. On a shared machine the wall time includes other jobs' load; the CPU seconds do
+not. Results: docs/data.md.
 """
 import json
 import os
@@ -17,10 +18,12 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)       # bench/ is not a package: run as a script from anywhere
+# bench/ is not a package: its scripts find the repository and each other through sys.path.
+sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
 from absl import flags  # noqa: E402
 
+import common as bc  # noqa: E402  (bench/common.py)
 from sbevnet_jax import cli  # noqa: E402
 from sbevnet_jax.data.synthetic import writer  # noqa: E402
 
@@ -66,10 +69,9 @@ def main(argv) -> int:
   rec = render(out, FLAGS.num_train, FLAGS.num_test, FLAGS.size, FLAGS.n_hmap, FLAGS.workers)
   if FLAGS.out is None:
     shutil.rmtree(out)
+  rec = (bc.write_record(FLAGS.json, rec, on_device=False) if FLAGS.json
+         else bc.with_provenance(rec, on_device=False))
   print(json.dumps(rec))
-  if FLAGS.json:
-    with open(FLAGS.json, "w") as fh:
-      json.dump(rec, fh, indent=1)
   return 0
 
 

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# One-go GPU benchmark (issue 6 part 4): device, parity at highest matmul precision, and
-# forward (batch 1, 8) / train step (batch 3, 12) in float32 and bfloat16 at the CARLA config,
-# all into one JSON. Uses the preinstalled JAX; needs no network. Target: < 8 minutes on one
-# H100 (each item compiles once; the train steps dominate).
+# One-go GPU benchmark: the device, parity at highest matmul precision and the bf16 forward's
+# error on the parity fixture, and forward (batch 1, 8) / train step (batch 3, 12) in float32
+# and bfloat16 at the CARLA config, all into one JSON record (bench/speed.py's, with the
+# commit, device and date). Uses the preinstalled JAX; needs no network. Meant to finish in
+# under 8 minutes on one H100 (each item compiles once; the train steps dominate).
 #
 #   bash bench/gpu.sh [OUT.json]                  (default out/gpu_bench.json)
 #

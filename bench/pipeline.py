@@ -6,7 +6,10 @@ usage:
 
 Reads the training split with the data package's reader and grain pipeline
 (`data.pipeline.train_dataset`). The first batch (worker start-up) is excluded from the timing
-and reported separately. `bench/speed.py --what=pipeline` runs the same loop on a config's data.
+and reported separately; in-process (0 workers) the CPU seconds per sample are reported too.
+Prints one JSON line, with the commit, CPU and date of `bench/common.py`'s provenance; --json
+also writes it to a file. `bench/speed.py --what=pipeline` runs the same loop on a config's
+data. Results: docs/data.md.
 """
 import dataclasses
 import json
@@ -19,6 +22,7 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
 from absl import flags  # noqa: E402
 
+import common as bc  # noqa: E402  (bench/common.py)
 import speed  # noqa: E402  (bench/speed.py: time_pipeline)
 from sbevnet_jax import cli  # noqa: E402
 from sbevnet_jax.data import authors_format as af  # noqa: E402
@@ -47,10 +51,9 @@ def main(argv) -> int:
   rec = dict(bench="pipeline", dataset=dataset_json, image=f"{spec.image_w}x{spec.image_h}",
              n_hmap=spec.n_hmap, batch_size=FLAGS.batch_size, batches=FLAGS.batches, runs=rows,
              cpus=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2))
+  rec = (bc.write_record(FLAGS.json, rec, on_device=False) if FLAGS.json
+         else bc.with_provenance(rec, on_device=False))
   print(json.dumps(rec))
-  if FLAGS.json:
-    with open(FLAGS.json, "w") as fh:
-      json.dump(rec, fh, indent=1)
   return 0
 
 

@@ -11,13 +11,16 @@ instruction (XLA's CPU runtime records one event per thunk). Each instruction is
 to the model stage in its `op_name` metadata (the Flax module path: feature_extraction,
 cost_vol_refine, ster_bev_feats, bev_seg_head/unet, ...; `transpose(jvp(...))` marks the
 backward pass) and to an op class (convolution, fusion, reduce, ...). Per-instruction FLOPs
-come from the HLO text for convolutions (2 * output elements * kernel window * C_in).
+come from the HLO text for convolutions (2 * output elements * kernel window * C_in). --json
+writes the sums, the top 100 instructions, the device and the commit, CPU or device and date
+(`bench/common.py`). XLA's CPU convolutions run asynchronously on its thread pool, so on the
+CPU their events cover dispatch only: the profile measures the non-convolution work exactly,
+bench/stage_times.py the rest. Results: docs/benchmarks.md.
 """
 from __future__ import annotations
 
 import collections
 import glob
-import json
 import os
 import re
 import sys
@@ -54,7 +57,7 @@ def hlo_index(hlo_text: str) -> dict:
   """instruction name -> {opcode, op_name, kind, calls, shape, operands, called_op_names} of
   an HLO module's text: `op_name` is the instruction's own metadata ('' if none), `calls` the
   computation a fusion calls and `called_op_names` the op_names inside that computation
-  (XLA often names a fusion only there). Also used by bench/experiments/peak_buffers.py."""
+  (XLA often names a fusion only there)."""
   called_ops = {m.group(1): re.findall(r'op_name="([^"]+)"', m.group(2))
                 for m in re.finditer(r"^%?([\w.\-]+) \([^\n]*\{\n(.*?)\n\}", hlo_text,
                                      re.M | re.S)}
@@ -165,13 +168,11 @@ def main(argv) -> int:
   for per_call, name, opcode, stage, op_name, n in rows[:_TOP.value]:
     print(f"  {per_call * 1e3:9.1f} ms  {name:28s} {opcode:12s} {stage:32s} {op_name}")
   if _JSON.value:
-    os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
-    with open(_JSON.value, "w") as f:
-      json.dump({"what": _WHAT.value, "batch": _BATCH.value, "wall_s": wall,
-                 "hlo_total_s": total, "by_stage_s": by_stage, "by_class_s": by_class,
-                 "top": [dict(ms=r[0] * 1e3, name=r[1], opcode=r[2], stage=r[3], op_name=r[4])
-                         for r in rows[:100]], "load_avg": bc.load_avg()}
-                | bc.device_info(), f, indent=1)
+    bc.write_record(_JSON.value, {
+        "what": _WHAT.value, "batch": _BATCH.value, "wall_s": wall, "hlo_total_s": total,
+        "by_stage_s": by_stage, "by_class_s": by_class,
+        "top": [dict(ms=r[0] * 1e3, name=r[1], opcode=r[2], stage=r[3], op_name=r[4])
+                for r in rows[:100]], "load_avg": bc.load_avg()} | bc.device_info())
   return 0
 
 

@@ -2,8 +2,8 @@
 
 Nothing of their code is copied here: `load_network(repo)` imports their
 `sbevnet/models/network_sbevnet.py` (and the `submodule`, `unet`, `bev_costvol_utils` files
-it imports relatively) from the checkout the user names, after installing the stand-ins
-listed in ../shared/parity/README.md ("Provenance"), and nothing else:
+it imports relatively) from the checkout the user names, after installing these stand-ins (the
+ones the parity fixture was made with), and nothing else:
 
   - `pytorch_propane.registry`: a `registry` whose `register_*(name)` decorators return
     their argument (the network file registers its class with it);

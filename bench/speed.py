@@ -1,23 +1,30 @@
-"""Speed benchmark: inference forward, one full train step, or the input pipeline.
+"""Times the inference forward, one full train step, or the input pipeline, into one JSON record.
 
   python bench/speed.py --config=configs/carla.py --what=forward --batch=1 [--json=OUT.json]
   python bench/speed.py --config=configs/carla.py --what=train --batch=3
   python bench/speed.py --config=configs/carla.py --what=pipeline --batch=3 --workers=0,2
   python bench/speed.py --config=configs/carla.py \
       --plan=forward:1,forward:8,train:3,train:12 --dtypes=float32,bfloat16 \
-      --parity=../shared/parity/carla --json=OUT.json          # what bench/gpu.sh runs
+      --parity=FIXTURE_DIR --json=OUT.json                     # what bench/gpu.sh runs
 
-Each timed item is compiled once (lowering + XLA compile time reported as `compile_s`), run
-`--warmup` times untimed, then `--runs` times with every result blocked until ready; the
-record holds the median, FLOPs from XLA's cost analysis, the achieved GFLOP/s, peak memory
-(process RSS; device peak on accelerators), the device and the library versions. A float32
-2048^3 matmul is timed in the same process (`--matmul`, default on) so CPU results can be
-expressed as a ratio to the authors' PyTorch network measured on this machine (`bench/common.py`
-REFERENCE_CPU). `forward` times `sbevnet_jax.predict.inference.make_predict_fn`, `train` the jitted
-`train_lib.compile_train_step` that train.py runs (loss, gradients, Adam update, BatchNorm
-statistics), `pipeline` the grain input pipeline alone (`data.pipeline.train_dataset` over the
-authors'-layout reader), with and without worker processes. Model sizes and dtype come from
-the config (`--config.model.dtype=bfloat16` or `--dtypes=...`). Results: docs/benchmarks.md.
+`forward` times `sbevnet_jax.predict.inference.make_predict_fn` (what predict.py runs), `train` the
+jitted `train_lib.compile_train_step` that train.py runs (loss, gradients, Adam update,
+BatchNorm statistics), both on a random batch; `pipeline` the grain input pipeline alone
+(`data.pipeline.train_dataset` over the authors'-layout reader; with no dataset at the
+config's path it renders a small synthetic one in the config's geometry), with and without
+worker processes. Each forward or train item is compiled once (`compile_s`: lowering + XLA
+compile), called `--warmup` times untimed, then `--runs` times, each blocked until ready. The
+record holds the median, min, max and every call's seconds, the process CPU seconds and the
+kernel CPU seconds and minor page faults per call, XLA's cost-analysis FLOPs and the achieved
+GFLOP/s, peak memory (process RSS; the device's peak on accelerators), XLA's static buffer
+sizes, the device, the library versions and `bench/common.py`'s provenance (commit, CPU or
+device, date). On the CPU a float32 2048^3 matmul is timed in the same process (`--matmul`),
+before the items and after each call, and at the reference configuration (CARLA sizes,
+float32, forward batch 1 / train batch 3) the record gives the time as a ratio to the
+authors' network measured once on the project's machine (`bench/common.py` REFERENCE_CPU).
+`--parity=FIXTURE_DIR` first runs the parity check and the bf16 forward's error against
+float32 on the fixture (`forward_error`). Model sizes and dtype come from the config
+(`--config.model.dtype=bfloat16` or `--dtypes=...`). Results: docs/benchmarks.md.
 """
 from __future__ import annotations
 
@@ -35,12 +42,14 @@ import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is 
 
 from absl import app, flags  # noqa: E402
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 import common as bc  # noqa: E402  (bench/common.py)
-import mixed_precision  # noqa: E402  (bench/mixed_precision.py)
 from sbevnet_jax import (cli, config_lib, models, parity, sharding,  # noqa: E402
                          train_lib)
 from sbevnet_jax.predict import inference  # noqa: E402
+from sbevnet_jax.models import torch_port  # noqa: E402
 from sbevnet_jax.data import authors_format as af  # noqa: E402
 from sbevnet_jax.data import pipeline as pl  # noqa: E402
 from sbevnet_jax.data import synthetic  # noqa: E402
@@ -281,6 +290,66 @@ def run_item(config, what: str, batch: int, dtype: str | None) -> dict:
   return head | rec
 
 
+# ----------------------------------------------------------------------------- parity, bf16 error
+
+PARITY_STAGES = ("feat_left", "cost_refined", "bev_stereo", "bev_ipm_feats", "unet_out",
+                 "seg_head_pre_classify", "logits")
+
+
+def _stage_outputs(config, variables, batch):
+  """Stage outputs (float32 numpy) of one inference forward, and its time after compiling."""
+  model = models.build_model(config)
+  fn = jax.jit(lambda v, b: model.apply(v, b, train=False))
+  jax.block_until_ready(fn(variables, batch))              # compile + run once
+  t0 = time.perf_counter()
+  log_probs, aux = jax.block_until_ready(fn(variables, batch))
+  dt = time.perf_counter() - t0
+  host = {k: np.asarray(aux[k], np.float32) for k in PARITY_STAGES if k in aux}
+  host["top_seg"] = np.asarray(log_probs, np.float32)
+  return host, dt
+
+
+def compare_dtypes(config, variables, batch, dtype: str = "bfloat16",
+                   reference_top: np.ndarray | None = None) -> dict:
+  """The `model.dtype=DTYPE` forward against the float32 one, both at matmul precision
+  'highest': per stage the max and mean |DTYPE - float32| and the max relative to the stage's
+  max |float32| (`stages`), how often the arg-max class agrees, both forwards' times; with
+  `reference_top` (log-probabilities [B, N, N, C]) also both forwards' max error against it."""
+  low = copy.deepcopy(config)
+  with low.unlocked():
+    low.model.dtype = dtype
+  with jax.default_matmul_precision("highest"):
+    ref, t_ref = _stage_outputs(config, variables, batch)
+    got, t_low = _stage_outputs(low, variables, batch)
+  stages = {}
+  for k in ref:
+    d = np.abs(got[k].astype(np.float64) - ref[k])
+    stages[k] = {"max_abs": float(d.max()), "mean_abs": float(d.mean()),
+                 "rel": float(d.max() / max(float(np.abs(ref[k]).max()), 1e-12))}
+  rec = {"dtype": dtype, "stages": stages,
+         "top_seg_max_abs_vs_float32": stages["top_seg"]["max_abs"],
+         "argmax_agreement": float(np.mean(got["top_seg"].argmax(-1) == ref["top_seg"].argmax(-1))),
+         "forward_s_float32": round(t_ref, 3), "forward_s_low": round(t_low, 3),
+         "platform": jax.devices()[0].platform}
+  if reference_top is not None:
+    rec["top_seg_max_abs_vs_fixture"] = float(np.abs(got["top_seg"] - reference_top).max())
+    rec["float32_top_seg_max_abs_vs_fixture"] = float(np.abs(ref["top_seg"] - reference_top).max())
+  return rec
+
+
+def forward_error(fixture_dir: str, dtype: str = "bfloat16") -> dict:
+  """`compare_dtypes` on the parity fixture's network, weights and inputs (the reference
+  weights rebuilt and converted as `python -m sbevnet_jax.parity` does)."""
+  meta, arrays = parity.load_fixture(fixture_dir)
+  config = parity.config_from_fixture(meta)
+  model = models.build_model(config)
+  template = jax.eval_shape(lambda: models.init_variables(model, 0, config))
+  variables = torch_port.torch_to_flax(parity.rebuild_weights(meta["weights"]), template)
+  batch = {k: jnp.asarray(v) for k, v in parity.inputs_from_fixture(meta, arrays).items()}
+  return compare_dtypes(config, variables, batch, dtype,
+                        np.transpose(arrays["top_seg"], (0, 2, 3, 1)))
+
+
 def parity_record(fixture_dir: str) -> dict:
   t0 = time.perf_counter()
   with jax.default_matmul_precision("highest"):
@@ -288,7 +357,7 @@ def parity_record(fixture_dir: str) -> dict:
   rec = {"fixture": fixture_dir, "pass": bool(ok), "top_seg_max_abs": results["top_seg"][0],
          "stages_max_abs": {k: v[0] for k, v in results.items()},
          "seconds": round(time.perf_counter() - t0, 2)}
-  rec["bfloat16_vs_float32"] = mixed_precision.forward_error(fixture_dir, "bfloat16")
+  rec["bfloat16_vs_float32"] = forward_error(fixture_dir, "bfloat16")
   return rec
 
 
@@ -316,8 +385,8 @@ def main(argv):
         rec |= bc.paired_ratio(what, rec["times_s"], rec.get("_paired_rates", []), batch)
       rec.pop("_paired_rates", None)
       results.append(rec)
-      print("[speed] " + json.dumps({k: v for k, v in rec.items() if not isinstance(v, (list, dict))}),
-            flush=True)
+      scalars = {k: v for k, v in rec.items() if not isinstance(v, (list, dict))}
+      print("[speed] " + json.dumps(scalars), flush=True)
   _link_pipeline_to_train(results)
   out["results"] = results
   if _MATMUL.value and len(items) > 1:
@@ -327,9 +396,7 @@ def main(argv):
     out |= results[0]
   print_table(results)
   if _JSON.value:
-    os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
-    with open(_JSON.value, "w") as f:
-      json.dump(out, f, indent=1)
+    bc.write_record(_JSON.value, out)
     print(f"[speed] wrote {_JSON.value}")
 
 

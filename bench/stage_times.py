@@ -1,7 +1,8 @@
 """Times each SBEVNet stage alone beside the whole forward pass, or (--train) the train step.
 
 Each stage runs as its own jit on random inputs; with --train, each stage's forward + backward
-beside the whole train step.
+beside the whole train step. The record also has the stages' XLA FLOPs and CPU seconds, the
+device, and the commit, CPU or device and date (`bench/common.py`).
 
 usage:
   python bench/stage_times.py [--config=configs/carla.py] [--runs 3] [--json OUT.json]
@@ -17,11 +18,10 @@ With --train each stage runs as training runs it (batch statistics, the dense st
 tail) and is differentiated with respect to its parameters and to the inputs that carry a
 gradient in the network (not the images), one VJP with a cotangent of ones; the whole row is
 `train_lib.compile_train_step`, the step train.py runs (loss, gradients, Adam, statistics).
-Results: docs/benchmarks.md, "Where the time goes".
+Results: docs/benchmarks.md.
 """
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import sys
@@ -180,11 +180,10 @@ def main(argv) -> int:
   print(f"sum of stages {parts:.3f} s; matmul {mm['gflops'] if mm else '-'} GFLOP/s; "
         f"load {bc.load_avg()}")
   if FLAGS.json:
-    with open(FLAGS.json, "w") as f:
-      json.dump({"stages": rows, "mode": "train" if FLAGS.train else "forward",
-                 "batch": FLAGS.batch or default_batch(FLAGS.train),
-                 "matmul_f32_2048": mm, "load_avg": bc.load_avg()}
-                | bc.device_info(), f, indent=1)
+    bc.write_record(FLAGS.json, {"stages": rows, "mode": "train" if FLAGS.train else "forward",
+                                 "batch": FLAGS.batch or default_batch(FLAGS.train),
+                                 "matmul_f32_2048": mm, "load_avg": bc.load_avg()}
+                    | bc.device_info())
   return 0
 
 

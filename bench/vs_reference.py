@@ -19,14 +19,15 @@ slow drift of the machine hits both sides alike. With --pairs N the two processe
 CPUs), then they make N timed calls each, one at a time, alternating (ours-theirs,
 theirs-ours, ...; a pause of PAIR_GAP_S between calls), and each pair of neighbouring calls
 gives a ratio: drift slower than one pair cancels, which the per-process medians of rounds a
-few minutes apart do not (this host's speed drifts by 1.5x within minutes). Both sides run the same config (the
-reference's widths are built in, so other widths are refused), batch, random inputs and
-threads: each child pins itself to the same `--threads` CPUs (`os.sched_setaffinity`, before
-torch or jax is imported), torch gets `torch.set_num_threads(T)` and OMP/MKL_NUM_THREADS=T,
-and XLA's CPU client sizes its intra-op thread pool from that affinity mask (the way jax's
-maintainers give for limiting it, jax-ml/jax#1539; jax 0.10 has no thread-count option, and
-`--intra_op_parallelism_threads` in XLA_FLAGS aborts as an unknown flag). Either way, neither
-side can use more than T cores at once.
+few minutes apart do not (a shared or throttled host's speed can drift by 1.5x within
+minutes). Both sides run the same config (the reference's widths are built in, so other
+widths are refused), batch, random inputs and threads: each child pins itself to the same
+`--threads` CPUs (`os.sched_setaffinity`, before torch or jax is imported), torch gets
+`torch.set_num_threads(T)` and OMP/MKL_NUM_THREADS=T, and XLA's CPU client sizes its
+intra-op thread pool from that affinity mask (the way jax's maintainers give for limiting it,
+jax-ml/jax#1539; jax 0.10 has no thread-count option, and `--intra_op_parallelism_threads` in
+XLA_FLAGS aborts as an unknown flag). Either way, neither side can use more than T cores at
+once.
 
 Allocator: ours runs with what our entry points get (tcmalloc when installed, see
 sbevnet_jax/host_malloc.py; SBEVNET_MALLOC=system for glibc's), theirs with
@@ -43,12 +44,13 @@ rounds of each side's per-process median call time, their ratio (ours / theirs, 
 faster), the median of the per-round ratios (with --pairs: of the per-pair ratios, and their
 range), CPU seconds per call and their ratio (steadier
 than wall time when other jobs share the cores), and peak RSS (the child's ru_maxrss:
-imports, model, compile and the calls).
+imports, model, compile and the calls). The JSON record holds every child's record, the
+summary, the table and the commit, CPU and date of `bench/common.py`'s provenance. Results:
+docs/benchmarks.md.
 """
 from __future__ import annotations
 
 import copy
-import datetime
 import importlib.util
 import json
 import os
@@ -480,7 +482,6 @@ def main(argv):
   print("\n" + table)
   g = config.geometry
   result = {
-      "date": datetime.datetime.now().isoformat(timespec="seconds"),
       "host": platform.node(), "cpu_count": os.cpu_count(), "cpus": cpus,
       "threads": len(cpus), "load_avg": list(os.getloadavg()), "smoke": _SMOKE.value,
       "reference_repo": os.path.abspath(_REPO.value),
@@ -497,9 +498,8 @@ def main(argv):
                          "ours": "XLA's CPU thread pool follows the affinity mask"},
       "summary": summaries, "records": records, "table": table}
   if _JSON.value:
-    os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
-    with open(_JSON.value, "w") as f:
-      json.dump(result, f, indent=1)
+    import common as bc  # noqa: PLC0415  (bench/common.py; imports jax, so only here)
+    bc.write_record(_JSON.value, result, on_device=False)
     print(f"wrote {_JSON.value}")
   failed = any(s[side]["rounds_failed"] for s in summaries for side in ("ours", "theirs"))
   if failed:

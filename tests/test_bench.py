@@ -1,14 +1,17 @@
-"""Every tool in bench/ runs on a tiny config and writes what it promises.
+"""bench/: every benchmark runs on a tiny config and writes what it promises, every record says
+where and when it was measured, and docs/benchmarks.md cites only what is in the repository.
 
 Functional only: nothing here checks a speed. bench/speed.py and bench/gpu.sh run as commands
 on `configs/carla.py:smoke` (tiny widths, 128x72 images, 32x32 BEV) with one timed call each
-and XLA's optimisations off; the other tools (datagen, pipeline, mixed_precision,
-stage_times, profile_ops) are called in-process on tiny sizes. They measure nothing but
-execute the code paths the full-size runs use.
+and XLA's optimisations off (slow: they start a process); the other benchmarks (datagen,
+pipeline, stage_times, profile_ops, bf16_forms) run in-process on tiny sizes. They measure
+nothing but execute the code paths the full-size runs use.
 """
+import datetime
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -22,20 +25,33 @@ from sbevnet_jax import cli, config_lib, models
 import jax  # noqa: E402  (after sbevnet_jax, which applies the CPU XLA flags)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "bench"))
+BENCH = os.path.join(ROOT, "bench")
+RESULTS = os.path.join(BENCH, "results")
+sys.path.insert(0, BENCH)
 
-import ab_step  # noqa: E402
 import bf16_forms  # noqa: E402
 import common as bench_common  # noqa: E402  (bench/common.py)
 import datagen  # noqa: E402
-import mixed_precision  # noqa: E402
 import profile_ops  # noqa: E402
+import speed  # noqa: E402
 import stage_times  # noqa: E402
+import vs_reference  # noqa: E402
 
-_spec = importlib.util.spec_from_file_location("bench_pipeline", os.path.join(ROOT, "bench",
-                                                                              "pipeline.py"))
+_spec = importlib.util.spec_from_file_location("bench_pipeline", os.path.join(BENCH, "pipeline.py"))
 bench_pipeline = importlib.util.module_from_spec(_spec)   # bench/pipeline.py, not the package's
 _spec.loader.exec_module(bench_pipeline)
+
+# The benchmarks a user or maintainer runs (with the command each states), and their helpers.
+COMMANDS = {"speed.py": "python bench/speed.py", "gpu.sh": "bash bench/gpu.sh",
+            "datagen.py": "python bench/datagen.py", "pipeline.py": "python bench/pipeline.py",
+            "stage_times.py": "python bench/stage_times.py",
+            "profile_ops.py": "python bench/profile_ops.py",
+            "bf16_forms.py": "python bench/bf16_forms.py",
+            "vs_reference.py": "python bench/vs_reference.py"}
+HELPERS = ("common.py", "vs_reference_child.py", "reference_shims.py")
+WITH_FLAGS = (speed, datagen, bench_pipeline, stage_times, profile_ops, bf16_forms, vs_reference)
+DATE = re.compile(r"^\d{4}-\d\d-\d\d(T\d\d:\d\d(:\d\d)?Z)?$")
+HASH = re.compile(r"[0-9a-f]{7,40}")
 
 REQUIRED = ("median_s", "compile_s", "peak_rss_gb", "gflop", "device")
 FAST = ["--runs=1", "--warmup=0", "--nomatmul"]
@@ -55,13 +71,17 @@ def _speed(tmp_path, *args, timeout=600):
   return r, (json.loads(out.read_text()) if out.exists() else None)
 
 
+@pytest.mark.slow
 def test_speed_forward_train_pipeline_write_the_json_keys(tmp_path):
   cache = tmp_path / "cache"
   r, rec = _speed(tmp_path, "--plan=forward:1,train:2,pipeline:2", *FAST,
                   f"--cache_dir={cache}", "--pipeline_samples=4", "--pipeline_batches=2",
-                  "--workers=0", f"--config.data.dataset_json={tmp_path / 'absent' / 'dataset.json'}")
+                  "--workers=0",
+                  f"--config.data.dataset_json={tmp_path / 'absent' / 'dataset.json'}")
   assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
   assert rec["device"].startswith("cpu") and rec["jax"] and rec["jaxlib"]
+  assert list(rec)[:5] == list(bench_common.PROVENANCE_KEYS)    # where and when, first
+  assert rec["commit"] == bench_common.git_commit()[0] and rec["accelerator"] is None
   by_what = {x["what"]: x for x in rec["results"]}
   assert set(by_what) == {"forward", "train", "pipeline"}
   for x in rec["results"]:
@@ -85,12 +105,14 @@ def test_speed_forward_train_pipeline_write_the_json_keys(tmp_path):
       pipe["samples_per_s"] / train["samples_per_s"], rel=0.06)
 
 
+@pytest.mark.slow
 def test_speed_rejects_unknown_what_with_the_flag_name(tmp_path):
   r, rec = _speed(tmp_path, "--what=backward", *FAST, timeout=120)
   assert r.returncode != 0 and rec is None
   assert "--what" in r.stderr and "backward" in r.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_gpu_script_python_part_runs_on_cpu_with_a_tiny_config(tmp_path):
   out = tmp_path / "gpu.json"
@@ -105,11 +127,12 @@ def test_gpu_script_python_part_runs_on_cpu_with_a_tiny_config(tmp_path):
   rec = json.loads(out.read_text())
   assert [(x["what"], x["batch"], x["dtype"]) for x in rec["results"]] == [
       ("forward", 2, "float32"), ("forward", 2, "bfloat16")]
-  assert "parity" not in rec and rec["platform"] == "cpu"
+  assert "parity" not in rec and rec["platform"] == "cpu" and DATE.match(rec["date"])
   for x in rec["results"]:
     assert all(k in x for k in REQUIRED if k != "device") and x["gflop"] > 0
 
 
+@pytest.mark.slow
 def test_gpu_script_refuses_to_run_without_a_gpu_unless_allowed(tmp_path):
   if shutil.which("nvidia-smi"):
     pytest.skip("a GPU is visible here")
@@ -152,6 +175,129 @@ def test_summarize_reports_the_median_of_the_timed_runs():
   assert s["median_s"] == 2.5 and s["min_s"] == 1.0 and s["max_s"] == 10.0 and s["runs"] == 5
 
 
+# ----------------------------------------------------------------------------- provenance
+
+
+def _git(repo, *args):
+  subprocess.run(["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                 check=True, capture_output=True)
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_git_commit_is_head_and_dirty_means_a_tracked_file_changed(tmp_path):
+  repo = tmp_path / "repo"
+  repo.mkdir()
+  _git(repo, "init", "-q")
+  (repo / "a.txt").write_text("1")
+  _git(repo, "add", "a.txt")
+  _git(repo, "commit", "-q", "-m", "one")
+  head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
+                        text=True, check=True).stdout.strip()
+  assert bench_common.git_commit(str(repo)) == (head, False)
+  (repo / "new.txt").write_text("untracked files do not count")
+  assert bench_common.git_commit(str(repo)) == (head, False)
+  (repo / "a.txt").write_text("2")
+  assert bench_common.git_commit(str(repo)) == (head, True)
+  # not a checkout, or only a folder inside one: nothing to name
+  (repo / "sub").mkdir()
+  assert bench_common.git_commit(str(repo / "sub")) == ("unknown", None)
+  assert bench_common.git_commit(str(tmp_path / "plain")) == ("unknown", None)
+
+
+def test_cpu_model_reads_the_model_name_and_counts_the_cpus(tmp_path):
+  info = tmp_path / "cpuinfo"
+  info.write_text("processor\t: 0\nvendor_id\t: GenuineIntel\n"
+                  "model name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: fpu amx_tile\n"
+                  "processor\t: 1\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\n")
+  n = os.cpu_count()
+  assert bench_common.cpu_model(str(info)) == f"Intel(R) Xeon(R) Platinum 8480+, {n} CPUs"
+  fallback = bench_common.cpu_model(str(tmp_path / "missing"))    # e.g. macOS: platform's word
+  assert fallback.endswith(f", {n} CPUs") and not fallback.startswith(",")
+
+
+def test_every_record_gets_the_commit_the_cpu_or_device_and_the_utc_date(tmp_path, monkeypatch):
+  path = tmp_path / "deep" / "rec.json"
+  before = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
+  out = bench_common.write_record(str(path), {"median_s": 1.5, "commit": "not mine"})
+  assert json.loads(path.read_text()) == out
+  # provenance first, and a record's own "commit" does not override it
+  assert list(out) == [*bench_common.PROVENANCE_KEYS, "median_s"]
+  assert (out["commit"], out["dirty"]) == bench_common.git_commit()
+  assert out["cpu"] == bench_common.cpu_model() and out["accelerator"] is None     # the CPU here
+  date = datetime.datetime.strptime(out["date"], "%Y-%m-%dT%H:%M:%SZ").replace(
+      tzinfo=datetime.timezone.utc)
+  assert before <= date <= datetime.datetime.now(datetime.timezone.utc)
+  # on an accelerator the device kind is named; a tool that ran no jax work does not start jax
+  class Gpu:
+    platform, device_kind = "gpu", "NVIDIA H100 80GB HBM3"
+  monkeypatch.setattr(jax, "devices", lambda *a: [Gpu()])
+  assert bench_common.provenance()["accelerator"] == "NVIDIA H100 80GB HBM3"
+  assert bench_common.provenance(on_device=False)["accelerator"] is None
+
+
+# ----------------------------------------------------------------------------- what bench/ holds
+
+
+def test_bench_holds_the_maintained_benchmarks_each_stating_its_command():
+  """bench/ is the benchmarks a user or maintainer runs, each tested here, and their helpers;
+  an experiment whose conclusion is written down belongs in git's history, not here."""
+  entries = [e for e in os.listdir(BENCH) if not e.startswith((".", "__"))]
+  assert sorted(e for e in entries if os.path.isdir(os.path.join(BENCH, e))) == ["results"]
+  assert sorted(e for e in entries if e != "results") == sorted([*COMMANDS, *HELPERS])
+  for name, command in COMMANDS.items():
+    with open(os.path.join(BENCH, name)) as f:
+      head = f.read(4000)
+    assert command in head, f"bench/{name}: its docstring does not give `{command} ...`"
+
+
+@pytest.mark.parametrize("module", WITH_FLAGS, ids=lambda m: m.__name__)
+def test_every_benchmark_has_help_with_a_description_and_every_flag_documented(module, capsys):
+  with pytest.raises(SystemExit) as e:
+    cli.parse_flags(module.FLAGS, [module.__name__, "--help"], module.__doc__)
+  assert e.value.code == 0
+  out = capsys.readouterr().out
+  first = out.splitlines()[0]
+  assert first and first.endswith(".") and len(first) < 100, first   # one line: what it does
+  own = [n for n in module.FLAGS if "." not in n and n not in ("flagfile", "undefok")]
+  assert own
+  for n in own:
+    (line,) = [l for l in out.split("\n  --") if l.startswith((n + ":", "[no]" + n + ":"))]
+    assert "default" in line or "required" in line, f"--{n}: {line}"
+
+
+def test_every_committed_record_names_its_commit_cpu_and_date():
+  """bench/results/ holds one current record per benchmark and configuration; each says which
+  commit, CPU or device and date it was measured at, and its name carries no commit."""
+  names = sorted(os.listdir(RESULTS))
+  assert names
+  for name in names:
+    assert name.endswith(".json") and not HASH.search(name), name
+    with open(os.path.join(RESULTS, name)) as f:
+      rec = json.load(f)
+    assert re.fullmatch(r"[0-9a-f]{40}", rec["commit"]), (name, rec["commit"])
+    assert rec["dirty"] in (True, False, None) and rec["cpu"] and DATE.match(rec["date"]), name
+    assert "accelerator" in rec, name
+
+
+def test_benchmarks_doc_cites_only_files_in_the_repository_and_every_record():
+  """docs/benchmarks.md: every path it names exists, every record in bench/results/ is cited,
+  and commits appear only in the current-figures table (the rest of the history is git's)."""
+  with open(os.path.join(ROOT, "docs", "benchmarks.md")) as f:
+    text = f.read()
+  paths = set(re.findall(r"\b((?:bench|docs|configs|sbevnet_jax|tests|tools)/[\w./-]*\w)", text))
+  assert paths
+  for p in paths:
+    assert os.path.exists(os.path.join(ROOT, p)), p
+  cited = set(re.findall(r"`([\w-]+\.json)`", text))          # records named bare
+  assert cited == set(os.listdir(RESULTS)), cited ^ set(os.listdir(RESULTS))
+  lines = text.splitlines()
+  start = next(i for i, l in enumerate(lines) if l.startswith("## Current figures"))
+  end = next(i for i in range(start + 1, len(lines)) if lines[i].startswith("## "))
+  for i, line in enumerate(lines):
+    if HASH.search(line):
+      assert start < i < end and line.startswith("|"), (i + 1, line)
+
+
 # ----------------------------------------------------------------------------- in-process tools
 
 
@@ -176,26 +322,29 @@ def test_datagen_and_pipeline_benchmarks_write_their_records(tmp_path, capsys):
                   "32x24", "--n_hmap", "8", "--workers", "1", "--json", str(rec_path)) == 0
   rec = json.loads(rec_path.read_text())
   assert rec["samples"] == 5 and rec["seconds"] > 0 and rec["cpu_seconds"] > 0
+  assert list(rec)[:5] == list(bench_common.PROVENANCE_KEYS) and rec["accelerator"] is None
   assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec
   assert (out / "dataset.json").exists()                 # --out kept
   pipe_path = tmp_path / "pipeline.json"
   assert run_tool(bench_pipeline, str(out / "dataset.json"), "--batch_size", "2", "--batches",
                   "1", "--workers", "0", "--json", str(pipe_path)) == 0
   pipe = json.loads(pipe_path.read_text())
-  assert pipe["image"] == "32x24" and pipe["n_hmap"] == 8
+  assert pipe["image"] == "32x24" and pipe["n_hmap"] == 8 and DATE.match(pipe["date"])
+  assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == pipe
   (row,) = pipe["runs"]
   assert row["workers"] == 0 and row["samples_per_s"] > 0 and row["cpu_s_per_sample"] >= 0
   assert run_tool(bench_pipeline) == 2                   # no DATASET_JSON
 
 
-def test_mixed_precision_compares_dtypes_stage_by_stage():
+def test_speed_compares_the_bf16_forward_with_float32_stage_by_stage():
+  """What `speed.py --parity` (and so bench/gpu.sh) reports as the bf16 forward's error."""
   c = fakes.tiny_run_config()
   with fakes.fast_compile():
     model = models.build_model(c)
     v = models.init_variables(model, 0, c)
     batch = bench_common.random_batch(model.spec, 1)
     batch = {k: batch[k] for k in model.spec.input_keys}
-    rec = mixed_precision.compare_dtypes(c, v, batch, "bfloat16")
+    rec = speed.compare_dtypes(c, v, batch, "bfloat16")
   assert {"feat_left", "cost_refined", "bev_stereo", "logits", "top_seg"} <= set(rec["stages"])
   assert rec["top_seg_max_abs_vs_float32"] > 0           # bf16 rounds
   assert 0.0 <= rec["argmax_agreement"] <= 1.0 and rec["forward_s_low"] > 0
@@ -203,9 +352,14 @@ def test_mixed_precision_compares_dtypes_stage_by_stage():
   assert all(0 < st["rel"] < 1 for st in rec["stages"].values())   # bf16: percent-level
 
 
-def test_stage_times_times_every_stage_and_the_whole_forward(smoke_config):
+def test_stage_times_times_every_stage_and_the_whole_forward(smoke_config, tmp_path):
+  out = tmp_path / "stages.json"
   with fakes.fast_compile():
-    rows = stage_times.time_stages(smoke_config, runs=1)
+    assert run_tool(stage_times, f"--config={ROOT}/configs/carla.py:smoke", "--runs=1",
+                    "--nomatmul", f"--json={out}") == 0
+  rec = json.loads(out.read_text())
+  assert rec["mode"] == "forward" and rec["batch"] == 1 and rec["commit"] and rec["cpu"]
+  rows = rec["stages"]
   spec = models.spec_from_config(smoke_config)
   assert list(rows) == list(stage_times.stage_fns(spec)) + [stage_times.WHOLE]
   for name, r in rows.items():
@@ -235,7 +389,7 @@ def test_stage_times_train_mode_times_forward_and_backward_and_the_train_step(sm
   assert parts == pytest.approx(rows[stage_times.WHOLE_TRAIN]["gflop"], rel=0.25)
 
 
-def test_profile_ops_attributes_instructions_to_stages(smoke_config):
+def test_profile_ops_attributes_instructions_to_stages(smoke_config, tmp_path):
   with fakes.fast_compile():
     fn, compiled = profile_ops.build(smoke_config, "forward", 1)
     index = profile_ops.hlo_index(compiled.as_text())
@@ -246,87 +400,14 @@ def test_profile_ops_attributes_instructions_to_stages(smoke_config):
   assert any(k.startswith("forward:feature_extraction") for k in by_stage), by_stage
   assert not any(k.startswith("backward:") for k in by_stage)
   assert any("conv" in k for k in by_class), by_class
-
-
-def test_ab_step_patches_put_the_earlier_forms_back_and_restore_the_current_ones(smoke_config):
-  """The A model is the current code, the B model the earlier forms: sums as reductions and
-  the stereo BEV's upsample as gathers; leaving the context restores both functions."""
-  from sbevnet_jax import sampling
-  from sbevnet_jax.models import layers
-  current = (layers.channel_sums, sampling.resize_bilinear)
-  ops = {}
+  out = tmp_path / "profile.json"                        # the command writes the same sums
   with fakes.fast_compile():
-    for name, patches in (("current", []), ("patched", ["reduce_sums", "gather_upsample"])):
-      with ab_step.patched(patches):
-        _, compiled = ab_step.build(smoke_config, "train", 2)
-      text = compiled.as_text()
-      ops[name] = {op: text.count(f" {op}(") for op in ("gather", "reduce-window", "dot")}
-  assert (layers.channel_sums, sampling.resize_bilinear) == current
-  assert ops["patched"]["gather"] > ops["current"]["gather"], ops
-  # every BatchNorm adds four sums as products (two forward, two backward), the upsample a
-  # handful: a reduce_sums patch that did not apply would leave the difference that small
-  assert ops["current"]["dot"] - ops["patched"]["dot"] > 24, ops
-  # stored_bn: the convolutions of deferred BatchNorm outputs store the normalised maps again
-  pending = layers._pending_conv
-  temp = {}
-  with fakes.fast_compile():
-    for name, patches in (("current", []), ("stored", ["stored_bn"])):
-      with ab_step.patched(patches):
-        _, compiled = ab_step.build(smoke_config, "train", 2)
-      temp[name] = compiled.memory_analysis().temp_size_in_bytes
-  assert layers._pending_conv is pending
-  assert temp["stored"] > temp["current"], temp
-  times = ab_step.interleave({"a": lambda: jax.numpy.ones(2), "b": lambda: jax.numpy.ones(2)}, 3)
-  assert [len(t) for t in times.values()] == [3, 3]
-  with pytest.raises(ValueError, match="unknown"):
-    with ab_step.patched(["no_such_patch"]):
-      pass
-
-
-def test_peak_buffers_attributes_the_peak_to_stages_and_finds_transposed_duplicates():
-  """On a hand-written HLO and live-range dump: buffers go to the stage of their op_name (or
-  of their fused computation's, or of a copied operand's), and a transposed copy counts as a
-  duplicate only when its large operands are live at the peak too."""
-  spec = importlib.util.spec_from_file_location(
-      "peak_buffers", os.path.join(ROOT, "bench", "experiments", "peak_buffers.py"))
-  pb = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(pb)
-  hlo = """
-%fused_computation.7 (p0: f32[4,512,256]) -> f32[256,512,4] {
-  %p0 = f32[4,512,256]{2,1,0} parameter(0)
-  ROOT %t = f32[256,512,4]{2,1,0} transpose(%p0), metadata={op_name="jit(train_step)/transpose(jvp(SBEVNet))/cost_vol_refine/dres1.0/0/jvp()/jit(relu)/max"}
-}
-%fused_computation.8 (p0: f32[4,512,256]) -> f32[256,512,4] {
-  %p0 = f32[4,512,256]{2,1,0} parameter(0)
-  ROOT %t = f32[256,512,4]{2,1,0} transpose(%p0), metadata={op_name="jit(train_step)/jvp(SBEVNet)/feature_extraction/layer1.0/add"}
-}
-ENTRY %main {
-  %conv_general_dilated.1 = f32[4,512,256]{2,1,0} convolution(%a, %b), metadata={op_name="jit(train_step)/jvp(SBEVNet)/cost_vol_refine/dres1.0/0/conv_general_dilated"}
-  %add.2 = f32[4,512,256]{2,1,0} add(%x, %y), metadata={op_name="jit(train_step)/jvp(SBEVNet)/feature_extraction/layer1.0/add"}
-  %transpose_copy_fusion.3 = f32[256,512,4]{2,1,0} fusion(%conv_general_dilated.1), kind=kLoop, calls=%fused_computation.7
-  %transpose_copy_fusion.4 = f32[256,512,4]{2,1,0} fusion(%add.2), kind=kLoop, calls=%fused_computation.8
-  %copy.5 = f32[3,3]{1,0} copy(%state_params__k.1)
-  %state_params__k.1 = f32[3,3]{1,0} parameter(0), metadata={op_name="state.params['k']"}
-}
-"""
-  live = """Live ranges at 7 (peak):
-    conv_general_dilated.1{}: 2097152 bytes (cumulative: 2097152 bytes)
-    transpose_copy_fusion.3{}: 2097152 bytes (cumulative: 4194304 bytes)
-    transpose_copy_fusion.4{}: 2097152 bytes (cumulative: 6291456 bytes)
-    copy.5{}: 36 bytes (cumulative: 6291492 bytes)
-  Stack trace breakdown for peak usage: 6291492 bytes
-"""
-  info = pb.parse_hlo(hlo)
-  peak = pb.peak_buffers(live)
-  assert [n for n, _ in peak] == ["conv_general_dilated.1", "transpose_copy_fusion.3",
-                                  "transpose_copy_fusion.4", "copy.5"]
-  s = pb.summarize(info, peak, 10)
-  assert s["peak_live_bytes"] == 6291492
-  assert s["transposed_copies_bytes"] == 2 * 2097152
-  assert s["transposed_duplicates_bytes"] == 2097152       # .3's operand is live, .4's is not
-  stages = dict(s["by_stage"])
-  assert stages == {"cost_vol_refine": 2 * 2097152, "feature_extraction": 2097152,
-                    "(state)": 36}, stages
+    assert run_tool(profile_ops, f"--config={ROOT}/configs/carla.py:smoke", "--runs=1",
+                    "--top=3", f"--json={out}") == 0
+  rec = json.loads(out.read_text())
+  assert rec["what"] == "forward" and rec["hlo_total_s"] > 0 and rec["top"]
+  assert any(k.startswith("forward:feature_extraction") for k in rec["by_stage_s"])
+  assert rec["commit"] and rec["cpu"] and DATE.match(rec["date"])
 
 
 def test_bf16_forms_times_every_form_and_their_errors(tmp_path, capsys):
@@ -347,6 +428,7 @@ def test_bf16_forms_times_every_form_and_their_errors(tmp_path, capsys):
              for r in rows)
   assert set(rec["results"]["inprocess"]["matmul"]) == {"float32", "bf16_f32acc"}
   assert set(rec["cpu_features"]) == set(bf16_forms.CPU_FEATURES)
+  assert list(rec)[:5] == list(bench_common.PROVENANCE_KEYS)
   assert len([l for l in rec["table"].splitlines() if l.startswith("| tiny")]) == 5
   assert run_tool(bf16_forms, "--flag_sets=nosuch", "--shapes=tiny") == 2
   assert "unknown ['nosuch']" in capsys.readouterr().err
@@ -361,6 +443,7 @@ def test_bf16_forms_reads_cpu_features(tmp_path):
   assert not any(bf16_forms.cpu_features(str(tmp_path / "missing")).values())
 
 
+@pytest.mark.slow
 def test_bf16_forms_runs_each_flag_set_in_its_own_process(tmp_path):
   """The child of each flag set runs with that set's XLA flags and nothing of this process's."""
   from sbevnet_jax import xla_flags

@@ -1,6 +1,7 @@
 """bench/vs_reference.py: exits 2 in one line without torch or the checkout; the shims import
 the authors' network (when torch and the mirrored checkout are here) and a --smoke run
-measures both sides; config checks name the field."""
+measures both sides; config checks name the field; the summaries, tables and the paired
+protocol. Tests that start a process are marked slow."""
 import importlib.util
 import json
 import os
@@ -9,7 +10,7 @@ import sys
 
 import pytest
 
-from sbevnet_jax import config_lib
+from sbevnet_jax import cli, config_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "bench", "vs_reference.py")
@@ -49,13 +50,38 @@ def _one_line(proc) -> str:
   return lines[0]
 
 
-def test_without_torch_it_says_so_and_exits_2(tmp_path):
+def _main(*args) -> int:
+  """vs_reference's main in-process, with its flags parsed (and reset after): its exit status."""
+  import vs_reference as vr
+  rest = cli.parse_flags(vr.FLAGS, ["bench/vs_reference.py", *args], vr.__doc__)
+  try:
+    vr.main(rest)
+  except SystemExit as e:
+    return e.code
+  finally:
+    vr.FLAGS.unparse_flags()
+  return 0
+
+
+def test_without_torch_it_says_so_and_exits_2(tmp_path, monkeypatch, capsys):
+  find = importlib.util.find_spec
+  monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: (
+      None if name.split(".")[0] in ("torch", "torchgeometry") else find(name, *a)))
+  assert _main("--reference_repo", str(tmp_path)) == 2
+  (line,) = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+  assert line.startswith("bench/vs_reference.py: ")
+  assert "torch" in line and "not installed" in line and ".[reference]" in line
+
+
+@pytest.mark.slow
+def test_without_torch_the_command_says_so_and_exits_2(tmp_path):
   proc = _run(["--reference_repo", str(tmp_path)], block_torch=True)
   assert proc.returncode == 2
   line = _one_line(proc)
   assert "torch" in line and "not installed" in line and ".[reference]" in line
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAVE_TORCH, reason="torch/torchgeometry not installed")
 def test_without_the_checkout_it_says_so_and_exits_2(tmp_path):
   proc = _run(["--reference_repo", str(tmp_path)])
@@ -67,19 +93,23 @@ def test_without_the_checkout_it_says_so_and_exits_2(tmp_path):
   assert proc.returncode == 2 and "--reference_repo is required" in _one_line(proc)
 
 
-def test_help_describes_the_tool_and_every_flag():
-  proc = _run(["--help"])
-  assert proc.returncode == 0, proc.stderr[-2000:]
-  assert proc.stdout.splitlines()[0] == ("Times our network and the authors' PyTorch network "
-                                         "side by side, in alternating processes.")
-  entries = proc.stdout.split("\n  --")[1:]
+def test_help_describes_the_tool_and_every_flag(capsys):
+  import vs_reference as vr
+  with pytest.raises(SystemExit) as e:
+    cli.parse_flags(vr.FLAGS, ["bench/vs_reference.py", "--help"], vr.__doc__)
+  assert e.value.code == 0
+  out = capsys.readouterr().out
+  assert out.splitlines()[0] == ("Times our network and the authors' PyTorch network "
+                                 "side by side, in alternating processes.")
+  entries = out.split("\n  --")[1:]
   for flag in ("reference_repo", "config", "rounds", "items", "threads", "json", "smoke",
                "forward_batch", "train_batch", "warmup", "forward_runs", "train_runs", "timeout",
-               "pairs"):
+               "pairs", "reference_malloc"):
     (line,) = [e for e in entries if e.startswith((flag + ":", "[no]" + flag + ":"))]
     assert "default" in line or "required" in line, line
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAVE_TORCH, reason="torch/torchgeometry not installed")
 def test_bad_flags_exit_2_naming_the_flag(tmp_path):
   repo = tmp_path / "ref"                 # passes the file check; nothing is imported from it
@@ -137,6 +167,7 @@ def checkout(tmp_path_factory):
   return _checkout(tmp_path_factory)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAVE_TORCH, reason="torch/torchgeometry not installed")
 def test_shims_let_the_reference_run_forward_and_backward(checkout):
   """In a subprocess (the shims patch torch and sys.modules): their network, built from our
@@ -237,6 +268,7 @@ def test_summary_ratios_and_table_from_records():
                         "**–** | – |") and row.endswith("| 2.10 GB | – | – |")
 
 
+@pytest.mark.slow
 def test_paired_mode_alternates_calls_between_two_live_children(tmp_path):
   """--pairs's protocol with our network on both sides (no torch needed): each child is set
   up, says ready, makes exactly the calls asked for, one at a time in alternating order, and
