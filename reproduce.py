@@ -28,20 +28,24 @@ _F = dict(flag_values=FLAGS)
 _CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "base config file; every row's "
                             "overrides apply on top of it, and so do --config.X=... flags",
                             flag_values=FLAGS)
-flags.DEFINE_string("study", None, f"Which study: {', '.join(sorted(studies.STUDIES))}.", **_F)
-flags.DEFINE_boolean("report", False, "Rewrite every study's tables and pictures from its "
-                     "recorded results (nothing is trained) and write docs/results.md.", **_F)
-flags.DEFINE_list("seeds", ["0", "1", "2"], "Seeds of every row.", **_F)
-flags.DEFINE_list("variants", [], "Only these rows of the study (names as in its table; "
-                  "default: all).", **_F)
-flags.DEFINE_string("out", None, "Output folder (default: results/<config.name>/<study>).", **_F)
-flags.DEFINE_string("runs_root", None, "Where run directories go (default: "
-                    "runs/<config.name>/studies).", **_F)
-flags.DEFINE_boolean("dry_run", False, "List what is done and what remains, with a time "
-                     "estimate, and exit.", **_F)
-flags.DEFINE_integer("max_runs", None, "Stop after this many new training runs.", **_F)
-flags.DEFINE_integer("probe_steps", 600, "Training steps of each disparity probe (the committed "
-                     "probe rows used 600).", **_F)
+cli.DEFINE_dataset_json("dataset.json every row reads unless it renders its own (default: the "
+                        "config's data.dataset_json)", FLAGS, config="config")
+flags.DEFINE_string("study", None, f"which study: {', '.join(sorted(studies.STUDIES))} (or "
+                    "--report)", **_F)
+flags.DEFINE_boolean("report", False, "rewrite every study's tables and pictures from its "
+                     "recorded results (nothing is trained) and write docs/results.md", **_F)
+flags.DEFINE_list("seeds", ["0", "1", "2"], "seeds of every row", **_F)
+flags.DEFINE_list("variants", [], "only these rows of the study (names as in its table; "
+                  "default: all)", **_F)
+flags.DEFINE_string("out", None, "output folder (default: results/<config.name>/<study>)", **_F)
+flags.DEFINE_string("runs_root", None, "where run directories go (default: "
+                    "runs/<config.name>/studies)", **_F)
+flags.DEFINE_boolean("dry_run", False, "list what is done and what remains, with a time "
+                     "estimate, and exit", **_F)
+flags.DEFINE_integer("max_runs", None, "stop after this many new training runs (default: no "
+                     "limit)", **_F)
+flags.DEFINE_integer("probe_steps", 600, "training steps of each disparity probe (the committed "
+                     "probe rows used 600)", **_F)
 REPORT_ORDER = ("ablation", "self_supervised", "probe", "parallax", "data_amount", "geometry")
 RESULTS_PAGE = "docs/results.md"
 

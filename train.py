@@ -24,6 +24,8 @@ _CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "training config: 
                             "with --config.section.field=value", flag_values=FLAGS)
 _WORKDIR = flags.DEFINE_string("workdir", None, "run directory (default: <workdir_root>/<name>/"
                                "ckpt_<seed>); an existing one is resumed", flag_values=FLAGS)
+cli.DEFINE_dataset_json("dataset.json to train and evaluate on (default: the config's "
+                        "data.dataset_json)", FLAGS, config="config")
 
 
 def main(argv):

@@ -7,14 +7,19 @@
     if __name__ == "__main__":
       cli.run(main, FLAGS, __doc__)                # main(argv) -> exit status
 
-* `normalise_argv(argv, flag_values)`: flag names take dashes or underscores
-  (`--save-predictions` = `--save_predictions`), `--no-x` turns a boolean off, and a list flag
-  takes space-separated values (`--ensemble a b c` = `--ensemble=a,b,c`). Values are left alone.
+* One way to say each thing: flag names are spelled with underscores (`--save_predictions`;
+  dashes are read the same, `normalise_argv`, but no help text or doc uses them); a tool that
+  reads one run directory takes `--checkpoint DIR`, one that reads a dataset `--dataset_json
+  PATH` (`DEFINE_dataset_json`), one that writes `--out`; no tool takes positional arguments.
+* `normalise_argv(argv, flag_values)`: dashes in flag names become underscores (`--no-x` is
+  `--nox` for a boolean x), and a list flag takes space-separated values (`--ensemble a b c`
+  = `--ensemble=a,b,c`). Values are left alone.
 * `help_text(flag_values, doc)`: the tool's one-line description (the first line of `doc`),
   the rest of `doc` (usage), then every flag with its help and its default.
 * `parse_flags(flag_values, argv, doc)`: prints that help and exits on --help / -h; parses the
   tool's flags, then absl's own (--verbosity, ...) on what is left; returns the positional
-  arguments (argv[0] first). A bad flag exits with status 2 and one line naming it.
+  arguments (argv[0] first). A bad flag exits with status 2 and `PROG: error: ...` naming it
+  (PROG: the script's file name, or the module's dotted name for `python -m`).
   `run(main, flag_values, doc)` is `absl.app.run` with it, and turns a bad input
   (`errors.UserInputError`: a dataset, config, checkpoint, camera, ... that cannot be used;
   or an `app.UsageError`) into `PROG: error: MESSAGE` on stderr and exit status 2, with no
@@ -23,6 +28,9 @@
 * `DEFINE_config(name, default, help, flag_values)`: a config flag read by
   `config_lib.load_config` (`configs/x.py[:arg]` or a run directory), with ml_collections'
   field overrides (`--config.seed=3`).
+* `DEFINE_dataset_json(help, flag_values, config=...)`: the `--dataset_json` flag; with
+  `config` (the name of a config flag) its value replaces that config's `data.dataset_json`
+  when the flags are parsed (as `--config.data.dataset_json=...` would).
 """
 from __future__ import annotations
 
@@ -31,6 +39,7 @@ import os
 import sys
 import textwrap
 import traceback
+import weakref
 from typing import Callable, Sequence
 
 from absl import app, flags
@@ -120,8 +129,7 @@ def help_text(flag_values: flags.FlagValues, doc: str) -> str:
   parts = [first.strip()]
   if rest.strip():
     parts.append(textwrap.dedent(rest).strip("\n"))
-  parts.append("flags (dashes or underscores; --noNAME turns a boolean off):\n"
-               + "\n".join(flag_lines(flag_values)))
+  parts.append("flags (--noNAME turns a boolean off):\n" + "\n".join(flag_lines(flag_values)))
   return "\n\n".join(parts) + "\n"
 
 
@@ -138,6 +146,7 @@ def parse_flags(flag_values: flags.FlagValues, argv: Sequence[str], doc: str) ->
   try:
     rest = flag_values(argv, known_only=True)
     rest = flags.FLAGS(rest)
+    _apply_dataset_json(flag_values)
   except flags.Error as e:
     print(f"{_prog(argv)}: error: {e}\nPass --help to see the flags.", file=sys.stderr)
     sys.exit(2)
@@ -149,8 +158,21 @@ def parse_flags(flag_values: flags.FlagValues, argv: Sequence[str], doc: str) ->
 _VERBOSE = False          # --verbose or --verbosity >= 1 as parsed (tools reset the verbosity)
 
 
+_PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+def prog_name(path: str) -> str:
+  """The name a refusal starts with: a script's file name (`train.py`), or the dotted module
+  name of a file of this package run with `python -m` (`sbevnet_jax.predict.export`)."""
+  full = os.path.abspath(path)
+  if full.startswith(_PACKAGE_DIR + os.sep) and full.endswith(".py"):
+    rel = os.path.relpath(full[:-3], os.path.dirname(_PACKAGE_DIR)).split(os.sep)
+    return ".".join(rel[:-1] if rel[-1] == "__main__" else rel)
+  return os.path.basename(path)
+
+
 def _prog(argv: Sequence[str]) -> str:
-  return os.path.basename(argv[0]) if argv and argv[0] else "sbevnet_jax"
+  return prog_name(argv[0]) if argv and argv[0] else "sbevnet_jax"
 
 
 def guard(main: Callable[[list[str]], int | None]) -> Callable[[list[str]], int | None]:
@@ -220,3 +242,29 @@ def DEFINE_config(name: str, default: str | None, help_string: str,   # noqa: N8
   if default is not None:
     flag_values.set_default(name, default)
   return holder
+
+
+_DATASET_CONFIG: "weakref.WeakKeyDictionary[flags.FlagValues, str]" = weakref.WeakKeyDictionary()
+
+
+def DEFINE_dataset_json(help_string: str,  # noqa: N802 (absl style)
+                        flag_values: flags.FlagValues = flags.FLAGS,
+                        config: str | None = None) -> flags.FlagHolder:
+  """The `--dataset_json PATH` flag of every tool that reads a dataset. With `config` (the name
+  of a config flag of `flag_values`) a given value replaces that config's `data.dataset_json`
+  when the flags are parsed; giving it and `--CONFIG.data.dataset_json` is refused."""
+  holder = flags.DEFINE_string("dataset_json", None, help_string, flag_values=flag_values)
+  if config is not None:
+    _DATASET_CONFIG[flag_values] = config
+  return holder
+
+
+def _apply_dataset_json(flag_values: flags.FlagValues) -> None:
+  name = _DATASET_CONFIG.get(flag_values)
+  if name is None or not flag_values["dataset_json"].present:
+    return
+  override = _flag(flag_values, f"{name}.data.dataset_json")
+  if override is not None and override.present:
+    raise flags.Error(f"--dataset_json and --{name}.data.dataset_json say the same thing: "
+                      "give --dataset_json alone")
+  flag_values[name].value.data.dataset_json = flag_values["dataset_json"].value

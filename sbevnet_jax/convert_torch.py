@@ -1,10 +1,12 @@
 """Converts the authors' PyTorch weights into a run directory that evaluate.py can load.
 
 usage:
-  python -m sbevnet_jax.convert_torch IN.pth OUT_DIR [--config configs/carla.py[:ARG]]
+  python -m sbevnet_jax.convert_torch --checkpoint IN.pth --out OUT_DIR
+      [--config configs/carla.py[:ARG]]
 
-IN.pth may be a bare state_dict or one nested under a key (`state_dict`, `model`, ...), with or
-without `module.` prefixes (DataParallel). Needs torch (`pip install -e .[torch]`) only to
+OUT_DIR becomes a run directory (`checkpoints.save_for_inference`). IN.pth may be a bare
+state_dict or one nested under a key (`state_dict`, `model`, ...), with or without `module.`
+prefixes (DataParallel). Needs torch (`pip install -e .[torch]`) only to
 unpickle the file; an `.npz` of the same names works without torch. The model configuration
 comes from `--config` (default configs/carla.py); names or shapes that do not match it are
 refused with the first offenders listed.
@@ -21,16 +23,20 @@ from __future__ import annotations
 import os
 import pickle
 import re
-import sys
 import zipfile
 
 import numpy as np
-from absl import flags
+from absl import app, flags
 
 from sbevnet_jax import checkpoints, cli, config_lib, errors, models
 from sbevnet_jax.models import torch_port
 
 FLAGS = flags.FlagValues()
+flags.DEFINE_string("checkpoint", None, "the authors' PyTorch checkpoint: a .pth/.pt file (a "
+                    "state_dict, possibly nested or DataParallel-prefixed) or an .npz of the same "
+                    "names; required", flag_values=FLAGS)
+flags.DEFINE_string("out", None, "run directory to write (checkpoints.save_for_inference); "
+                    "required", flag_values=FLAGS)
 flags.DEFINE_string("config", "configs/carla.py", "model config: configs/x.py[:arg] or a run "
                     "directory (config_lib.load_config)", flag_values=FLAGS)
 flags.DEFINE_boolean("trust_pickle", False, "load a .pth file that torch's safe loader "
@@ -108,11 +114,13 @@ def convert(state: dict, config, out_dir: str) -> dict:
 
 
 def main(argv) -> int:
-  """`python -m sbevnet_jax.convert_torch IN.pth OUT_DIR [--config ...]`; 0 on success."""
-  if len(argv) != 3:
-    print(f"expected IN.pth and OUT_DIR, got {argv[1:]} (see --help)", file=sys.stderr)
-    return 2
-  weights, out_dir = argv[1:]
+  """`python -m sbevnet_jax.convert_torch --checkpoint IN.pth --out OUT_DIR [--config ...]`; 0
+  on success."""
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments {argv[1:]}")
+  if not (FLAGS.checkpoint and FLAGS.out):
+    raise app.UsageError("give --checkpoint IN.pth (the authors' weights) and --out OUT_DIR")
+  weights, out_dir = FLAGS.checkpoint, FLAGS.out
   config = config_lib.load_config(FLAGS.config)
   state = load_state_dict(weights, trust_pickle=FLAGS.trust_pickle)
   try:

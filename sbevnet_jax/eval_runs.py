@@ -81,7 +81,8 @@ def load_members(run_dirs: Sequence[str], step: int | None = None):
   its config's model (`validate.check_variables`).
   """
   if not run_dirs:
-    raise errors.UserInputError("no checkpoint directory given (--ensemble DIR [DIR ...])")
+    raise errors.UserInputError("no run directory given (--checkpoint DIR, or --ensemble DIR "
+                                "[DIR ...] for several)")
   run_dirs = expand_dirs(run_dirs)
   names = member_names(run_dirs)
   configs = [checkpoints.load_config(d) for d in run_dirs]

@@ -1,11 +1,12 @@
 """Checks numerical parity with the authors' PyTorch SBEVNet on a recorded fixture.
 
 usage:
-  python -m sbevnet_jax.parity FIXTURE_DIR [--save OUT.npz] [--tol 1e-3]
+  python -m sbevnet_jax.parity --fixture DIR [--save OUT.npz] [--tol 1e-3]
 
-FIXTURE_DIR holds `fixture.json` (network args, weight recipe with per-entry sha256, storage
-modes) and `fixture.npz` (inputs, intermediates, outputs in PyTorch layout), as
-`../shared/parity/README.md` describes. The weights are rebuilt from the recipe, converted with
+The fixture folder holds `fixture.json` (network args, weight recipe with per-entry sha256,
+storage modes) and `fixture.npz` (inputs, intermediates, outputs in PyTorch layout), as the
+README that comes with the fixture describes (the fixture is not part of this repository;
+`STAGES` below lists what is compared). The weights are rebuilt from the recipe, converted with
 `models.torch_port`, and our model runs in inference mode on the stored inputs. Every stored
 stage is compared (whole tensors, a single batch element `NAME__b0`, or a checksum sample
 `NAME__sample_idx/val`); the exit status is 1 when the final log-probabilities differ by more
@@ -16,18 +17,19 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import flags
+from absl import app, flags
 
 from sbevnet_jax import cli, config_lib, errors, models
 from sbevnet_jax.models import torch_port
 
 FLAGS = flags.FlagValues()
+flags.DEFINE_string("fixture", None, "fixture folder (fixture.json, fixture.npz); required",
+                    flag_values=FLAGS)
 flags.DEFINE_string("save", None, "write our log-probabilities as top_seg (B, C, Y, X) to this "
                     ".npz (default: not written)", flag_values=FLAGS)
 flags.DEFINE_float("tol", 1e-3, "absolute tolerance on top_seg (the pass bound)",
@@ -205,16 +207,14 @@ def run(fixture_dir: str, save: str | None = None, tol: float = 1e-3, verbose: b
 
 
 def main(argv) -> int:
-  """`python -m sbevnet_jax.parity FIXTURE_DIR [--save OUT.npz] [--tol T]`: 0 = PASS."""
-  if len(argv) != 2:
-    print(f"expected one FIXTURE_DIR argument, got {argv[1:]} (see --help)", file=sys.stderr)
-    return 2
-  try:
-    with jax.default_matmul_precision("highest"):
-      _, _, ok = run(argv[1], FLAGS.save, FLAGS.tol)
-  except FixtureError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+  """`python -m sbevnet_jax.parity --fixture DIR [--save OUT.npz] [--tol T]`: 0 = PASS, 1 =
+  a difference above the tolerance; a malformed fixture is refused (FixtureError: exit 2)."""
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments {argv[1:]}")
+  if not FLAGS.fixture:
+    raise app.UsageError("--fixture DIR is required (a folder with fixture.json, fixture.npz)")
+  with jax.default_matmul_precision("highest"):
+    _, _, ok = run(FLAGS.fixture, FLAGS.save, FLAGS.tol)
   return 0 if ok else 1
 
 

@@ -3,7 +3,8 @@
 The disparity probe (the paper's "3D feature volume analysis"): how much depth a trained
 model's cost volume holds, although it was trained for the BEV layout only.
 
-  python -m sbevnet_jax.probe --checkpoint RUN_DIR [--out DIR] [--steps N] [--lr 1e-3]
+  python -m sbevnet_jax.probe --checkpoint DIR [--out OUT_DIR] [--steps N] [--lr 1e-3]
+      [--dataset_json PATH]
 
 `run_probe(run_dir, steps=...)` restores a trained run, freezes everything up to the refined
 cost volume (`aux['cost_refined']` [B, D, H/4, W/4, C], an eval-mode forward: BatchNorm uses
@@ -31,7 +32,7 @@ import os
 import time
 from typing import Any, Mapping
 
-from absl import flags, logging
+from absl import app, flags, logging
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -312,8 +313,8 @@ flags.DEFINE_string("checkpoint", None, "run directory of the trained model (tra
                     "checkpoints.save_for_inference); required", flag_values=FLAGS)
 flags.DEFINE_string("out", None, "output directory for probe.json (default: CHECKPOINT/probe)",
                     flag_values=FLAGS)
-flags.DEFINE_integer("steps", 1000, "Adam steps training the probe head", flag_values=FLAGS)
-flags.DEFINE_float("lr", 1e-3, "Adam learning rate of the probe head", flag_values=FLAGS)
+flags.DEFINE_integer("steps", 1000, "training steps of the probe head (Adam)", flag_values=FLAGS)
+flags.DEFINE_float("lr", 1e-3, "learning rate of the probe head (Adam)", flag_values=FLAGS)
 flags.DEFINE_integer("batch_size", None, "training batch (default: the run's optim.batch_size)",
                      flag_values=FLAGS)
 flags.DEFINE_integer("eval_batch_size", None, "test batch (default: the run's eval.batch_size)",
@@ -324,8 +325,8 @@ flags.DEFINE_integer("seed", 0, "seed of the head's initialisation and of the ba
                      flag_values=FLAGS)
 flags.DEFINE_integer("step", None, "checkpoint step to probe (default: the latest)",
                      flag_values=FLAGS)
-flags.DEFINE_string("dataset_json", None, "read this dataset.json instead of the run's "
-                    "data.dataset_json", flag_values=FLAGS)
+cli.DEFINE_dataset_json("dataset.json to read (default: the saved config's data.dataset_json)",
+                        FLAGS)
 flags.DEFINE_integer("log_every", 100, "log the mean training loss every N steps",
                      flag_values=FLAGS)
 flags.DEFINE_integer("bn_batches", 20, "training batches over which the head's BatchNorm "
@@ -335,12 +336,10 @@ flags.DEFINE_integer("bn_batches", 20, "training batches over which the head's B
 
 def main(argv) -> int:
   if len(argv) > 1:
-    print(f"unexpected arguments {argv[1:]}; pass --help to see the flags")
-    return 2
+    raise app.UsageError(f"unexpected arguments {argv[1:]}")
   F = FLAGS
   if not F.checkpoint:
-    print("--checkpoint RUN_DIR is required (pass --help to see the flags)")
-    return 2
+    raise app.UsageError("--checkpoint DIR is required (a run directory)")
   res = run_probe(F.checkpoint, steps=F.steps, out_dir=F.out, lr=F.lr, batch_size=F.batch_size,
                   eval_batch_size=F.eval_batch_size, eval_max_samples=F.max_samples,
                   seed=F.seed, ckpt_step=F.step, dataset_json=F.dataset_json,

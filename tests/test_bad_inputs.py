@@ -197,13 +197,15 @@ def _cases(f):
   """(name, tool, args, words stderr must contain)."""
   cfg, work = f["config"], os.path.join(f["out"], "work")
   train = lambda *a: ["--config", cfg, "--workdir", work, *a]
-  data = lambda key: f"--config.data.dataset_json={f[key]}"
+  data = lambda key: f"--dataset_json={f[key]}"
   pred = lambda *a: ["--checkpoint", f["run"], "--left", f["left"], "--right", f["right"],
                      "--out", os.path.join(f["out"], "pred"), *a]
   ev = lambda *a: ["--out", os.path.join(f["out"], "eval"), *a]
   cases = [
       # ---- datasets
-      ("dataset.json missing", "train.py",
+      ("dataset.json missing", "train.py", train("--dataset_json=/no/such/dataset.json"),
+       ["/no/such/dataset.json", "does not exist"]),
+      ("dataset.json missing (config override)", "train.py",
        train("--config.data.dataset_json=/no/such/dataset.json"),
        ["/no/such/dataset.json", "does not exist"]),
       ("dataset.json not JSON", "train.py", train(data("bad_json")),
@@ -216,7 +218,7 @@ def _cases(f):
        ["train", "different lengths", "'mask': 2"]),
       ("path climbing out of the dataset", "train.py", train(data("climbs")),
        ["train[0] rgb_left", "../../../../etc/passwd", "climbs out", "allow_outside_paths"]),
-      ("absolute path (data.check)", "sbevnet_jax.data.check", [f["absolute"]],
+      ("absolute path (data.check)", "sbevnet_jax.data.check", ["--dataset_json", f["absolute"]],
        ["test[1] rgb_right", "/etc/hostname", "is absolute", "--allow_outside_paths"]),
       ("singular stored IPM homography", "train.py", train(data("singular_ipm")),
        ["train[0] top_ipm_m", "000000.npy", "homography is singular"]),
@@ -265,7 +267,7 @@ def _cases(f):
         "--config.optim.lr=-1", "--out", os.path.join(f["out"], "study2")],
        ["study 'ablation'", "optim.lr=-1.0"]),
       ("bad config for data.check", "sbevnet_jax.data.check",
-       [f["data"], "--config", cfg + ":huge"], ["unknown variant 'huge'"]),
+       ["--dataset_json", f["data"], "--config", cfg + ":huge"], ["unknown variant 'huge'"]),
       # ---- checkpoints
       ("run dir missing", "evaluate.py", ev("--ensemble", "/no/such/run"),
        ["/no/such/run", "no such run directory"]),
@@ -327,15 +329,18 @@ def _cases(f):
        [f["seq_left"], "has 2 images", "has 1"]),
       # ---- weights files
       ("weights of another architecture", "sbevnet_jax.convert_torch",
-       [f["foreign_npz"], os.path.join(f["out"], "converted"), "--config", cfg],
+       ["--checkpoint", f["foreign_npz"], "--out", os.path.join(f["out"], "converted"),
+        "--config", cfg],
        [f["foreign_npz"], "does not match"]),
       ("weights file missing", "sbevnet_jax.convert_torch",
-       ["/no/such/w.pth", os.path.join(f["out"], "converted2"), "--config", cfg],
+       ["--checkpoint", "/no/such/w.pth", "--out", os.path.join(f["out"], "converted2"),
+        "--config", cfg],
        ["/no/such/w.pth", "no such file"]),
   ]
   if f["pickle_pth"]:
     cases.append(("weights that need full unpickling", "sbevnet_jax.convert_torch",
-                  [f["pickle_pth"], os.path.join(f["out"], "converted3"), "--config", cfg],
+                  ["--checkpoint", f["pickle_pth"], "--out", os.path.join(f["out"], "converted3"),
+                   "--config", cfg],
                   [f["pickle_pth"], "refused", "--trust_pickle", "run whatever code"]))
   return cases
 

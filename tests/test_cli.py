@@ -90,8 +90,7 @@ def test_a_bad_flag_exits_naming_it(capsys):
 TOOLS = {"predict.py": lambda: predict, "data.check": lambda: check,
          "convert_torch": lambda: convert_torch, "parity": lambda: parity,
          "data.synthetic": lambda: synthetic_cli}
-BENCH = ("speed", "datagen", "pipeline", "mixed_precision", "stage_times", "profile_ops",
-         "ab_step")
+BENCH = ("speed", "datagen", "pipeline", "stage_times", "profile_ops", "bf16_forms")
 
 
 @pytest.mark.parametrize("name", list(TOOLS) + [f"bench/{b}.py" for b in BENCH])
@@ -158,27 +157,29 @@ def test_convert_torch_cli_with_a_run_dir_config(tmp_path, capsys):
   src = checkpoints.save_for_inference(str(tmp_path / "src"), c, v)
   np.savez(tmp_path / "w.npz", **torch_port.flax_to_torch(v))
   out = str(tmp_path / "out")
-  assert run_tool(convert_torch, str(tmp_path / "w.npz"), out, "--config", src) == 0
+  assert run_tool(convert_torch, "--checkpoint", str(tmp_path / "w.npz"), "--out", out,
+                  "--config", src) == 0
   assert f"wrote {out} (tiny, variant full)" in capsys.readouterr().out
   config2, v2 = checkpoints.restore_for_inference(out)
   assert config2.geometry.n_hmap == 16
   np.testing.assert_array_equal(v2["params"]["bev_seg_head"]["classify_seg"]["kernel"],
                                 v["params"]["bev_seg_head"]["classify_seg"]["kernel"])
-  assert run_tool(convert_torch, str(tmp_path / "missing.npz"), out, "--config", src) == 2
+  assert run_tool(convert_torch, "--checkpoint", str(tmp_path / "missing.npz"), "--out", out,
+                  "--config", src) == 2
   assert "missing.npz: no such file" in capsys.readouterr().err
-  assert run_tool(convert_torch, str(tmp_path / "w.npz")) == 2          # no OUT_DIR
+  assert run_tool(convert_torch, "--checkpoint", str(tmp_path / "w.npz")) == 2      # no --out
 
 
 def test_parity_cli_refuses_a_missing_fixture(tmp_path, capsys):
-  assert run_tool(parity, str(tmp_path)) == 2
+  assert run_tool(parity, "--fixture", str(tmp_path)) == 2
   assert "fixture.json: not found" in capsys.readouterr().err
   assert run_tool(parity) == 2
 
 
 def test_synthetic_generator_cli(tmp_path, capsys):
   out = tmp_path / "syn"
-  assert run_tool(synthetic_cli, "--out", str(out), "--num-train", "1", "--num_test", "1",
-                  "--size", "32x24", "--n_hmap", "8", "--workers", "0", "--no-progress",
+  assert run_tool(synthetic_cli, "--out", str(out), "--num_train", "1", "--num_test", "1",
+                  "--size", "32x24", "--n_hmap", "8", "--workers", "0", "--noprogress",
                   "--supersample", "1") == 0
   rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
   assert rec["dataset_json"] == str(out / "dataset.json") and rec["num_train"] == 1

@@ -30,7 +30,7 @@ def tiny(tmp_path_factory):
 
 def test_check_cli_passes_and_dumps(tiny, tmp_path, capsys):
   out = tmp_path / "s.npz"
-  assert run_check(tiny, "--dump", str(out), "--dump-index", "1") == 0
+  assert run_check("--dataset_json", tiny, "--dump", str(out), "--dump_index", "1") == 0
   text = capsys.readouterr().out
   assert "OK" in text and "class_histogram_in_mask" in text and '"index": 1' in text
   d = np.load(out)
@@ -40,7 +40,8 @@ def test_check_cli_passes_and_dumps(tiny, tmp_path, capsys):
 
 
 def test_check_cli_reads_sizes_from_a_config_and_the_size_flag(tiny, tmp_path, capsys):
-  assert run_check(tiny, "--size", "32x24", "--split", "test", "--dump", str(tmp_path / "a.npz")) == 0
+  assert run_check("--dataset_json", tiny, "--size", "32x24", "--split", "test", "--dump",
+                   str(tmp_path / "a.npz")) == 0
   assert np.load(tmp_path / "a.npz")["left"].shape == (24, 32, 3)
   assert 'decoded_image_size: "32x24"' in capsys.readouterr().out
   # a config whose class count is too small for the labels: every sample is refused
@@ -51,7 +52,7 @@ def test_check_cli_reads_sizes_from_a_config_and_the_size_flag(tiny, tmp_path, c
                  "  c.geometry.f, c.geometry.cx, c.geometry.cy = 22.4, 32.0, 24.0\n"
                  "  c.eval.class_ids = {'road': 1}\n"
                  "  return c\n")
-  assert run_check(tiny, "--config", str(cfg), "--split", "test") == 1
+  assert run_check("--dataset_json", tiny, "--config", str(cfg), "--split", "test") == 1
   assert "(n_classes)" in capsys.readouterr().out
 
 
@@ -61,7 +62,7 @@ def test_check_cli_reports_located_errors(tiny, tmp_path, capsys):
   os.remove(root / writer.rel_path("train", "top_ipm", 2))
   with open(root / writer.rel_path("test", "mask", 0), "wb") as fh:
     fh.write(b"broken")
-  assert run_check(str(root / "dataset.json")) == 1
+  assert run_check("--dataset_json", str(root / "dataset.json")) == 1
   text = capsys.readouterr().out
   assert "ERROR train[2] top_ipm: " in text and "file not found" in text
   assert "ERROR test[0] mask: " in text and "unreadable" in text
@@ -69,15 +70,15 @@ def test_check_cli_reports_located_errors(tiny, tmp_path, capsys):
 
 
 def test_check_cli_usage_errors(tiny, capsys):
-  assert run_check() == 2 and "expected one DATASET_JSON" in capsys.readouterr().err
-  assert run_check(tiny, "--size", "64by48") == 2
+  assert run_check() == 2 and "--dataset_json PATH is required" in capsys.readouterr().err
+  assert run_check("--dataset_json", tiny, "--size", "64by48") == 2
   assert "--size='64by48': expected WxH" in capsys.readouterr().err
 
 
 def test_check_picture_uses_the_project_palette_and_bev_pictures(tiny, tmp_path, capsys):
   out = tmp_path / "p.png"
-  assert run_check(tiny, "--split", "test", "--picture", str(out), "--picture-indices", "0",
-                   "1", "--picture_height", "120") == 0
+  assert run_check("--dataset_json", tiny, "--split", "test", "--picture", str(out),
+                   "--picture_indices", "0", "1", "--picture_height", "120") == 0
   assert "no --config; pictures use the base config's BEV range" in capsys.readouterr().out
   img = np.asarray(Image.open(out).convert("RGB"))
   row_h = 120 + viz.TITLE_H

@@ -41,11 +41,11 @@ def test_normalise_argv():
 
 @pytest.fixture(scope="module")
 def cli_run(setup):
-  """`python evaluate.py --ensemble ckpt_0 ckpt_1 --save-predictions` (in-process)."""
+  """`python evaluate.py --ensemble ckpt_0 ckpt_1 --save_predictions` (in-process)."""
   c, model, variables, dirs, root = setup
   out = str(root / "out")
   argv = cli.normalise_argv(["evaluate.py", "--ensemble", *dirs, "--out", out,
-                             "--save-predictions", "--num_panels", "2"], evaluate.FLAGS)
+                             "--save_predictions", "--num_panels", "2"], evaluate.FLAGS)
   evaluate.FLAGS.unparse_flags()
   evaluate.FLAGS(argv)
   try:
@@ -102,14 +102,17 @@ def test_ensemble_of_two_copies_equals_the_single_model(setup, cli_run):
 
 def test_main_prints_table_and_throughput(setup, cli_run, capsys, monkeypatch):
   out, rep = cli_run
-  monkeypatch.setattr(eval_runs, "evaluate_run_dirs", lambda *a, **k: rep)
-  evaluate.FLAGS(["evaluate.py", "--ensemble=x,y"])
-  try:
-    evaluate.main(["evaluate.py"])
-  finally:
-    evaluate.FLAGS.unparse_flags()
-  printed = capsys.readouterr().out
-  assert "| ensemble (2) |" in printed and "frames/s" in printed and "table.md" in printed
+  seen = []
+  monkeypatch.setattr(eval_runs, "evaluate_run_dirs", lambda dirs, **k: seen.append(dirs) or rep)
+  for args in (["--ensemble=x,y"], ["--checkpoint", "x"]):     # several run dirs, or one
+    evaluate.FLAGS(["evaluate.py", *args])
+    try:
+      evaluate.main(["evaluate.py"])
+    finally:
+      evaluate.FLAGS.unparse_flags()
+    printed = capsys.readouterr().out
+    assert "| ensemble (2) |" in printed and "frames/s" in printed and "table.md" in printed
+  assert seen == [["x", "y"], ["x"]]
 
 
 def test_members_with_another_grid_are_refused(setup):

@@ -223,7 +223,9 @@ def test_cli_help_and_errors(tmp_path):
   missing = str(tmp_path / "nope")
   proc = _cli("--checkpoint", missing)
   assert proc.returncode == 2
-  assert f"--checkpoint={missing!r}" in proc.stderr and "export.py" in proc.stderr
+  (line,) = [l for l in proc.stderr.splitlines() if ": error: " in l]
+  assert line.startswith("sbevnet_jax.predict.export: error: ")
+  assert f"--checkpoint={missing!r}" in line
   with pytest.raises(export.ExportError, match=r"--platforms='cpu,gpu'.*unknown: \['gpu'\]"):
     export.parse_platforms("cpu,gpu")
   with pytest.raises(export.ExportError, match="--platforms"):

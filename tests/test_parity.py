@@ -21,8 +21,8 @@ BOUNDS = {"feat_left": 1e-4, "feat_right": 1e-4, "cost_volume": 1e-4, "cost_refi
 
 def test_parity_command_passes_and_saves_top_seg(tmp_path):
   out = tmp_path / "ours.npz"
-  r = subprocess.run([sys.executable, "-m", "sbevnet_jax.parity", FIXTURE, "--save", str(out)],
-                     cwd=ROOT, capture_output=True, text=True, timeout=900)
+  r = subprocess.run([sys.executable, "-m", "sbevnet_jax.parity", "--fixture", FIXTURE,
+                      "--save", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=900)
   assert r.returncode == 0, r.stdout + r.stderr
   assert "PASS" in r.stdout
   lines = {l.split()[0]: l.split() for l in r.stdout.splitlines() if l.split() and l.split()[0] in BOUNDS}

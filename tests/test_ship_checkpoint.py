@@ -103,7 +103,7 @@ def test_the_examples_are_the_dataset_pairs_and_the_reference_its_prediction(run
     np.testing.assert_array_equal(label, want)
   info = ref["info"]
   assert info["step"] == 0 and info["split"] == "test" and info["variant"] == "full"
-  assert info["command"].startswith("python tools/ship_checkpoint.py --run runs/ckpt_0 "
+  assert info["command"].startswith("python tools/ship_checkpoint.py --checkpoint runs/ckpt_0 "
                                     "--out checkpoints/tiny --examples examples --num_examples 2")
   readme = open(os.path.join(examples, "README.md")).read()
   assert info["command"] in readme
@@ -235,7 +235,7 @@ def test_help_documents_every_flag():
   assert r.returncode == 0, r.stderr[-2000:]
   first = r.stdout.splitlines()[0]
   assert first.endswith(".") and len(first) < 100
-  for name in ("run", "out", "examples", "num_examples", "split", "step", "dataset_json",
+  for name in ("checkpoint", "out", "examples", "num_examples", "split", "step", "dataset_json",
                "overwrite"):
     assert tool.FLAGS[name].help
     (line,) = [l for l in r.stdout.split("\n  --") if l.startswith((name + ":", "[no]" + name))]

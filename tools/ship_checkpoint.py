@@ -1,13 +1,13 @@
 """Ships a trained run with the repository: a variables-only checkpoint and example pairs.
 
 usage:
-  python tools/ship_checkpoint.py --run runs/synthetic/ckpt_0 --out checkpoints/synthetic \\
+  python tools/ship_checkpoint.py --checkpoint runs/synthetic/ckpt_0 --out checkpoints/synthetic \\
       --examples examples --num_examples 4 [--split test] [--step N] [--overwrite]
 
 Writes OUT with `checkpoints.save_for_inference` (config.json + the variables of one step; no
 optimizer state), its config made portable: data.dataset_json and workdir_root relative to the
 repository root (a path outside it is refused unless --dataset_json names the one to ship),
-data.generate_if_missing on for a synthetic dataset (so `python evaluate.py --ensemble OUT`
+data.generate_if_missing on for a synthetic dataset (so `python evaluate.py --checkpoint OUT`
 renders the test data on a fresh clone; the generator options must be the ones the dataset was
 rendered with), init_from cleared (the weights are in OUT). Then copies the first N stereo pairs
 of the run's dataset split to EXAMPLES/left/NNNNNN.png and EXAMPLES/right/NNNNNN.png (same
@@ -25,7 +25,6 @@ import math
 import os
 import shlex
 import shutil
-import sys
 import time
 from typing import Callable
 
@@ -46,15 +45,16 @@ MAX_SHIPPED_MB = 50.0          # refuse an OUT bigger than this (optimizer state
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
-flags.DEFINE_string("run", None, "run directory to ship (train.py's, e.g. runs/synthetic/ckpt_0); "
-                    "required", **_F)
+flags.DEFINE_string("checkpoint", None, "run directory to ship (train.py's, e.g. "
+                    "runs/synthetic/ckpt_0); required", **_F)
 flags.DEFINE_string("out", "checkpoints/synthetic", "where to write the shipped checkpoint "
                     "(a run directory that evaluate.py and predict.py read)", **_F)
 flags.DEFINE_string("examples", "examples", "folder for the example pairs, reference.npz and "
                     "README.md", **_F)
 flags.DEFINE_integer("num_examples", 4, "how many pairs to copy: the first N of --split", **_F)
 flags.DEFINE_string("split", "test", "dataset.json split the examples come from", **_F)
-flags.DEFINE_integer("step", None, "checkpoint step of --run to ship (default: the latest)", **_F)
+flags.DEFINE_integer("step", None, "checkpoint step of --checkpoint to ship (default: the "
+                     "latest)", **_F)
 flags.DEFINE_string("dataset_json", None, "data.dataset_json to write into the shipped config, "
                     "relative to the repository root (default: the run's, made relative to the "
                     "repository root; needed when the run's dataset lies outside it)", **_F)
@@ -350,7 +350,7 @@ log-probabilities within {LOW_MARGIN:g}, the cells float rounding elsewhere coul
 def command_line(run: str, out: str, examples: str, num: int, split: str, step: int | None,
                  dataset_json: str | None, root: str = ROOT) -> str:
   """The tool's command that ships `run` like this (paths as seen from `root`)."""
-  args = ["python", "tools/ship_checkpoint.py", "--run", shown(run, root), "--out",
+  args = ["python", "tools/ship_checkpoint.py", "--checkpoint", shown(run, root), "--out",
           shown(out, root), "--examples", shown(examples, root), "--num_examples", str(num),
           "--split", split]
   if step is not None:
@@ -385,7 +385,7 @@ def ship(run: str, out: str, examples: str, *, num_examples: int = 4, split: str
   n_params, step, config_notes, examples (file paths), reference, readme, seconds."""
   t0 = time.perf_counter()
   if os.path.abspath(out) == os.path.abspath(run):
-    raise ShipError(f"--out={out} is --run; write the shipped checkpoint elsewhere")
+    raise ShipError(f"--out={out} is --checkpoint; write the shipped checkpoint elsewhere")
   config = checkpoints.load_config(run)
   variables, step = checkpoints.restore_variables(run, step)
   shipped, notes = portable_config(config, dataset_json=dataset_json, root=root,
@@ -439,17 +439,15 @@ def _with_dataset(config, dataset_json: str):
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
-  if not FLAGS.run:
-    raise app.UsageError("--run RUN_DIR is required")
+  if not FLAGS.checkpoint:
+    raise app.UsageError("--checkpoint DIR is required (the run directory to ship)")
   if not (flags.FLAGS.is_parsed() and flags.FLAGS["verbosity"].present):
     logging.set_verbosity(logging.ERROR)          # Orbax logs every save and restore
-  try:
-    rep = ship(FLAGS.run, FLAGS.out, FLAGS.examples, num_examples=FLAGS.num_examples,
-               split=FLAGS.split, step=FLAGS.step, dataset_json=FLAGS.dataset_json,
-               overwrite=FLAGS.overwrite)
-  except ShipError as e:
-    print(f"ship_checkpoint: {e}", file=sys.stderr)
-    return 2
+  # A run that cannot be shipped raises a ShipError (a bad input): cli.run prints it as one
+  # `ship_checkpoint.py: error: ...` line and exits 2.
+  rep = ship(FLAGS.checkpoint, FLAGS.out, FLAGS.examples, num_examples=FLAGS.num_examples,
+             split=FLAGS.split, step=FLAGS.step, dataset_json=FLAGS.dataset_json,
+             overwrite=FLAGS.overwrite)
   print(f"done in {rep['seconds']:.1f} s; try it: python predict.py --checkpoint "
         f"{shown(rep['checkpoint'])} --left {shown(rep['examples'][0])} --right "
         f"{shown(rep['examples'][1])} --out out/shipped")

@@ -1,7 +1,7 @@
 """Validates an authors'-layout dataset and dumps or draws decoded samples.
 
 usage:
-  python -m sbevnet_jax.data.check DATASET_JSON [--split S] [--config configs/x.py[:arg]]
+  python -m sbevnet_jax.data.check --dataset_json PATH [--split S] [--config configs/x.py[:arg]]
       [--size WxH] [--n_classes K] [--camera f,cx,cy,tx]
       [--dump OUT.npz --dump_index I] [--picture OUT.png --picture_indices 0 1 2]
       [--allow_outside_paths]
@@ -25,18 +25,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from collections import Counter
 
 import cv2
 import numpy as np
-from absl import flags
+from absl import app, flags
 
 from sbevnet_jax import cli, config_lib, errors, geometry, validate, viz
 from sbevnet_jax.data import authors_format as af
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
+cli.DEFINE_dataset_json("dataset.json to check; required", FLAGS)
 flags.DEFINE_enum("split", None, list(af.SPLITS), "split to check (default: train and test)",
                   **_F)
 flags.DEFINE_string("config", None, "config (configs/x.py[:arg] or a run directory) for the "
@@ -48,15 +48,15 @@ flags.DEFINE_integer("n_classes", None, "label ids must be below this (default: 
                      "model.n_classes, else 25)", **_F)
 flags.DEFINE_string("camera", None, "f,cx,cy,tx when the dataset has no confs (default: the "
                     "config's camera)", **_F)
-flags.DEFINE_string("dump", None, "write sample --dump_index of the split (default train) to "
-                    "this .npz", **_F)
+flags.DEFINE_string("dump", None, "write sample --dump_index of the split (--split, or train) "
+                    "to this .npz", **_F)
 flags.DEFINE_integer("dump_index", 0, "the sample --dump writes", **_F)
 flags.DEFINE_string("picture", None, "write a picture of the samples --picture_indices of the "
-                    "split (default train) to this PNG", **_F)
+                    "split (--split, or train) to this PNG", **_F)
 flags.DEFINE_list("picture_indices", ["0"], "samples --picture draws, one row each", **_F)
 flags.DEFINE_integer("picture_height", 192, "rows of each picture tile (px)", **_F)
 flags.DEFINE_boolean("allow_outside_paths", False, "accept dataset.json paths that are "
-                     "absolute or climb out of its folder ('..'); refused by default", **_F)
+                     "absolute or climb out of its folder ('..')", **_F)
 
 
 def _spec(dataset_json: str, split: str, config, size, n_classes, camera,
@@ -190,11 +190,12 @@ def _picture_grid(config, dataset_json: str) -> tuple[dict, geometry.BEVGrid]:
 
 
 def main(argv) -> int:
-  """`python -m sbevnet_jax.data.check DATASET_JSON [flags]`: 0 = every sample valid."""
-  if len(argv) != 2:
-    print(f"expected one DATASET_JSON argument, got {argv[1:]} (see --help)", file=sys.stderr)
-    return 2
-  dataset_json = argv[1]
+  """`python -m sbevnet_jax.data.check --dataset_json PATH [flags]`: 0 = every sample valid."""
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments {argv[1:]}")
+  if not FLAGS.dataset_json:
+    raise app.UsageError("--dataset_json PATH is required")
+  dataset_json = FLAGS.dataset_json
   # A bad flag value, config or dataset.json raises an errors.UserInputError: cli.run prints
   # it as one message and exits 2.
   config = config_lib.load_config(FLAGS.config) if FLAGS.config else None

@@ -1,9 +1,11 @@
 """Exports a checkpoint's inference function as one jax.export file plus a JSON sidecar.
 
-  python -m sbevnet_jax.predict.export --checkpoint runs/synthetic/ckpt_0 --out model.jax [--batch N]
+  python -m sbevnet_jax.predict.export --checkpoint runs/synthetic/ckpt_0 [--out out/model.jax]
+      [--batch N] [--platforms cpu,cuda]
 
-model.jax holds `make_predict_fn(config)` with the checkpoint's variables baked in as
-constants, serialized with jax.export (StableHLO), lowered for every platform in --platforms.
+The file (default out/model.jax: `out/` is ignored by git) holds `make_predict_fn(config)` with
+the checkpoint's variables baked in as constants, serialized with jax.export (StableHLO),
+lowered for every platform in --platforms.
 A consumer needs only jax (and flatbuffers, which its deserializer imports):
 
   exported = jax.export.deserialize(open("model.jax", "rb").read())
@@ -22,12 +24,11 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import os
-import sys
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
-from absl import flags
+from absl import app, flags
 
 from sbevnet_jax import checkpoints, cli, errors, fileio, geometry, models, xla_flags
 from sbevnet_jax.predict import inference
@@ -62,7 +63,7 @@ def parse_platforms(text: str | Sequence[str]) -> tuple[str, ...]:
   items = [p for p in items if p]
   bad = [p for p in items if p not in PLATFORMS]
   if not items or bad or len(set(items)) != len(items):
-    raise ExportError(f"sbevnet_jax/export.py: --platforms={text!r}: need a comma list of "
+    raise ExportError(f"--platforms={text!r}: need a comma list of "
                       f"distinct platforms from {PLATFORMS}" + (f"; unknown: {bad}" if bad else ""))
   return tuple(items)
 
@@ -70,7 +71,7 @@ def parse_platforms(text: str | Sequence[str]) -> tuple[str, ...]:
 def input_specs(config, batch: int | None) -> list[jax.ShapeDtypeStruct]:
   """ShapeDtypeStructs of the five inputs; batch None = a symbolic dimension `B`."""
   if batch is not None and batch < 1:
-    raise ExportError(f"sbevnet_jax/export.py: --batch={batch}: must be >= 1 (or 0 for a "
+    raise ExportError(f"--batch={batch}: must be >= 1 (or 0 for a "
                       "symbolic batch dimension)")
   spec = models.spec_from_config(config)
   shapes = models.batch_shapes(spec, 1)
@@ -87,7 +88,7 @@ def export_predict(config, variables, *, batch: int | None = None,
   """
   missing = {"params", "batch_stats"} - set(variables)
   if missing:
-    raise ExportError(f"sbevnet_jax/export.py: variables lack {sorted(missing)}; expected "
+    raise ExportError(f"variables lack {sorted(missing)}; expected "
                       "{'params': ..., 'batch_stats': ...}")
   predict = inference.make_predict_fn(config)
   consts = jax.tree.map(jnp.asarray, {"params": variables["params"],
@@ -191,7 +192,7 @@ def export_checkpoint(checkpoint: str, out: str, *, batch: int | None = None,
                       platforms: Sequence[str] = DEFAULT_PLATFORMS) -> tuple[str, str, dict]:
   """Restores `checkpoint`, exports it and writes `out` + its sidecar: (out, json, meta)."""
   if not os.path.isdir(checkpoint):
-    raise ExportError(f"sbevnet_jax/export.py: --checkpoint={checkpoint!r} is not a directory "
+    raise ExportError(f"--checkpoint={checkpoint!r} is not a directory "
                       "(a run directory of train.py or checkpoints.save_for_inference)")
   config = checkpoints.load_config(checkpoint)
   variables, step = checkpoints.restore_variables(checkpoint, step)
@@ -217,32 +218,27 @@ FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
 flags.DEFINE_string("checkpoint", None, "run directory to export (train.py's, or one written "
                     "by checkpoints.save_for_inference); required", **_F)
-flags.DEFINE_string("out", "model.jax", "output file; the JSON sidecar goes next to it "
+flags.DEFINE_string("out", "out/model.jax", "output file; the JSON sidecar goes next to it "
                     "(model.jax -> model.json)", **_F)
 flags.DEFINE_integer("batch", 0, "batch size baked into the function; 0 = a symbolic batch "
                      "dimension (any batch size, one compile per size in the consumer)", **_F)
 flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)", **_F)
-flags.DEFINE_string("platforms", ",".join(DEFAULT_PLATFORMS), "comma list of platforms to "
-                    f"lower for, from {','.join(PLATFORMS)}; several = one file that runs on "
-                    "each", **_F)
+flags.DEFINE_list("platforms", list(DEFAULT_PLATFORMS), "platforms to lower for, from "
+                  f"{','.join(PLATFORMS)}; several = one file that runs on each", **_F)
 
 
 def main(argv) -> int:
   if len(argv) > 1:
-    print(f"sbevnet_jax/export.py: unexpected arguments {argv[1:]}", file=sys.stderr)
-    return 2
+    raise app.UsageError(f"unexpected arguments {argv[1:]}")
   f = FLAGS
-  try:
-    if not f.checkpoint:
-      raise ExportError("sbevnet_jax/export.py: --checkpoint is required (a run directory)")
-    platforms = parse_platforms(f.platforms)
-    if f.batch < 0:
-      raise ExportError(f"sbevnet_jax/export.py: --batch={f.batch}: must be >= 0 (0 = symbolic)")
-    out, json_path, meta = export_checkpoint(f.checkpoint, f.out, batch=f.batch or None,
-                                             step=f.step, platforms=platforms)
-  except (ExportError, FileNotFoundError) as e:
-    print(e, file=sys.stderr)
-    return 2
+  if not f.checkpoint:
+    raise app.UsageError("--checkpoint DIR is required (a run directory)")
+  platforms = parse_platforms(",".join(f.platforms))
+  if f.batch < 0:
+    raise ExportError(f"--batch={f.batch}: must be >= 0 (0 = symbolic)")
+  # A bad checkpoint raises an errors.UserInputError: cli.run prints it as `PROG: error: ...`.
+  out, json_path, meta = export_checkpoint(f.checkpoint, f.out, batch=f.batch or None,
+                                           step=f.step, platforms=platforms)
   ins = ", ".join(f"{i['name']} {i['shape']}" for i in meta["inputs"])
   size = os.path.getsize(out) / 1e6
   print(f"wrote {out} ({size:.1f} MB, {','.join(meta['platforms'])}, step "
