@@ -172,6 +172,21 @@ def make_smoke(c: ml_collections.ConfigDict, scale: float = 0.25) -> None:
   c.train.check_degenerate = False
 
 
+# ----------------------------------------------------------------------------- field groups
+
+# Fields that do not change what a run computes: where it lives, logging, checkpoint cadence,
+# the parallelism of the data reader, the evaluation batch. (A study's run identity leaves them
+# out, and so does a resume's comparison with the saved config.)
+NEUTRAL_FIELDS = ("workdir_root", "data.num_workers", "data.prefetch", "data.read_threads",
+                  "train.log_every", "train.log_images", "train.checkpoint_every",
+                  "train.keep_checkpoints", "eval.batch_size")
+# Optional features, switch -> (its off value, its options): while the switch is off, the
+# switch and its options change nothing (a config saved before the feature existed lacks them).
+OPTIONAL_FEATURES = {"loss.photometric_weight": (0.0, ("loss.photometric_ssim",
+                                                       "loss.photometric_automask",
+                                                       "loss.smoothness_weight"))}
+
+
 # ----------------------------------------------------------------------------- loading
 
 
