@@ -270,6 +270,46 @@ def wait(mngr: ocp.CheckpointManager, step: int | None = None) -> None:
     raise
 
 
+def make_durable(run_dir: str, step: int) -> None:
+  """fsyncs every file and folder of a committed step and the checkpoint folder, so that the
+  step survives the machine going down right after (a preempted VM powered off with unwritten
+  pages in its cache). A file system that cannot fsync a folder is skipped silently."""
+  root = step_dir(run_dir, step)
+
+  def sync(path: str, flags: int) -> None:
+    try:
+      fd = os.open(path, flags)
+    except OSError:
+      return
+    try:
+      os.fsync(fd)
+    except OSError:
+      pass
+    finally:
+      os.close(fd)
+
+  for dirpath, _, names in os.walk(root):
+    for n in names:
+      sync(os.path.join(dirpath, n), os.O_RDONLY)
+    sync(dirpath, os.O_RDONLY)
+  sync(checkpoint_dir(run_dir), os.O_RDONLY)
+
+
+def read_meta(run_dir: str, step: int) -> dict:
+  """The `meta` item of a step ({} when it has none or cannot be read)."""
+  try:
+    with quiet_orbax():
+      mngr = make_manager(run_dir, read_only=True)
+      try:
+        out = mngr.restore(int(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+      finally:
+        mngr.close()
+  except _READ_ERRORS:
+    return {}
+  meta = out["meta"]
+  return dict(meta) if isinstance(meta, Mapping) else {}
+
+
 def latest_step(run_dir: str) -> int | None:
   """The newest complete step in `run_dir/checkpoints` (None if there is none)."""
   if not os.path.isdir(checkpoint_dir(run_dir)):
