@@ -1,10 +1,11 @@
-"""Kills a training run with SIGKILL at random moments and checks it still ends bitwise equal.
+"""Kills a training run at random moments and checks it still ends bitwise equal.
 
 usage:
   python tools/kill_test.py --kills 10 [--config configs/synthetic.py:smoke] [--seed 0]
       [--overrides=--config.optim.num_epochs=6,--config.train.checkpoint_every=2]
-      [--out /tmp/kill_test] [--nosave_kill]
+      [--out /tmp/kill_test] [--nosave_kill] [--signal KILL|TERM|INT]
   python tools/kill_test.py --fake --kills 3           # the fake model (tests/fakes.py), fast
+  python tools/kill_test.py --fake --kills 3 --signal TERM --nosave_kill   # preemption
 
 Runs the training command once uninterrupted (the reference) and once under fire: each launch
 of the same command (`python train.py --config=CONFIG --workdir=DIR OVERRIDES`) is killed with
@@ -20,6 +21,11 @@ writes that step) unless --nosave_kill. The last launch runs to the end. Then it
   batch: the data order survived the kills), and every checkpoint step both runs kept holds
   the same grain iterator state;
 * nothing corrupt was left (no Orbax temporary folder, nothing moved to corrupt_checkpoints/).
+
+With `--signal TERM` (or INT) the random stops are that signal, sent to the training process
+alone (as Kubernetes and a preemptible VM send it), instead of SIGKILL to its process group;
+each stopped launch must then also exit within `STOP_LIMIT_S` seconds with status 143 (130)
+having saved the step it logged last (nothing lost).
 
 Prints a table of the kills (when, the latest committed step before and after, whether a
 half-written step was left behind) and writes OUT/kill_test.json. Exit 0 when every check
@@ -60,6 +66,8 @@ flags.DEFINE_integer("seed", 0, "seed of the kill times", **_F)
 flags.DEFINE_string("out", "/tmp/kill_test", "working folder (emptied first)", **_F)
 flags.DEFINE_boolean("save_kill", True, "make the first kill inside a checkpoint save", **_F)
 flags.DEFINE_integer("timeout", 1800, "seconds one launch may take", **_F)
+flags.DEFINE_enum("signal", "KILL", ["KILL", "TERM", "INT"], "the signal of the random stops "
+                  "(KILL: to the process group; TERM, INT: to the training process)", **_F)
 flags.DEFINE_string("worker", None, "internal: train the fake model into this run directory",
                     **_F)
 flags.DEFINE_integer("worker_epochs", 6, "internal: the fake worker's epochs (4 steps each)",
@@ -206,12 +214,26 @@ def _launch(cmd: list[str], log_path: str, env: dict) -> subprocess.Popen:
                           start_new_session=True)
 
 
-def _kill(p: subprocess.Popen) -> None:
+STOP_LIMIT_S = 30.0      # a stop signal other than SIGKILL: the run must be gone by then
+
+
+def _kill(p: subprocess.Popen, signum: int = signal.SIGKILL) -> float:
+  """Sends `signum` (SIGKILL: to the process group) and waits; returns the seconds to exit. A
+  process that outlives `STOP_LIMIT_S` after another signal is SIGKILLed."""
+  t0 = time.time()
   try:
-    os.killpg(p.pid, signal.SIGKILL)
+    if signum == signal.SIGKILL:
+      os.killpg(p.pid, signal.SIGKILL)
+    else:
+      os.kill(p.pid, signum)
   except ProcessLookupError:
     pass
-  p.wait()
+  try:
+    p.wait(timeout=None if signum == signal.SIGKILL else 3 * STOP_LIMIT_S)
+  except subprocess.TimeoutExpired:
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+  return time.time() - t0
 
 
 def _step_time(run_dir: str) -> float:
@@ -223,8 +245,10 @@ def _step_time(run_dir: str) -> float:
 
 def run_kill_test(command: Callable[[str], list[str]], out_dir: str, *, kills: int,
                   seed: int = 0, save_kill: bool = True, checkpoint_every: int = 2,
-                  timeout: float = 1800, log: Callable[[str], None] = print) -> dict:
+                  timeout: float = 1800, signum: int = signal.SIGKILL,
+                  log: Callable[[str], None] = print) -> dict:
   """The procedure of the module docstring; returns the report (also OUT/kill_test.json)."""
+  sig = signal.Signals(signum).name
   shutil.rmtree(out_dir, ignore_errors=True)
   os.makedirs(out_dir)
   ref_dir, run_dir = os.path.join(out_dir, "reference"), os.path.join(out_dir, "killed")
@@ -265,15 +289,16 @@ def run_kill_test(command: Callable[[str], list[str]], out_dir: str, *, kills: i
     delay = rng.uniform(0.0, 2.0 * remaining * dt / (kills - n + 1))
     time.sleep(delay)
     alive = p.poll() is None
-    _kill(p)
+    t_kill = time.time() - t_launch
+    exit_s = _kill(p, signum)
     n += 1
     after = step_losses(run_dir)
-    events.append({"kill": n, "how": f"SIGKILL {time.time() - t_launch:.2f} s after launch, "
+    events.append({"kill": n, "how": f"{sig} {t_kill:.2f} s after launch, "
                    f"{delay:.2f} s into training" + ("" if alive else " (it had finished)"),
                    "rc": p.returncode, "latest_before": latest,
                    "latest_after": (_steps(run_dir) or [None])[-1],
-                   "steps_logged": max(after, default=0),
-                   "half_written_step_left": bool(_tmp_dirs(run_dir))})
+                   "steps_logged": max(after, default=0), "exit_s": round(exit_s, 2),
+                   "alive": alive, "half_written_step_left": bool(_tmp_dirs(run_dir))})
     if not alive:
       break
   p = _launch(command(run_dir), os.path.join(out_dir, "killed.log"), _env())
@@ -283,18 +308,43 @@ def run_kill_test(command: Callable[[str], list[str]], out_dir: str, *, kills: i
   report = {"kills": n, "events": events, "reference_s": round(ref_s, 1),
             "total_s": round(time.time() - t0, 1), "step_s": round(dt, 4), "seed": seed}
   report.update(compare_runs(ref_dir, run_dir))
+  if signum != signal.SIGKILL:
+    report["problems"] += _stop_problems(events, signum, report["final_step"])
+    report["ok"] = not report["problems"]
   with open(os.path.join(out_dir, "kill_test.json"), "w") as f:
     json.dump(report, f, indent=1)
   for e in events:
     log(f"kill {e['kill']:2d}: {e['how']}; latest committed step {e.get('latest_before', '-')} "
-        f"-> {e['latest_after']}" + ("; a half-written step was left" if
-                                     e["half_written_step_left"] else ""))
+        f"-> {e['latest_after']}" + (f"; exit {e['rc']} after {e['exit_s']:.2f} s"
+                                     if "exit_s" in e and signum != signal.SIGKILL else "")
+        + ("; a half-written step was left" if e["half_written_step_left"] else ""))
   log(f"{n} kills; final step {report['final_step']}; {report['steps_compared']} per-step "
       f"losses and {report['grain_states_compared']} grain states compared; "
       + ("bitwise equal to the uninterrupted run" if report["ok"] else
          "PROBLEMS: " + "; ".join(report["problems"]))
       + f" ({report['total_s']:.0f} s in all)")
   return report
+
+
+def _stop_problems(events: Sequence[dict], signum: int, final_step: int | None) -> list[str]:
+  """A launch stopped by a signal other than SIGKILL must exit with 128 + its number within
+  `STOP_LIMIT_S`, having saved the last step it logged (status 0 if the signal came after the
+  last step: the run had finished)."""
+  out = []
+  for e in events:
+    if "exit_s" not in e or not e["alive"]:
+      continue
+    finished = e["rc"] == 0 and e["latest_after"] == final_step
+    if e["rc"] != 128 + signum and not finished:
+      out.append(f"stop {e['kill']}: exit status {e['rc']}, not {128 + signum}")
+    if e["exit_s"] > STOP_LIMIT_S:
+      out.append(f"stop {e['kill']}: exited {e['exit_s']:.1f} s after the signal")
+    if e["latest_after"] != e["steps_logged"]:
+      out.append(f"stop {e['kill']}: logged step {e['steps_logged']} but saved "
+                 f"{e['latest_after']}")
+    if e["half_written_step_left"]:
+      out.append(f"stop {e['kill']}: a half-written step was left")
+  return out
 
 
 def main(argv) -> int:
@@ -314,7 +364,7 @@ def main(argv) -> int:
       every = int(config_lib.load_config(FLAGS.config).train.checkpoint_every)
   report = run_kill_test(command, FLAGS.out, kills=FLAGS.kills, seed=FLAGS.seed,
                          save_kill=FLAGS.save_kill, checkpoint_every=every,
-                         timeout=FLAGS.timeout)
+                         timeout=FLAGS.timeout, signum=signal.Signals["SIG" + FLAGS.signal])
   return 0 if report["ok"] else 1
 
 
