@@ -16,34 +16,45 @@ State, step and loop; everything else lives in its own module: batches in
   the parallax control for stereo variants, `eval.parallax_control`), and the authors'
   collapse check predicts `train.collapse_samples` training samples.
 
-Start-up precedence (`restore_or_init`): resume from `workdir/checkpoints` if it holds a
-complete step; else `config.init_from` (params and batch_stats of another run directory, fresh
-optimizer); else a fresh initialisation from `config.seed`.
+Start-up (`train_once`): the run directory's training lock (`run_lock`: one run per
+directory); a resume's config compared with the saved one (`config_diff`: a change to what is
+trained is refused unless accepted); then the precedence of `restore_or_init`: resume from
+`workdir/checkpoints` if it holds a complete step; else `config.init_from` (params and
+batch_stats of another run directory, fresh optimizer); else a fresh initialisation from
+`config.seed`.
+
+Stopping (`preemption`): SIGTERM or SIGINT during the loop finishes the step in flight (or
+cuts an evaluation short), saves that step with the data position, waits until it is on disk
+and raises `preemption.Preempted` (exit status 143 / 130). A cut epoch end is marked in
+`epoch_end_pending.json` and run first by the resume.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
 import os
 import time
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from absl import logging
 import flax
 import jax
+from jax.experimental import multihost_utils
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
 import tqdm
 
-from sbevnet_jax import (checkpoints, eval_lib, geometry, losses, metrics, models, sharding,
-                         validate, viz)
+from sbevnet_jax import (checkpoints, config_diff, eval_lib, fileio, geometry, losses, metrics,
+                         models, preemption, run_lock, sharding, validate, viz)
 from sbevnet_jax.data import authors_format, pipeline
 from sbevnet_jax.metric_writer import MetricWriter
 
 COLLAPSED_FILE = "COLLAPSED.json"
+PENDING_FILE = "epoch_end_pending.json"   # a stop cut the epoch end (evaluation) of this step
 
 
 class NonFiniteError(FloatingPointError):
@@ -214,12 +225,18 @@ class Run:
   mngr: Any
   data_iter: Any = None
   last_saved: int = -1
+  stops: preemption.StopSignals | None = None   # installed around the training loop
 
   def save(self, state: TrainState, step: int) -> None:
     """Checkpoints `state` (at `step`, with the data iterator's position) unless saved."""
     if step != self.last_saved:
       save_state(self.mngr, state, _meta(self, step))
       self.last_saved = step
+
+  def interrupt_point(self) -> None:
+    """In an evaluation's per-batch callback: `EvalInterrupted` once a stop is requested."""
+    if self.stops is not None:
+      self.stops.interrupt_point()
 
 
 def setup_run(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = None,
@@ -286,6 +303,7 @@ def log_eval(run: Run, step: int, variables: Any) -> dict:
   images, n_images = [], int(c.train.get("log_images", 3))
 
   def keep(batch, preds):
+    run.interrupt_point()
     for i in np.flatnonzero(batch["valid"]):
       if len(images) < n_images:
         images.append({k: batch[k][i] for k in ("left", "ipm_rgb", "label", "mask")
@@ -329,6 +347,7 @@ def check_collapse(run: Run, step: int, variables: Any) -> None:
   hist = np.zeros((int(c.model.n_classes),), np.int64)
 
   def count(batch, preds):
+    run.interrupt_point()
     hist[:] += metrics.class_histogram(preds[0], batch["valid"], len(hist))
 
   eval_lib.evaluate_source([run.model], [variables], c, run.subset, limit=n, on_batch=count,
@@ -390,8 +409,83 @@ def _stopped_by_data(run: Run, step: int, e: authors_format.DatasetError
       "every bad one)", split=e.split, index=e.index, key=e.key, path=e.path)
 
 
+def _epoch_end(run: Run, done: int, state: TrainState) -> dict:
+  """After the last step of an epoch: the evaluation (`train.eval_every_epochs`, and always
+  after the last epoch) and the collapse check; returns the evaluation's metrics ({} if none).
+  A stop requested meanwhile (single process) raises `preemption.EvalInterrupted`."""
+  c = run.config
+  epoch, out = done // run.steps_per_epoch, {}
+  if epoch % int(c.train.eval_every_epochs) == 0 or done == run.total_steps:
+    out = log_eval(run, done, state.variables)
+    tqdm.tqdm.write(f"epoch {epoch} step {done}: {_summary(out)}")
+  if c.train.check_degenerate:
+    check_collapse(run, done, state.variables)
+  return out
+
+
+def _preempted(run: Run, state: TrainState, done: int, step_metrics: Mapping | None, *,
+               epoch_end_pending: bool) -> preemption.Preempted:
+  """A stop after step `done`: saves it (unless saved; never past a non-finite step), marks
+  its epoch end as still to do when it was cut, waits until the step is committed and on disk,
+  logs where and how to resume; returns the `Preempted` to raise."""
+  if step_metrics is not None:
+    _raise_if_nonfinite(run, done - 1, step_metrics)
+  run.save(state, done)
+  checkpoints.wait(run.mngr, done)
+  checkpoints.make_durable(run.run_dir, done)
+  if epoch_end_pending and sharding.is_main_process():
+    fileio.atomic_write_json(os.path.join(run.run_dir, PENDING_FILE), {"step": int(done)})
+  name, signum = run.stops.signal_name, run.stops.signum
+  msg = (f"{name}: saved step {done} to {checkpoints.step_dir(run.run_dir, done)} and stopped "
+         f"(exit status {preemption.exit_status(signum)}); run the same command again to "
+         f"resume from step {done} (or: python train.py --config={run.run_dir} "
+         f"--workdir={run.run_dir})")
+  logging.warning(msg)
+  return preemption.Preempted(signum, done, msg)
+
+
+def _stopped_before_training(run: Run, start: int) -> preemption.Preempted:
+  """A stop requested before the first new step: nothing to save."""
+  name, signum = run.stops.signal_name, run.stops.signum
+  latest = run.mngr.latest_step()
+  where = (f"the latest checkpoint is step {latest}, which the same command resumes from"
+           if latest is not None else "no checkpoint exists yet; the same command starts afresh")
+  msg = (f"{name}: stopped before training step {start + 1} (nothing new to save: {where}; "
+         f"exit status {preemption.exit_status(signum)})")
+  logging.warning(msg)
+  return preemption.Preempted(signum, latest, msg)
+
+
+def _take_pending_epoch_end(run: Run, start: int) -> bool:
+  """Whether a stop cut the epoch end (evaluation, collapse check) of step `start`, which
+  this run resumes from; the marker of another step is dropped."""
+  path = os.path.join(run.run_dir, PENDING_FILE)
+  if not os.path.exists(path):
+    return False
+  try:
+    with open(path) as f:
+      step = int(json.load(f)["step"])
+  except (OSError, ValueError, KeyError, TypeError):
+    step = -1
+  if step != start:
+    sharding.barrier("pending-epoch-end")        # every process has read it before it goes
+    if sharding.is_main_process():
+      os.remove(path)
+    return False
+  return True
+
+
+def _done_pending_epoch_end(run: Run) -> None:
+  sharding.barrier("pending-epoch-end-done")
+  if sharding.is_main_process():
+    with contextlib.suppress(FileNotFoundError):
+      os.remove(os.path.join(run.run_dir, PENDING_FILE))
+
+
 def train_loop(run: Run, state: TrainState, start: int, stop: int) -> tuple[TrainState, dict]:
-  """Steps [start, stop): log, checkpoint, evaluate and check for collapse on schedule."""
+  """Steps [start, stop): log, checkpoint, evaluate and check for collapse on schedule. A
+  stop signal (`run.stops`) ends it after the step in flight: that step is saved and
+  `preemption.Preempted` raised."""
   c, spe = run.config, run.steps_per_epoch
   log_every, ckpt_every = int(c.train.log_every), int(c.train.checkpoint_every)
   guard = c.train.get("transfer_guard", "disallow")
@@ -411,7 +505,8 @@ def train_loop(run: Run, state: TrainState, start: int, stop: int) -> tuple[Trai
     prev, done = step_metrics, step + 1
     history.append(step_metrics)
     bar.update(1)
-    if done % log_every == 0 or done == stop:
+    stopping = run.stops is not None and run.stops.should_stop(done)   # all processes agree
+    if done % log_every == 0 or done == stop or stopping:
       _raise_if_nonfinite(run, step, step_metrics)
       scalars = _scalar_means(history)
       scalars["train/steps_per_second"] = len(history) / max(time.time() - t_log, 1e-9)
@@ -422,13 +517,15 @@ def train_loop(run: Run, state: TrainState, start: int, stop: int) -> tuple[Trai
     if done % ckpt_every == 0:
       _raise_if_nonfinite(run, step, step_metrics)   # never save past a skipped step
       run.save(state, done)
+    if stopping:
+      bar.close()
+      raise _preempted(run, state, done, step_metrics, epoch_end_pending=done % spe == 0)
     if done % spe == 0:
-      epoch = done // spe
-      if epoch % int(c.train.eval_every_epochs) == 0 or done == run.total_steps:
-        eval_metrics = log_eval(run, done, state.variables)
-        bar.write(f"epoch {epoch} step {done}: {_summary(eval_metrics)}")
-      if c.train.check_degenerate:
-        check_collapse(run, done, state.variables)
+      try:
+        eval_metrics = _epoch_end(run, done, state) or eval_metrics
+      except preemption.EvalInterrupted:
+        bar.close()
+        raise _preempted(run, state, done, step_metrics, epoch_end_pending=True) from None
   bar.close()
   if prev is not None:
     _raise_if_nonfinite(run, stop - 1, prev)
@@ -449,10 +546,63 @@ def _close(run: Run, quiet: bool) -> None:
       logging.warning("while stopping after an error: %s: %s", type(e).__name__, e)
 
 
+@contextlib.contextmanager
+def lock_run_dir(run_dir: str):
+  """Holds `run_dir`'s training lock (`run_lock`) while the block runs; a run directory
+  another run holds raises `run_lock.WorkdirBusyError` on every process. Process 0 takes the
+  lock and tells the others."""
+  lock, err = None, None
+  if sharding.is_main_process():
+    try:
+      lock = run_lock.RunLock(run_dir).acquire()
+    except run_lock.WorkdirBusyError as e:
+      err = e
+  if jax.process_count() > 1:
+    busy = int(multihost_utils.broadcast_one_to_all(np.int32(err is not None)))
+    if busy and err is None:
+      err = run_lock.WorkdirBusyError(f"{run_dir} is in use by another training run (process "
+                                      "0 found its lock held; its message names the holder)")
+  if err is not None:
+    raise err
+  try:
+    yield lock
+  finally:
+    if lock is not None:
+      lock.release()
+
+
+def check_resume(run_dir: str, config: ml_collections.ConfigDict,
+                 accept_changes: Iterable[str] = ()) -> config_diff.ResumeCheck | None:
+  """Before resuming `run_dir`: compares `config` with the saved one (`config_diff`), logs the
+  accepted differences and records them; refuses changes to what is trained. None when there
+  is no checkpoint to resume."""
+  step = checkpoints.latest_step(run_dir)
+  if step is None:
+    return None
+  meta = checkpoints.read_meta(run_dir, step)
+  check = config_diff.check_resume(run_dir, config, step=step, accept=accept_changes,
+                                   saved_total_steps=meta.get("total_steps"))
+  for line in check.log_lines():
+    (logging.warning if check.accepted or check.unused else logging.info)(line)
+  if sharding.is_main_process():
+    check.record()
+  return check
+
+
 def train_once(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = None,
-               sources: tuple[Any, Any] | None = None,
-               stop_after_steps: int | None = None) -> dict:
-  """One seed: set up, restore or init, train to the end (or `stop_after_steps`), save."""
+               sources: tuple[Any, Any] | None = None, stop_after_steps: int | None = None,
+               accept_changes: Iterable[str] = ()) -> dict:
+  """One seed: lock the run directory, check a resume's config, set up, restore or init,
+  train to the end (or `stop_after_steps`), save."""
+  with lock_run_dir(run_dir):
+    check_resume(run_dir, config, accept_changes)
+    sharding.barrier("resume-checked")   # every process read the directory before it changes
+    return _train_locked(config, run_dir, model=model, sources=sources,
+                         stop_after_steps=stop_after_steps)
+
+
+def _train_locked(config: ml_collections.ConfigDict, run_dir: str, *, model: Any,
+                  sources: tuple[Any, Any] | None, stop_after_steps: int | None) -> dict:
   t0 = time.time()
   run = setup_run(config, run_dir, model=model, sources=sources)
   finished = False
@@ -462,6 +612,8 @@ def train_once(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = 
     state, how, meta = restore_or_init(run.mngr, run.model, config, sample, run.mesh,
                                        make_optimizer(config))
     start = int(jax.device_get(state.step))
+    if how.startswith("resumed"):
+      run.last_saved = start               # that step is on disk: never saved again
     if start != assumed:          # fell back past an unreadable step: its log records go too
       run.writer.close()
       run.writer = MetricWriter(run_dir, resume_step=start, enabled=sharding.is_main_process(),
@@ -476,14 +628,32 @@ def train_once(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = 
                  run_dir, how, data_how, start, stop, run.total_steps, run.steps_per_epoch,
                  run.mesh.size, jax.process_count())
     result_metrics = {}
-    if start < stop:
-      state, result_metrics = train_loop(run, state, start, stop)
-      run.save(state, stop)
-    if stop == run.total_steps and not result_metrics:
-      result_metrics = log_eval(run, stop, state.variables)
-    checkpoints.wait(run.mngr, stop)
+    with preemption.StopSignals(first_step=start) as run.stops:
+      if run.stops.should_stop(start):
+        raise _stopped_before_training(run, start)
+      if start and _take_pending_epoch_end(run, start):
+        logging.info("%s: the epoch end of step %d (evaluation, collapse check) was cut by a "
+                     "stop; running it now", run_dir, start)
+        try:
+          result_metrics = _epoch_end(run, start, state)
+        except preemption.EvalInterrupted:
+          raise _preempted(run, state, start, None, epoch_end_pending=True) from None
+        _done_pending_epoch_end(run)
+      if start < stop:
+        state, result_metrics = train_loop(run, state, start, stop)
+        run.save(state, stop)
+      if stop == run.total_steps and not result_metrics:
+        try:
+          result_metrics = log_eval(run, stop, state.variables)
+        except preemption.EvalInterrupted:
+          raise _preempted(run, state, stop, None, epoch_end_pending=True) from None
+      checkpoints.wait(run.mngr, stop)
+      if run.stops.requested:
+        logging.warning("%s arrived after the last step of this run (step %d, saved): it "
+                        "finished; exiting normally", run.stops.signal_name, stop)
     finished = True
   finally:
+    run.stops = None
     _close(run, quiet=not finished)
   result = dict(result_metrics, step=stop, run_dir=run_dir, wall_s=time.time() - t0, how=how)
   result["state"] = state
@@ -498,8 +668,15 @@ def _seed_dir(config: ml_collections.ConfigDict, workdir: str | None, attempt: i
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | None = None, *,
                        model: Any = None, sources: tuple[Any, Any] | None = None,
-                       stop_after_steps: int | None = None) -> dict:
+                       stop_after_steps: int | None = None,
+                       accept_changes: Iterable[str] = ()) -> dict:
   """Trains `config` into `workdir` (default `<workdir_root>/<name>/ckpt_<seed>`), resuming.
+
+  One run per run directory: a directory another training holds is refused
+  (`run_lock.WorkdirBusyError`). A resume whose config changes what is trained is refused
+  (`config_diff.ConfigChangedError`) unless `accept_changes` names every such field; more
+  epochs extend the run. SIGTERM / SIGINT save the step in flight and raise
+  `preemption.Preempted` (a SystemExit with status 143 / 130); the same call resumes from it.
 
   With `train.restart_on_collapse`, a run whose collapse check fires is abandoned (its
   directory keeps COLLAPSED.json) and training restarts from scratch with seed + 1, in the
@@ -519,7 +696,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | None = 
     else:
       try:
         return train_once(config, run_dir, model=model, sources=sources,
-                          stop_after_steps=stop_after_steps)
+                          stop_after_steps=stop_after_steps, accept_changes=accept_changes)
       except TrainingCollapsed as e:
         if not config.train.restart_on_collapse or attempt == restarts:
           raise
