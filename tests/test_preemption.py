@@ -425,9 +425,10 @@ def test_two_processes_stop_at_the_same_step_when_one_gets_a_signal(tmp_path, se
   assert saved[0] == saved[1] == checkpoints.latest_step(run_dir), saved
   assert 3 < saved[0] < 24
   assert f"{sig.name} received: finishing" in out[1] and " received: " not in out[0]
-  if service:                  # JAX's C++ handler took it and the service told the other host
-    assert "SIGTERM caught" in out[1] and "Reached preemption sync point" in out[0]
+  if not service:
     return
+  # JAX's C++ handler took it and the service told the other host; the same command resumes
+  assert "SIGTERM caught" in out[1] and "Reached preemption sync point" in out[0]
   logs, port = [str(tmp_path / f"p{i}_again.log") for i in range(2)], _free_port()
   procs = [launch(i, logs[i], port) for i in range(2)]   # the same command on both hosts
   assert [p.wait(timeout=240) for p in procs] == [0, 0], open(logs[0]).read()[-3000:]
