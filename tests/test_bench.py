@@ -336,6 +336,7 @@ def test_datagen_and_pipeline_benchmarks_write_their_records(tmp_path, capsys):
   assert run_tool(bench_pipeline) == 2                   # no DATASET_JSON
 
 
+@pytest.mark.slow
 def test_speed_compares_the_bf16_forward_with_float32_stage_by_stage():
   """What `speed.py --parity` (and so bench/gpu.sh) reports as the bf16 forward's error."""
   c = fakes.tiny_run_config()
@@ -352,6 +353,7 @@ def test_speed_compares_the_bf16_forward_with_float32_stage_by_stage():
   assert all(0 < st["rel"] < 1 for st in rec["stages"].values())   # bf16: percent-level
 
 
+@pytest.mark.slow
 def test_stage_times_times_every_stage_and_the_whole_forward(smoke_config, tmp_path):
   out = tmp_path / "stages.json"
   with fakes.fast_compile():
@@ -369,6 +371,7 @@ def test_stage_times_times_every_stage_and_the_whole_forward(smoke_config, tmp_p
   assert parts == pytest.approx(rows[stage_times.WHOLE]["gflop"], rel=0.25)
 
 
+@pytest.mark.slow
 def test_stage_times_train_mode_times_forward_and_backward_and_the_train_step(smoke_config):
   model = models.build_model(smoke_config)
   spec = model.spec
@@ -389,6 +392,7 @@ def test_stage_times_train_mode_times_forward_and_backward_and_the_train_step(sm
   assert parts == pytest.approx(rows[stage_times.WHOLE_TRAIN]["gflop"], rel=0.25)
 
 
+@pytest.mark.slow
 def test_profile_ops_attributes_instructions_to_stages(smoke_config, tmp_path):
   with fakes.fast_compile():
     fn, compiled = profile_ops.build(smoke_config, "forward", 1)
@@ -410,6 +414,7 @@ def test_profile_ops_attributes_instructions_to_stages(smoke_config, tmp_path):
   assert rec["commit"] and rec["cpu"] and DATE.match(rec["date"])
 
 
+@pytest.mark.slow
 def test_bf16_forms_times_every_form_and_their_errors(tmp_path, capsys):
   """bench/bf16_forms.py in-process on a tiny shape: every form is timed and compared with the
   float32 convolution (float32 within float32 rounding, the bf16 forms within bf16's, and not

@@ -132,6 +132,7 @@ def tiny(tmp_path_factory):
                          workers=0, progress=False)
 
 
+@pytest.mark.slow
 def test_workers_give_the_same_batches(tiny):
   src = af.AuthorsDataset(tiny, "train", af.ReaderSpec(64, 48, 16))
   kw = dict(global_batch=2, seed=0, num_steps=4, process_index=0, process_count=1)

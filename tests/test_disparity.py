@@ -100,6 +100,7 @@ def test_batch_without_disparity_is_refused_at_trace_time():
     jax.eval_shape(loss, v, b)
 
 
+@pytest.mark.slow
 def test_a_few_train_steps_reduce_the_disparity_loss():
   c = tiny_config(1.0, "stereo")
   m = models.build_model(c)

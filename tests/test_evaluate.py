@@ -124,6 +124,7 @@ def test_members_with_another_grid_are_refused(setup):
     eval_runs.evaluate_run_dirs([dirs[0], bad], out_dir=str(root / "bad"), progress=False)
 
 
+@pytest.mark.slow
 def test_two_devices_give_the_one_device_counts(setup, cli_run, tmp_path):
   """evaluate.py shards each batch over every local device (2 forced host devices here) and
   counts exactly what one device counts (the last batch of the 3-sample split is padded)."""

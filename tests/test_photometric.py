@@ -119,6 +119,7 @@ def test_true_disparity_of_a_rendered_pair_beats_shifts_of_one_pixel():
   assert s0 < lo and s0 < hi, (lo, s0, hi)
 
 
+@pytest.mark.slow
 def test_photometric_weight_adds_the_head_and_trains_without_disparity_in_the_batch():
   c = _config()
   m = models.build_model(c)
@@ -140,6 +141,23 @@ def test_photometric_weight_adds_the_head_and_trains_without_disparity_in_the_ba
   assert all(h["finite"] == 1 and np.isfinite(h["photo"]) for h in hist)
   assert "disp_l1" not in hist[0] and 0 < hist[0]["photo_frac"] <= 1
   assert hist[1]["photo"] != hist[0]["photo"]                  # the disparity head moved
+
+
+def test_the_train_step_traces_without_disparity_in_the_batch():
+  """The whole train step (forward, the photometric loss, gradients, Adam) traced, not
+  compiled, on a batch without `disparity`: nothing in it reads the label."""
+  import functools
+  from sbevnet_jax import train_lib
+  c = _config()
+  m = models.build_model(c)
+  v = models.variable_shapes(m)
+  batch = fakes.rendered_batch(c, 2)
+  del batch["disparity"]
+  tx = train_lib.make_optimizer(c)
+  state = jax.eval_shape(lambda v: train_lib.create_train_state(v, tx, jax.random.key(0)), v)
+  _, metrics = jax.eval_shape(functools.partial(train_lib.train_step, model=m, config=c),
+                              state, batch)
+  assert {"photo", "photo_smooth", "photo_frac"} <= set(metrics) and "disp_l1" not in metrics
 
 
 def optax_norm(tree):

@@ -3,9 +3,10 @@
   python tools/readme_tables.py            # rewrite the result tables in place
   python tools/readme_tables.py --check    # exit 1 (naming the sections) if any differs
 
-Each section below (a file and a heading) holds one markdown table that is a column
-selection of `results/synthetic/<study>/table.md` (rows of a study that no seed has reached
-are left out), followed by the study's wall-time line. Nothing else in the files is touched.
+Each section below (a file and a heading) holds one markdown table that is a selection of the
+columns and rows of `results/synthetic/<study>/table.md` (rows of a study that no seed has
+reached are left out), optionally followed by the study's wall-time line. Nothing else in the
+files is touched.
 """
 from __future__ import annotations
 
@@ -16,17 +17,14 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# file (from the repository root) -> its sections: (heading prefix, study, the table.md
-# columns it shows, None = all)
+# file (from the repository root) -> its sections: (heading prefix, study, the table.md columns
+# it shows (None = all), the rows it shows (None = all), whether the wall-time line follows)
+HEADLINE_ROWS = lambda name: "ensemble" not in name or name == "full ensemble"
 FILES = {
     "README.md": (
-        ("### The paper's ablation", "ablation", tuple(range(12))),
-        ("### Does the stereo branch use parallax?", "parallax", tuple(range(9))),
-        ("### The disparity probe", "probe", None),
-        ("### Data amount", "data_amount", tuple(range(9)) + (10,)),
-        ("## Beyond the paper: exact geometry", "geometry", tuple(range(9)))),
+        ("## Results", "ablation", (0, 1, 2, 3, 4, 5, 6, 7, 8, 10), HEADLINE_ROWS, False),),
     "docs/geometry.md": (
-        ("## What the correction is worth", "geometry", (0, 1, 2, 5, 8)),),
+        ("## What the correction is worth", "geometry", (0, 1, 2, 5, 8), None, True),),
 }
 WALL = re.compile(r"^(\d+ runs, |Probe wall times: )")
 
@@ -35,8 +33,10 @@ def _cells(line: str) -> list[str]:
   return [c.strip() for c in line.strip().strip("|").split("|")]
 
 
-def study_block(results_dir: str, study: str, columns) -> list[str]:
-  """The README's lines for one study: the selected table, a blank line, the wall line."""
+def study_block(results_dir: str, study: str, columns, rows=None, wall_line: bool = True
+                ) -> list[str]:
+  """A file's lines for one study: the selected columns of the rows `rows` keeps (by name) of
+  its table, then (`wall_line`) a blank line and the wall-time line."""
   path = os.path.join(results_dir, study, "table.md")
   if not os.path.exists(path):
     raise SystemExit(f"readme_tables: {path} does not exist (run reproduce.py --study={study})")
@@ -48,9 +48,11 @@ def study_block(results_dir: str, study: str, columns) -> list[str]:
     cells = _cells(ln)
     if i >= 2 and len(cells) > 1 and cells[1] == "0":        # a row no seed has reached
       continue
+    if i >= 2 and rows is not None and not rows(cells[0]):
+      continue
     keep = cells if columns is None else [cells[c] for c in columns if c < len(cells)]
     out.append("|" + "---|" * len(keep) if i == 1 else "| " + " | ".join(keep) + " |")
-  return out + ([""] + wall[:1] if wall else [])
+  return out + ([""] + wall[:1] if wall and wall_line else [])
 
 
 def rewrite(text: str, results_dir: str, sections, name: str = "README.md"
@@ -59,7 +61,7 @@ def rewrite(text: str, results_dir: str, sections, name: str = "README.md"
   sections changed."""
   lines = text.split("\n")
   changed = []
-  for heading, study, columns in sections:
+  for heading, study, columns, rows, wall_line in sections:
     start = next((i for i, ln in enumerate(lines) if ln.startswith(heading)), None)
     if start is None:
       raise SystemExit(f"readme_tables: {name} has no section starting {heading!r}")
@@ -74,9 +76,9 @@ def rewrite(text: str, results_dir: str, sections, name: str = "README.md"
     j = last + 1                           # the wall line, if one follows after a blank line
     while j < end and not lines[j].strip():
       j += 1
-    if j < end and WALL.match(lines[j]):
+    if j < end and WALL.match(lines[j]) and wall_line:
       last = j
-    new = study_block(results_dir, study, columns)
+    new = study_block(results_dir, study, columns, rows, wall_line)
     if lines[first:last + 1] != new:
       changed.append(heading)
       lines[first:last + 1] = new
