@@ -14,10 +14,13 @@ from typing import Any, Mapping
 
 import ml_collections
 
-# Fields that do not change what a run computes (logging, I/O, parallelism of the reader).
-NEUTRAL = ("seed", "workdir_root", "data.num_workers", "data.prefetch", "data.read_threads",
-           "train.log_every", "train.log_images", "train.checkpoint_every",
-           "train.keep_checkpoints", "eval.batch_size")
+from sbevnet_jax import config_lib
+
+# Fields that do not change what a run computes (logging, I/O, parallelism of the reader),
+# and the seed, which a run directory's name carries instead.
+NEUTRAL = ("seed",) + config_lib.NEUTRAL_FIELDS
+OPTIONAL = config_lib.OPTIONAL_FEATURES
+
 
 def apply_overrides(config: ml_collections.ConfigDict,
                     overrides: Mapping[str, Any]) -> ml_collections.ConfigDict:
@@ -41,13 +44,6 @@ def _drop(d: dict, path: str) -> None:
   for p in parents:
     d = d.get(p, {})
   d.pop(leaf, None)
-
-
-# Optional features: while the switch has its off value, the switch and its options change
-# nothing and are left out of the hash (so a new optional feature renames no existing run).
-OPTIONAL = {"loss.photometric_weight": (0.0, ("loss.photometric_ssim",
-                                               "loss.photometric_automask",
-                                               "loss.smoothness_weight"))}
 
 
 def _get_path(d: dict, path: str, default=None):
