@@ -8,8 +8,9 @@ usage:
   python predict.py --checkpoint DIR --left L.png --right R.png --calib calib/000000.txt
 
 The camera is the checkpoint's unless --camera (f,cx,cy,tx in the given images' pixels) or
---calib (KITTI P2/P3) is given. Writes per frame NAME_ids.png (class ids, the authors'
-orientation), NAME_layout.png (colourised top view + legend), NAME_panel.png, and for a folder
+--calib (KITTI P2/P3) is given. Writes per frame NAME_ids.png (the class ids, one pixel per
+cell in the top view of NAME_layout.png; a paletted PNG, so it shows the layout's colours),
+NAME_layout.png (colourised top view + legend), NAME_panel.png, and for a folder
 sequence.gif. See docs/predict.md; the runner is sbevnet_jax/predict/runner.py.
 """
 from sbevnet_jax import host_malloc

@@ -1,17 +1,21 @@
 """Every picture the project draws: one palette, one top view, legends, BEV pictures, panels.
 
-Evaluation panels (`panel`: eval_lib, training's logged images), prediction pictures
-(`predict_panel`, `layout_with_legend`: predict.py), the dataset check's panels
-(`data/check.py`) and the distance curves are drawn here, from the same pieces: `colorize`
-and `top_view` for the orientation, `PALETTE` / `palette_for` for the colours, `bev_picture`
-for the metre scale and the ego vehicle, `dim_outside` for the visibility mask or field of
-view, `legend` for the class names (every id that appears, named or not).
+Evaluation panels (`panel`: eval_runs, training's logged images), prediction pictures
+(`predict_panel`, `layout_with_legend`, the ids PNG `save_label_png`: predict.py), the dataset
+check's panels (`data/check.py`) and the distance curves are drawn here, from the same pieces:
+`colorize` and `top_view` for the orientation, `PALETTE` / `palette_for` for the colours,
+`bev_picture` for the metre scale and the ego vehicle, `dim_outside` for the visibility mask
+or field of view, `titled` / `titled_row` for the tile titles, `legend` for the class names
+(every id that appears, named or not) and for the marks a picture draws besides the classes
+(`MARK_*`, `mark_outside`: dimmed cells, the BEV grid's border on an image, the grey band, the
+ego vehicle, error colours), so that every picture says what it shows.
 
 Orientation. Network BEV arrays are [Y, X] (rows lateral, row 0 = ymin = far left; columns
 depth, column 0 = xmin = nearest; see `geometry.py`). Every picture made here is a *top view*:
 far at the top, left on the left, i.e. network cell (Y, X) lands at picture row n-1-X, picture
-column Y (`top_view`). The authors' stored PNGs are the plain transpose, file[X, Y]
-(`to_authors_png`).
+column Y (`top_view`; `from_top_view` undoes it). The authors' stored PNGs are the plain
+transpose, file[X, Y] (`to_authors_png`); predict.py's ids PNG is the top view itself, paletted
+(`save_label_png`, `read_label_png`).
 
 Palette. `PALETTE` is uint8 [256, 3], indexed by raw label id, laid out for the CARLA ids that
 the CARLA and synthetic configs use (`CARLA_CLASS_IDS` = `config_lib.CARLA_CLASSES`):
@@ -94,6 +98,15 @@ def top_view(bev: np.ndarray) -> np.ndarray:
   return np.swapaxes(bev, 0, 1)[::-1]
 
 
+def from_top_view(picture: np.ndarray) -> np.ndarray:
+  """Top-view picture array [n-1-X, Y, ...] -> network-order BEV array [Y, X, ...] (the inverse
+  of `top_view`)."""
+  picture = np.asarray(picture)
+  if picture.ndim < 2:
+    raise ValueError(f"from_top_view: expected a picture [rows, cols, ...], got {picture.shape}")
+  return np.swapaxes(picture[::-1], 0, 1)
+
+
 def to_authors_png(label: np.ndarray) -> np.ndarray:
   """Network-order label [Y, X] -> the authors' stored orientation [X, Y] (rows = depth), uint8."""
   label = np.asarray(label)
@@ -131,17 +144,36 @@ def error_map(label: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> np.ndarr
                      "must have one shape [Y, X]")
   out = np.zeros(label.shape + (3,), np.uint8)
   out[mask & (label == pred)] = (255, 255, 255)
-  out[mask & (label != pred)] = (220, 30, 30)
+  out[mask & (label != pred)] = WRONG_COLOUR
   return top_view(out)
 
 
 # ----------------------------------------------------------------------------- drawing helpers
 
-TITLE_H = 18                         # title strip above each panel tile (px)
+TITLE_H = 18                         # title strip above each panel tile, one line (px)
+TITLE_LINE_H = 14                    # each further title line (px)
+TITLE_FONT = 12
 DIM = 0.45                           # brightness of cells outside the mask / field of view
-OUTLINE_COLOUR = (255, 220, 0)       # mask / field-of-view border, BEV grid border in images
+OUTLINE_COLOUR = (255, 220, 0)       # edge of the mask / field of view in BEV pictures
+GRID_BORDER_COLOUR = (0, 220, 255)   # the BEV grid's border on the ground, drawn on an image
 OUTSIDE_GRID_COLOUR = (205, 205, 205)  # between the camera and the grid's near edge
 EGO_COLOUR = (255, 255, 255)
+WRONG_COLOUR = (220, 30, 30)         # error maps: wrong inside the mask (right: white)
+IPM_TITLE = "IPM (left image projected onto the ground)"
+
+# The marks a legend names besides the classes (`legend(..., marks=...)`): (kind, text, colour)
+# with kind "dim" (a cell dimmed outside a region, its edge in OUTLINE_COLOUR), "line" (a line
+# of `colour`), "colour" (a cell of `colour`) or "ego" (the ego-vehicle triangle).
+MARK_GRID_BORDER = ("line", "left image: the BEV grid's border on the ground", GRID_BORDER_COLOUR)
+MARK_NEAR_BAND = ("colour", "nearer than the BEV grid", OUTSIDE_GRID_COLOUR)
+MARK_EGO = ("ego", "the camera (ego vehicle)", None)
+MARK_WRONG = ("colour", "errors: wrong", WRONG_COLOUR)
+MARK_RIGHT = ("colour", "errors: right", (255, 255, 255))
+
+
+def mark_outside(region: str) -> tuple:
+  """The legend mark of the cells dimmed outside `region` ('the field of view', 'the mask')."""
+  return ("dim", f"dimmed: outside {region} (its edge in yellow)", None)
 
 
 def _font(size: int):
@@ -269,16 +301,86 @@ def legend_entries(class_ids: Mapping[str, int], ids=()) -> list[tuple[str, int]
   return [(names.get(i, f"id {i}"), i) for i in sorted(every)]
 
 
+def _text_width(text: str, font) -> float:
+  return ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength(text, font=font)
+
+
+def wrap_text(text: str, width: float, font) -> list[str]:
+  """`text` broken at spaces into lines no wider than `width` px (a longer word keeps its own
+  line)."""
+  lines, cur = [], ""
+  for word in text.split():
+    cand = f"{cur} {word}".strip()
+    if cur and _text_width(cand, font) > width:
+      lines.append(cur)
+      cur = word
+    else:
+      cur = cand
+  return lines + ([cur] if cur else [])
+
+
+MARKS_WIDTH = 200                    # px of the marks under a legend's classes
+
+
+def _mark_swatch(draw, kind: str, colour, x: int, y: int, s: int) -> None:
+  box = [x, y, x + s, y + s]
+  if kind == "dim":                       # a road cell, bright inside and dimmed outside
+    road = NAMED_COLOURS["road"]
+    draw.rectangle(box, fill=tuple(int(v * DIM) for v in road))
+    draw.rectangle([x, y, x + s // 2, y + s], fill=road)
+    draw.line([(x + s // 2, y), (x + s // 2, y + s)], fill=OUTLINE_COLOUR, width=1)
+    draw.rectangle(box, outline=(0, 0, 0))
+  elif kind == "line":
+    draw.line([(x, y + s // 2), (x + s, y + s // 2)], fill=tuple(colour), width=2)
+  elif kind == "ego":
+    draw.rectangle(box, fill=OUTSIDE_GRID_COLOUR)
+    draw.polygon([(x + s / 2, y + 1), (x + 2, y + s - 1), (x + s - 2, y + s - 1)],
+                 fill=EGO_COLOUR, outline=(0, 0, 0))
+  else:
+    draw.rectangle(box, fill=tuple(colour), outline=(0, 0, 0))
+
+
+def _marks_picture(marks: Sequence[tuple], width: int, swatch: int,
+                   separator: bool = True) -> np.ndarray:
+  """The rows naming each mark (kind, text, colour), under a line that separates them from the
+  classes above (`separator`); texts wrap to `width`."""
+  font = _font(swatch - 2)
+  line_h = swatch + 1
+  rows = [(m, wrap_text(m[1], width - swatch - 14, font)) for m in marks]
+  h = 8 + sum(max(swatch, line_h * len(t)) + 6 for _, t in rows)
+  img = Image.new("RGB", (width, h), (255, 255, 255))
+  draw = ImageDraw.Draw(img)
+  if separator:
+    draw.line([(4, 3), (width - 4, 3)], fill=(170, 170, 170))
+  y = 8
+  for (kind, _, colour), text in rows:
+    _mark_swatch(draw, kind, colour, 4, y, swatch)
+    for i, line in enumerate(text):
+      draw.text((10 + swatch, y + i * line_h), line, fill=(0, 0, 0), font=font)
+    y += max(swatch, line_h * len(text)) + 6
+  return np.asarray(img)
+
+
 def legend(class_ids: Mapping[str, int], palette: np.ndarray | None = None, *, ids=(),
-           height: int | None = None, swatch: int = 14) -> np.ndarray:
+           height: int | None = None, swatch: int = 14, marks: Sequence[tuple] = ()
+           ) -> np.ndarray:
   """RGB uint8 picture listing each class with its swatch (`legend_entries`: the named
-  classes and every id of `ids`), one per row; a second column when `height` is too small."""
+  classes and every id of `ids`), one per row (a second column when `height` is too small),
+  then every mark of `marks` (`MARK_*`, `mark_outside`: what the picture draws besides the
+  classes) with its swatch and text: below the classes, or beside them when `height` leaves
+  no room below."""
   pal = PALETTE if palette is None else np.asarray(palette, np.uint8)
   entries = legend_entries(class_ids, ids)
   row_h, col_w = swatch + 6, 132
-  per_col = len(entries) if height is None else max(1, (height - 6) // row_h)
+  key = _marks_picture(marks, MARKS_WIDTH, swatch) if marks else None
+  beside = (key is not None and height is not None
+            and row_h * len(entries) + 6 + key.shape[0] > height)   # no room below the classes
+  room = height if key is None or beside or height is None else height - key.shape[0]
+  if beside:
+    key = _marks_picture(marks, MARKS_WIDTH, swatch, separator=False)
+  per_col = len(entries) if room is None else max(1, (room - 6) // row_h)
   n_cols = -(-len(entries) // per_col)
-  h = max(height or 0, row_h * min(per_col, len(entries)) + 6)
+  h = max(room or 0, row_h * min(per_col, len(entries)) + 6)
   img = Image.new("RGB", (col_w * n_cols, h), (255, 255, 255))
   draw, font = ImageDraw.Draw(img), _font(swatch - 2)
   for i, (name, cid) in enumerate(entries):
@@ -287,20 +389,46 @@ def legend(class_ids: Mapping[str, int], palette: np.ndarray | None = None, *, i
                    fill=tuple(int(v) for v in pal[min(int(cid), len(pal) - 1)]), outline=(0, 0, 0))
     draw.text((x + 6 + swatch, y), name if name == f"id {cid}" else f"{name} ({cid})",
               fill=(0, 0, 0), font=font)
-  return np.asarray(img)
+  out = np.asarray(img)
+  if key is None:
+    return out
+  return hstack([out, key], gap=4) if beside else vstack([out, key], gap=0)
 
 
-def titled(picture: np.ndarray, title: str, height: int) -> np.ndarray:
-  """Resizes (nearest) a picture to `height` rows (unless it has them) and puts a title strip
-  of TITLE_H rows above it."""
+def title_lines(title: str, width: int) -> list[str]:
+  """The lines of a tile's title wrapped to the tile's width."""
+  return wrap_text(title, width - 4, _font(TITLE_FONT)) or [""]
+
+
+def _fit_width(picture: np.ndarray, height: int) -> int:
+  h, w = np.shape(picture)[:2]
+  return max(1, round(w * height / h))
+
+
+def titled(picture: np.ndarray, title: str, height: int, *, lines: int | None = None
+           ) -> np.ndarray:
+  """Resizes (nearest) a picture to `height` rows (unless it has them) and puts its title above
+  it, wrapped to the picture's width, in a strip of TITLE_H rows for one line and TITLE_LINE_H
+  more for each further line (`lines`: at least that many, to match a row of tiles)."""
   img = Image.fromarray(np.asarray(picture, np.uint8))
-  w = max(1, round(img.width * height / img.height))
+  w = _fit_width(picture, height)
   if img.size != (w, height):
     img = img.resize((w, height), Image.NEAREST)
-  out = Image.new("RGB", (w, height + TITLE_H), (255, 255, 255))
-  out.paste(img, (0, TITLE_H))
-  ImageDraw.Draw(out).text((2, 2), title, fill=(0, 0, 0), font=_font(12))
+  text = title_lines(title, w)
+  strip = TITLE_H + (max(len(text), lines or 1) - 1) * TITLE_LINE_H
+  out = Image.new("RGB", (w, height + strip), (255, 255, 255))
+  out.paste(img, (0, strip))
+  draw, font = ImageDraw.Draw(out), _font(TITLE_FONT)
+  for i, line in enumerate(text):
+    draw.text((2, 2 + i * TITLE_LINE_H), line, fill=(0, 0, 0), font=font)
   return np.asarray(out)
+
+
+def titled_row(tiles: Sequence[tuple[np.ndarray, str]], height: int) -> list[np.ndarray]:
+  """(picture, title) pairs as `titled` tiles of one row: every title strip as high as the one
+  with the most lines, so the pictures line up."""
+  n = max(len(title_lines(t, _fit_width(p, height))) for p, t in tiles)
+  return [titled(p, t, height, lines=n) for p, t in tiles]
 
 
 def hstack(pictures: Sequence[np.ndarray], gap: int = 4) -> np.ndarray:
@@ -332,26 +460,35 @@ def same_size(pictures: Sequence[np.ndarray]) -> list[np.ndarray]:
   return out
 
 
-def image_with_lines(image_u8: np.ndarray, lines, height: int) -> np.ndarray:
+def image_with_lines(image_u8: np.ndarray, lines, height: int,
+                     colour: tuple = GRID_BORDER_COLOUR) -> np.ndarray:
   """An RGB image resized (bilinear) to `height` rows with polylines [[(u, v), ...], ...]
-  (pixels of the given image) drawn on it in OUTLINE_COLOUR."""
+  (pixels of the given image) drawn on it in `colour`."""
   img = Image.fromarray(np.asarray(image_u8, np.uint8))
   s = height / img.height
   img = img.resize((max(1, round(img.width * s)), height), Image.BILINEAR)
   draw = ImageDraw.Draw(img)
   for line in lines:
-    draw.line([(u * s, v * s) for u, v in line], fill=OUTLINE_COLOUR, width=2)
+    draw.line([(u * s, v * s) for u, v in line], fill=tuple(colour), width=2)
   return np.asarray(img)
 
 
 # ----------------------------------------------------------------------------- the pictures
 
 
+def _left_title(title: str) -> str:
+  return f"left image ({title})" if title else "left image"
+
+
+def _bev_marks(grid: geometry.BEVGrid | None) -> list[tuple]:
+  return [MARK_NEAR_BAND, MARK_EGO] if grid is not None else []
+
+
 def panel(left: np.ndarray, ipm_rgb: np.ndarray | None, label: np.ndarray, pred: np.ndarray,
           mask: np.ndarray, class_ids: Mapping[str, int], palette: np.ndarray | None = None, *,
           grid: geometry.BEVGrid | None = None, height: int = 192, title: str = "") -> np.ndarray:
-  """One evaluated sample side by side: left image, IPM image, ground truth, prediction,
-  errors, legend.
+  """One evaluated sample side by side: left image, IPM (the left image projected onto the
+  ground), ground truth, prediction, errors, legend.
 
   Args:
     left: float32 [H, W, 3] ImageNet-normalised left image.
@@ -359,22 +496,25 @@ def panel(left: np.ndarray, ipm_rgb: np.ndarray | None, label: np.ndarray, pred:
     label, pred: int [N, N] ids in network order [Y, X]; mask: bool [N, N] visibility.
     class_ids: name -> id for the legend (which also lists every other id of label and pred).
     grid: the BEV grid, for the metre scale and the ego vehicle (`bev_picture`).
+    title: named in the left image's title ("left image (TITLE)").
   Returns: RGB uint8 picture; the BEV pictures are top views, ground truth and prediction
-    dimmed outside the mask with its border outlined (as predict.py's layout picture).
+    dimmed outside the mask with its edge outlined (as predict.py's layout picture); the legend
+    names the classes, the dimmed cells, the error colours and (with `grid`) the grey band
+    and the ego vehicle.
   """
   mask = np.asarray(mask, bool)
-  parts = [titled(denormalize(left), title or "left image", height)]
+  tiles = [(denormalize(left), _left_title(title))]
   if ipm_rgb is not None:
-    parts.append(titled(bev_picture(top_view(denormalize(ipm_rgb)), grid, height=height),
-                        "IPM image", height))
-  parts += [titled(bev_picture(colorize(label, palette), grid, height=height, mask=mask),
-                   "ground truth (mask)", height),
-            titled(bev_picture(colorize(pred, palette), grid, height=height, mask=mask),
-                   "prediction", height),
-            titled(bev_picture(error_map(label, pred, mask), grid, height=height),
-                   "errors in mask", height),
-            legend(class_ids, palette, ids=np.concatenate([np.ravel(label), np.ravel(pred)]),
-                   height=height + TITLE_H)]
+    tiles.append((bev_picture(top_view(denormalize(ipm_rgb)), grid, height=height), IPM_TITLE))
+  tiles += [(bev_picture(colorize(label, palette), grid, height=height, mask=mask),
+             "ground truth"),
+            (bev_picture(colorize(pred, palette), grid, height=height, mask=mask), "prediction"),
+            (bev_picture(error_map(label, pred, mask), grid, height=height),
+             "errors in the mask")]
+  parts = titled_row(tiles, height)
+  marks = [mark_outside("the mask, not scored"), MARK_WRONG, MARK_RIGHT] + _bev_marks(grid)
+  parts.append(legend(class_ids, palette, ids=np.concatenate([np.ravel(label), np.ravel(pred)]),
+                      height=parts[0].shape[0], marks=marks))
   return hstack(parts)
 
 
@@ -382,16 +522,20 @@ def predict_panel(left_u8: np.ndarray, grid_lines, ipm_rgb: np.ndarray | None,
                   label: np.ndarray, fov: np.ndarray, class_ids: Mapping[str, int],
                   palette: np.ndarray | None = None, *, grid: geometry.BEVGrid | None = None,
                   height: int = 192, title: str = "") -> np.ndarray:
-  """One predicted frame: left image (BEV grid border `grid_lines` in yellow), IPM view (when
-  the variant read one), BEV layout (dimmed outside the field of view `fov`, bool [N, N]
-  [Y, X], its border outlined), legend. uint8 RGB."""
-  parts = [titled(image_with_lines(left_u8, grid_lines, height), title or "left image", height)]
+  """One predicted frame: the left image with the BEV grid's border on the ground
+  (`grid_lines`, in GRID_BORDER_COLOUR), the IPM (the left image projected onto the ground;
+  when the variant read one), the prediction (dimmed outside the field of view `fov`, bool
+  [N, N] [Y, X], its edge outlined), and a legend naming the classes and every mark. `title`
+  is named in the left image's title. uint8 RGB."""
+  tiles = [(image_with_lines(left_u8, grid_lines, height), _left_title(title))]
   if ipm_rgb is not None:
-    parts.append(titled(bev_picture(top_view(denormalize(ipm_rgb)), grid, height=height),
-                        "IPM view", height))
-  parts += [titled(bev_picture(colorize(label, palette), grid, height=height, mask=fov),
-                   "BEV layout (field of view)", height),
-            legend(class_ids, palette, ids=label, height=height + TITLE_H)]
+    tiles.append((bev_picture(top_view(denormalize(ipm_rgb)), grid, height=height), IPM_TITLE))
+  tiles.append((bev_picture(colorize(label, palette), grid, height=height, mask=fov),
+                "prediction"))
+  parts = titled_row(tiles, height)
+  marks = (([MARK_GRID_BORDER] if grid_lines else []) + [mark_outside("the field of view")]
+           + _bev_marks(grid))
+  parts.append(legend(class_ids, palette, ids=label, height=parts[0].shape[0], marks=marks))
   return hstack(parts)
 
 
@@ -399,14 +543,41 @@ def layout_with_legend(label: np.ndarray, fov: np.ndarray, class_ids: Mapping[st
                        palette: np.ndarray | None = None, *,
                        grid: geometry.BEVGrid | None = None, height: int = 320) -> np.ndarray:
   """The colourised layout (top view, field of view outlined and dimmed outside, metre scale,
-  ego vehicle) next to its legend. uint8 RGB."""
+  ego vehicle) next to its legend, which names the dimmed cells ("outside the field of view")
+  and, with `grid`, the grey band and the ego vehicle. uint8 RGB."""
   pic = bev_picture(colorize(label, palette), grid, height=height, mask=fov)
-  return hstack([pic, legend(class_ids, palette, ids=label, height=pic.shape[0])])
+  marks = [mark_outside("the field of view")] + _bev_marks(grid)
+  return hstack([pic, legend(class_ids, palette, ids=label, height=pic.shape[0], marks=marks)])
 
 
 def save_png(path, picture: np.ndarray) -> None:
   """Writes a uint8 picture ([H, W] grey/ids or [H, W, 3] RGB) as PNG."""
   Image.fromarray(np.asarray(picture, np.uint8)).save(str(path))
+
+
+def save_label_png(path, label: np.ndarray, palette: np.ndarray | None = None) -> None:
+  """Writes a label map [Y, X] (ids 0..255) as a paletted PNG in the top-view orientation (far at
+  the top, left on the left; one pixel per cell, as `colorize`): the pixel values are the class
+  ids and the palette is `palette`, so an image viewer shows the coloured layout and
+  `read_label_png` (or `np.asarray(PIL.Image.open(path))`, the top view) gives the ids back."""
+  label = np.asarray(label)
+  if label.ndim != 2:
+    raise ValueError(f"save_label_png: expected a label map [Y, X], got shape {label.shape}")
+  if label.size and (label.min() < 0 or label.max() > 255):
+    raise ValueError(f"save_label_png: ids {label.min()}..{label.max()} do not fit in uint8")
+  top = np.ascontiguousarray(top_view(label), np.uint8)
+  img = Image.frombytes("P", (top.shape[1], top.shape[0]), top.tobytes())
+  pal = PALETTE if palette is None else np.asarray(palette, np.uint8)
+  img.putpalette(pal.reshape(-1).tolist())
+  img.save(str(path))
+
+
+def read_label_png(path) -> np.ndarray:
+  """The label map [Y, X] (uint8 ids) of a file written by `save_label_png`."""
+  with Image.open(str(path)) as img:
+    if img.mode != "P":
+      raise ValueError(f"{path}: not a paletted label PNG (mode {img.mode})")
+    return np.ascontiguousarray(from_top_view(np.asarray(img)))
 
 
 def save_gif(path: str, pictures: Sequence[np.ndarray], fps: float = 4.0) -> str:

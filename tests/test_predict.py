@@ -41,7 +41,7 @@ def frame(split, i):
           os.path.join(split, "rgb_right", f"{i:06d}.png"))
 
 
-def read_ids(path):
+def read_authors_ids(path):
   return cv2.imread(path, cv2.IMREAD_UNCHANGED).T          # authors' orientation -> [Y, X]
 
 
@@ -56,10 +56,14 @@ def test_predict_gives_the_same_prediction_as_evaluate(setup, capsys):
   printed = capsys.readouterr().out
   assert "camera (checkpoint config)" in printed and "WARNING" not in printed
   assert "1 frame in" in printed and "'precomputed': 1" in printed
-  theirs = read_ids(os.path.join(ev_out, "predictions", "000000.png"))
-  ours = read_ids(os.path.join(out, "000000_ids.png"))
+  theirs = read_authors_ids(os.path.join(ev_out, "predictions", "000000.png"))
+  ours = viz.read_label_png(os.path.join(out, "000000_ids.png"))
   assert ours.shape == (16, 16)
   np.testing.assert_array_equal(ours, theirs)
+  # the ids PNG shows the layout's colours in its orientation when opened
+  ids_png = Image.open(os.path.join(out, "000000_ids.png"))
+  palette = viz.palette_for(predictor.class_ids_of(c))
+  np.testing.assert_array_equal(np.asarray(ids_png.convert("RGB")), viz.colorize(ours, palette))
   assert len(np.unique(ours)) > 1                   # a real prediction, not a constant map
   layout = np.asarray(Image.open(os.path.join(out, "000000_layout.png")))
   panel = np.asarray(Image.open(os.path.join(out, "000000_panel.png")))
@@ -160,7 +164,7 @@ def test_user_pngs_of_another_size(setup, tmp_path, capsys):
   printed = capsys.readouterr().out
   assert "images 128x64 -> resize to 64x32" in printed and "'computed': 1" in printed
   assert "WARNING" not in printed
-  assert read_ids(str(tmp_path / "out" / "my_l_ids.png")).shape == (16, 16)
+  assert viz.read_label_png(str(tmp_path / "out" / "my_l_ids.png")).shape == (16, 16)
   shutil.rmtree(tmp_path / "out")
 
 
@@ -201,7 +205,7 @@ def test_cmd_predicts_from_the_stereo_branch_without_any_ipm(setup, capsys):
           "--out", str(root / "pred_full"))
   with_ipm = Image.open(str(root / "pred_full" / "000000_panel.png")).size
   without = Image.open(str(root / "pred_cmd" / "000000_panel.png")).size
-  assert without[0] < with_ipm[0] and without[1] == with_ipm[1]        # no IPM tile
+  assert without[0] < with_ipm[0] and without[1] <= with_ipm[1]   # no IPM tile (nor its title)
 
 
 def test_precomputed_ipm_found_next_to_authors_layout(setup, tmp_path):

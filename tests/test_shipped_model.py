@@ -17,13 +17,12 @@ import os
 import subprocess
 import sys
 
-import cv2
 import jax
 import numpy as np
 import pytest
 from PIL import Image
 
-from sbevnet_jax import checkpoints
+from sbevnet_jax import checkpoints, viz
 from sbevnet_jax.predict import predictor, runner
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -97,7 +96,7 @@ def assert_layout_written(out_dir: str, name: str, want: np.ndarray) -> None:
   assert os.path.exists(layout), f"predict.py wrote no {layout}"
   pic = np.asarray(Image.open(layout))
   assert pic.ndim == 3 and pic.shape[0] == runner.LAYOUT_HEIGHT and pic.std() > 0
-  ids = cv2.imread(os.path.join(out_dir, f"{stem}_ids.png"), cv2.IMREAD_UNCHANGED).T  # [Y, X]
+  ids = viz.read_label_png(os.path.join(out_dir, f"{stem}_ids.png"))                 # [Y, X]
   assert ids.shape == want.shape
   assert np.mean(ids == want) >= MIN_AGREEMENT
 

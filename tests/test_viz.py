@@ -1,8 +1,8 @@
-"""viz: palette, top-view orientation, authors' PNG orientation, legends, BEV pictures (metre
-scale, ego vehicle, dimming), panels, GIF."""
+"""viz: palette, top-view orientation, authors' PNG orientation, paletted label PNGs, legends
+and their marks, BEV pictures (metre scale, ego vehicle, dimming), titles, panels, GIF."""
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, ImageDraw
 
 from sbevnet_jax import config_lib as common
 from sbevnet_jax import geometry, viz
@@ -56,6 +56,27 @@ def test_authors_png_is_transpose_and_round_trips(tmp_path):
     viz.to_authors_png(np.full((2, 2), 300))
 
 
+def test_label_png_is_the_layouts_top_view_with_the_palette(tmp_path):
+  """The ids PNG: same orientation as the colourised layout, shows its colours when opened,
+  and gives the ids back."""
+  rng = np.random.default_rng(1)
+  label = rng.integers(0, 25, size=(6, 9))
+  np.testing.assert_array_equal(viz.from_top_view(viz.top_view(label)), label)
+  pal = viz.palette_for(common.KITTI_CLASSES)
+  path = tmp_path / "x_ids.png"
+  viz.save_label_png(path, label, pal)
+  img = Image.open(path)
+  assert img.mode == "P" and img.size == (6, 9)                     # W = lateral Y, H = depth X
+  np.testing.assert_array_equal(np.asarray(img), viz.top_view(label))   # pixel values: the ids
+  np.testing.assert_array_equal(np.asarray(img.convert("RGB")), viz.colorize(label, pal))
+  np.testing.assert_array_equal(viz.read_label_png(path), label)
+  with pytest.raises(ValueError, match="uint8"):
+    viz.save_label_png(path, np.full((2, 2), 300))
+  viz.save_png(tmp_path / "grey.png", viz.to_authors_png(label))
+  with pytest.raises(ValueError, match="not a paletted label PNG"):
+    viz.read_label_png(tmp_path / "grey.png")
+
+
 def test_error_map_and_panel():
   n = 8
   label = np.full((n, n), 7)
@@ -72,7 +93,7 @@ def test_error_map_and_panel():
   np.testing.assert_array_equal(viz.denormalize(left)[0, 0], [124, 116, 104])
   pic = viz.panel(left, np.zeros((n, n, 3), np.float32), label, pred, mask, common.CARLA_CLASSES,
                   grid=GRID, height=96)
-  assert pic.dtype == np.uint8 and pic.ndim == 3 and pic.shape[0] == 96 + viz.TITLE_H
+  assert pic.dtype == np.uint8 and pic.ndim == 3 and pic.shape[0] > 96 + viz.TITLE_H
   bev = viz.bev_picture(viz.colorize(label), GRID, height=96)
   assert pic.shape[1] > 32 * 96 // 16 + 4 * bev.shape[1]   # left image + 4 BEV pictures + legend
 
@@ -88,8 +109,9 @@ def test_panel_dims_outside_the_mask_in_ground_truth_and_prediction():
   dim = (road * viz.DIM).astype(np.uint8)
   # without a grid each BEV tile is the top view at 80 x 80: tiles 2 and 3 (truth, prediction)
   x0 = 80 * 32 // 16 + 4                            # after the left image and a gap
+  top = pic.shape[0] - 80                           # below the title strip
   for tile in (x0, x0 + 84):
-    far, near = pic[viz.TITLE_H + 10, tile + 40], pic[viz.TITLE_H + 70, tile + 40]
+    far, near = pic[top + 10, tile + 40], pic[top + 70, tile + 40]
     assert tuple(far) == tuple(dim) and tuple(near) == tuple(road)
 
 
@@ -153,6 +175,83 @@ def test_dim_outside_and_outline():
   out = viz.dim_outside(pic, m)
   assert tuple(out[0, 0]) == (90, 90, 90) and tuple(out[2, 2]) == (200, 200, 200)
   assert tuple(out[1, 1]) == viz.OUTLINE_COLOUR
+
+
+def test_titles_wrap_and_a_row_shares_one_strip_height():
+  tiles = viz.titled_row([(np.zeros((10, 10, 3), np.uint8), "prediction"),
+                          (np.zeros((10, 10, 3), np.uint8), viz.IPM_TITLE)], 60)
+  assert len(viz.title_lines(viz.IPM_TITLE, 60)) >= 2
+  assert tiles[0].shape == tiles[1].shape == (60 + viz.TITLE_H + (
+      len(viz.title_lines(viz.IPM_TITLE, 60)) - 1) * viz.TITLE_LINE_H, 60, 3)
+  one = viz.titled(np.zeros((10, 20, 3), np.uint8), "left image", 30)
+  assert one.shape == (30 + viz.TITLE_H, 60, 3)          # a title that fits: one line
+  assert viz.wrap_text("a b c", 1e6, viz._font(12)) == ["a b c"]
+
+
+@pytest.fixture
+def drawn(monkeypatch):
+  """The texts the pictures draw (every ImageDraw.text call), as one string."""
+  seen = []
+  original = ImageDraw.ImageDraw.text
+
+  def text(self, xy, t, *args, **kwargs):
+    seen.append(t)
+    return original(self, xy, t, *args, **kwargs)
+
+  monkeypatch.setattr(ImageDraw.ImageDraw, "text", text)
+  return lambda: " ".join(seen)
+
+
+def test_legend_names_its_marks():
+  plain = viz.legend(common.CARLA_CLASSES)
+  marked = viz.legend(common.CARLA_CLASSES, marks=[viz.mark_outside("the field of view"),
+                                                   viz.MARK_GRID_BORDER, viz.MARK_EGO])
+  assert marked.shape[0] > plain.shape[0] and marked.shape[1] >= viz.MARKS_WIDTH
+  assert "outside the field of view" in viz.mark_outside("the field of view")[1]
+  fixed = viz.legend(common.CARLA_CLASSES, height=240, marks=[viz.MARK_EGO])
+  assert fixed.shape[0] == 240
+  # the line mark is drawn in the colour of the grid border on the image
+  assert (marked == viz.GRID_BORDER_COLOUR).all(-1).any()
+
+
+def test_predict_panel_names_what_it_draws(drawn):
+  """Titles 'left image', the IPM named as a projection, 'prediction'; the grid's border on the
+  image and the dimmed cells named in the legend; no title is a bare frame name."""
+  n = 8
+  label = np.full((n, n), 7)
+  fov = np.ones((n, n), bool)
+  fov[:, :2] = False
+  left = np.full((32, 64, 3), 128, np.uint8)
+  lines = [[(0.0, 10.0), (63.0, 10.0)]]
+  pic = viz.predict_panel(left, lines, np.zeros((n, n, 3), np.float32), label, fov,
+                          common.CARLA_CLASSES, grid=GRID, height=120, title="000000")
+  text = drawn()
+  for words in ("left image (000000)", "IPM (left image projected onto the ground)",
+                "prediction", "dimmed: outside the field of view",
+                "the BEV grid's border on the ground", "the camera (ego vehicle)"):
+    assert words in text, words
+  assert "BEV layout" not in text and "IPM view" not in text
+  assert (pic == viz.GRID_BORDER_COLOUR).all(-1).sum() > 60       # the line and its legend mark
+  image_cols = pic[:, :120 * 64 // 32]
+  assert not (image_cols == viz.OUTLINE_COLOUR).all(-1).any()     # not the field of view's colour
+  no_ipm = viz.predict_panel(left, [], None, label, fov, common.CARLA_CLASSES, height=120)
+  assert no_ipm.shape[1] < pic.shape[1]
+  layout = viz.layout_with_legend(label, fov, common.CARLA_CLASSES, grid=GRID, height=200)
+  assert layout.shape[0] == 200 and "outside the field of view" in drawn()
+
+
+def test_eval_panel_titles_and_marks(drawn):
+  n = 8
+  label = np.full((n, n), 7)
+  mask = np.ones((n, n), bool)
+  mask[:, :2] = False
+  viz.panel(np.zeros((16, 32, 3), np.float32), np.zeros((n, n, 3), np.float32), label, label,
+            mask, common.CARLA_CLASSES, grid=GRID, height=120, title="sample 3")
+  text = drawn()
+  for words in ("left image (sample 3)", "IPM (left image projected onto the ground)",
+                "ground truth", "prediction", "errors in the mask", "dimmed: outside the mask",
+                "errors: wrong", "errors: right"):
+    assert words in text, words
 
 
 def test_gif_pads_frames_to_one_size(tmp_path):

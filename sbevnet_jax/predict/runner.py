@@ -7,9 +7,9 @@ checkpoint's; its setup for every input size, `predictor.make_setup`), and every
 (`check_pairs`: present, decodable, left and right of one size). Then it restores the
 checkpoint (its variables must fit the config's model) and predicts every (left, right)
 pair with one `predictor.Predictor` (one compiled function for all frames of a camera) and
-writes per frame NAME_ids.png (class ids, the authors' orientation), NAME_layout.png (top view,
-field of view, metre scale, legend), NAME_panel.png and optionally NAME_probs.npy; for several
-pairs also sequence.gif. Files are read here: `load_rgb`, the folders (`pair_folders`) and an
+writes per frame NAME_ids.png (the class ids as a paletted PNG in the top view of the layout,
+`viz.save_label_png`), NAME_layout.png (top view, field of view, metre scale, legend),
+NAME_panel.png and optionally NAME_probs.npy; for several pairs also sequence.gif. Files are read here: `load_rgb`, the folders (`pair_folders`) and an
 IPM stored next to an image of the authors' layout (`precomputed_ipm`).
 """
 from __future__ import annotations
@@ -127,7 +127,7 @@ def write_frame(pred: predictor.Prediction, out_dir: str, stem: str, class_ids, 
                 save_probs: bool = False) -> tuple[dict, np.ndarray]:
   """Writes one frame's pictures; returns (paths, panel picture)."""
   paths = frame_outputs(out_dir, stem)
-  viz.save_png(paths["ids"], viz.to_authors_png(pred.label))
+  viz.save_label_png(paths["ids"], pred.label, palette)
   viz.save_png(paths["layout"], viz.layout_with_legend(
       pred.label, pred.setup.fov, class_ids, palette, grid=pred.setup.grid, height=LAYOUT_HEIGHT))
   pic = frame_panel(pred, class_ids, palette, title=stem)
