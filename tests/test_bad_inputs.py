@@ -1,4 +1,4 @@
-"""Issue 15: every bad input is refused cleanly before work starts.
+"""Every bad input is refused cleanly before work starts.
 
 A table of crafted bad inputs (broken datasets, configs, checkpoints, cameras, calibration
 files, image pairs, weights files), each run as the real command line (`python train.py ...`,
@@ -295,7 +295,7 @@ def _cases(f):
       ("probe of a missing run dir", "sbevnet_jax.probe", ["--checkpoint", "/no/such/run"],
        ["/no/such/run", "no such run directory"]),
       # ---- cameras and calibration files
-      ("the issue's degenerate camera", "predict.py",
+      ("a degenerate camera (f = 1 px, tx = 1 um)", "predict.py",
        pred("--camera", "1,0,0,0.000001", "--camera_height", "1.5"),
        ["--camera", "disparities", "below one disparity level"]),
       ("principal point outside the images", "predict.py", pred("--camera", "22.4,500,16,0.2"),

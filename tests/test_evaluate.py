@@ -57,6 +57,7 @@ def cli_run(setup):
   return out, rep
 
 
+@pytest.mark.slow
 def test_cli_writes_table_curves_and_pictures(cli_run, capsys):
   out, _ = cli_run
   rep = json.load(open(os.path.join(out, "metrics.json")))
@@ -72,6 +73,7 @@ def test_cli_writes_table_curves_and_pictures(cli_run, capsys):
   assert len(os.listdir(os.path.join(out, "predictions"))) == 6   # raw + colour per sample
 
 
+@pytest.mark.slow
 def test_ensemble_of_two_copies_equals_the_single_model(setup, cli_run):
   c, model, variables, dirs, root = setup
   out, ens_rep = cli_run
@@ -100,6 +102,7 @@ def test_ensemble_of_two_copies_equals_the_single_model(setup, cli_run):
     np.testing.assert_array_equal(colour, viz.colorize(pred))
 
 
+@pytest.mark.slow
 def test_main_prints_table_and_throughput(setup, cli_run, capsys, monkeypatch):
   out, rep = cli_run
   seen = []

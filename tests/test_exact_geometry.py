@@ -28,6 +28,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, "..", "shared", "parity", "carla")
 
 
+@pytest.mark.slow
 def test_backbone_centres_feature_o_on_image_pixel_4o():
   """The basis of the convention: with point-symmetric kernels (and no ReLU clipping, pyramid
   pools off), d feature[o] / d image is symmetric about image index 4o, not 4o + 1.5."""
@@ -213,6 +214,7 @@ def _tiny(exact, fixed_cam=True):
   return c
 
 
+@pytest.mark.slow
 def test_flag_changes_only_the_tables():
   """Same weights, flag on/off: every stage before the warps is bitwise equal, the warped
   stereo and IPM features are what the exact / reference tables make of the same maps, and

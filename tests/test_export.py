@@ -66,6 +66,7 @@ def carla_run(tmp_path_factory):
                                variables=variables)
 
 
+@pytest.mark.slow
 def test_deserialized_function_equals_make_predict_fn(carla_run):
   with open(carla_run.out, "rb") as f:
     exported = jax.export.deserialize(f.read())
@@ -81,6 +82,7 @@ def test_deserialized_function_equals_make_predict_fn(carla_run):
       assert np.abs(got[0] - got[1]).max() > 1e-4
 
 
+@pytest.mark.slow
 def test_sidecar_describes_the_call(carla_run):
   meta, config = carla_run.meta, carla_run.config
   with open(carla_run.json) as f:
@@ -142,6 +144,7 @@ sys.meta_path.insert(0, _Block())
 """
 
 
+@pytest.mark.slow
 def test_consumer_snippet_runs_without_sbevnet_jax(carla_run, tmp_path):
   for name in ("model.jax", "model.json"):
     os.symlink(os.path.join(carla_run.run, name), tmp_path / name)
@@ -169,6 +172,7 @@ def test_consumer_snippet_runs_without_sbevnet_jax(carla_run, tmp_path):
   np.testing.assert_array_equal(out["top_view"], out["log_probs"][0].argmax(-1).T[::-1])
 
 
+@pytest.mark.slow
 def test_per_sample_cameras_are_inputs():
   """KITTI geometry (geometry.fixed_cam = False): `cam` is read per sample."""
   config = _config("kitti")
@@ -192,6 +196,7 @@ def _cli(*args, timeout=600):
                         capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_cli_fixed_batch(carla_run, tmp_path):
   out = str(tmp_path / "b2.jax")
   proc = _cli("--checkpoint", carla_run.run, "--out", out, "--batch", "2", "--platforms", "cpu")
@@ -210,6 +215,7 @@ def test_cli_fixed_batch(carla_run, tmp_path):
     exported.call(*[one[k] for k in export.INPUT_NAMES])
 
 
+@pytest.mark.slow
 def test_cli_help_and_errors(tmp_path):
   proc = _cli("--help")
   assert proc.returncode == 0, proc.stderr[-2000:]

@@ -1,4 +1,4 @@
-"""Issue 15, faults: nothing lost to a kill, a corrupt newest checkpoint, a full disk, a file
+"""Faults: nothing lost to a kill, a corrupt newest checkpoint, a full disk, a file
 that goes bad mid-epoch. The fake model of tests/fakes.py keeps each run to seconds.
 
 * SIGKILL at random moments and inside a checkpoint save (tools/kill_test.py, 3 kills): the

@@ -8,6 +8,7 @@ from sbevnet_jax import models
 from test_models import random_batch, tiny_config
 
 
+@pytest.mark.slow
 def test_predict_fn_matches_apply_and_compiles_once():
   c = tiny_config("cmd")
   m = models.build_model(c)
@@ -31,6 +32,7 @@ def test_predict_fn_rejects_wrong_sizes_before_compiling():
     predict(v, b)
 
 
+@pytest.mark.slow
 def test_cmd_and_stereo_predict_without_any_ipm_input():
   """SBEVNet-CMD at inference is its stereo head: the IPM inputs are not read."""
   for variant in ("cmd", "stereo"):

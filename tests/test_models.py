@@ -40,6 +40,7 @@ def full_model():
 
 
 # (the Pseudo-LiDAR variants have their own outputs: tests/test_pseudo_lidar.py)
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", sbevnet_module.SBEVNET_VARIANTS)
 def test_every_variant_outputs_normalised_bev_log_probs(variant):
   c = tiny_config(variant, n=20)                       # 20: not divisible by 16
@@ -57,6 +58,30 @@ def test_every_variant_outputs_normalised_bev_log_probs(variant):
   assert aux["bev_concat"].shape[-1] == head_in
 
 
+@pytest.mark.parametrize("variant", sbevnet_module.SBEVNET_VARIANTS)
+def test_every_variant_has_the_output_shapes_and_aux_of_its_branches(variant):
+  """The forward traced, not compiled (jax.eval_shape): shapes, the branches each variant
+  runs and the head's input width, for the fast tier."""
+  c = tiny_config(variant, n=20)
+  m = models.build_model(c)
+  v = models.variable_shapes(m)
+  lp, aux = jax.eval_shape(lambda v, b: m.apply(v, b, train=False), v, random_batch(c))
+  assert lp.shape == (2, 20, 20, 6)
+  assert ("bev_stereo" in aux) == (variant != "ipm_unet")
+  assert ("bev_ipm_feats" in aux) == (variant in ("stereo+feat_ipm", "full"))
+  assert "log_probs_ipm" not in aux
+  head_in = {"stereo": 16, "stereo+rgb_ipm": 19, "stereo+feat_ipm": 24, "full": 27, "cmd": 16,
+             "ipm_unet": 3}[variant]
+  assert aux["bev_concat"].shape[-1] == head_in
+  keys = m.spec.input_keys
+  assert ("ipm_m" in keys) == (variant in ("stereo+feat_ipm", "full"))
+  assert ("right" in keys) == (variant != "ipm_unet")
+  (_, train_aux), _ = jax.eval_shape(
+      lambda v, b: m.apply(v, b, train=True, mutable=["batch_stats"]), v, random_batch(c))
+  assert ("log_probs_ipm" in train_aux) == (variant == "cmd")
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", models.VARIANTS)
 def test_inference_reads_only_the_inputs_the_variant_needs(variant):
   c = tiny_config(variant)
@@ -73,6 +98,7 @@ def test_inference_reads_only_the_inputs_the_variant_needs(variant):
       m.apply(v, batch, train=True, mutable=["batch_stats"])
 
 
+@pytest.mark.slow
 def test_cmd_trains_both_heads_and_infers_with_stereo_head():
   c = tiny_config("cmd")
   m = models.build_model(c)
@@ -118,6 +144,7 @@ def test_camera_putting_bev_behind_it_is_refused():
     models.build_model(c)
 
 
+@pytest.mark.slow
 def test_per_sample_cameras_equal_fixed_camera_when_identical(full_model):
   c, m, v = full_model
   m2 = models.build_model(tiny_config("full", fixed_cam=False))
@@ -134,6 +161,7 @@ def test_per_sample_cameras_equal_fixed_camera_when_identical(full_model):
   assert np.abs(out_changed[1] - out_fixed[1]).max() > 0.1 * scale
 
 
+@pytest.mark.slow
 def test_inference_runs_the_stereo_bev_tail_only_where_the_table_reads(full_model):
   c, m, v = full_model
   s = m.spec
@@ -153,6 +181,7 @@ def test_inference_runs_the_stereo_bev_tail_only_where_the_table_reads(full_mode
   np.testing.assert_allclose(aux["bev_stereo"], dense, atol=1e-5 * scale)
 
 
+@pytest.mark.slow
 def test_inference_takes_the_sparse_tail(full_model, monkeypatch):
   """The log-probabilities-only forward computes fewer FLOPs than with the dense tail (so the
   sparse path is the one used, and jit drops the unused full map)."""
@@ -175,6 +204,7 @@ def test_inference_takes_the_sparse_tail(full_model, monkeypatch):
   assert dense - sparse > 0.5 * saved
 
 
+@pytest.mark.slow
 def test_train_mode_updates_batch_stats(full_model):
   c, m, v = full_model
   (_, _), upd = jax.jit(lambda v, b: m.apply(v, b, train=True, mutable=["batch_stats"]))(

@@ -54,6 +54,7 @@ def smoke_run(tmp_path_factory):
   return c, run_dir, root
 
 
+@pytest.mark.slow
 def test_probe_cli_on_a_smoke_checkpoint_writes_finite_scores(smoke_run, capsys):
   c, run_dir, root = smoke_run
   probe.TRACE_COUNTS.clear()
@@ -92,6 +93,7 @@ def test_help_describes_the_tool_and_every_flag(capsys):
     assert "default" in line or "required" in line, line
 
 
+@pytest.mark.slow
 def test_probe_does_not_train_the_frozen_model(smoke_run):
   c, run_dir, _ = smoke_run
   config, variables = checkpoints.restore_for_inference(run_dir)
@@ -136,6 +138,7 @@ def test_ipm_only_run_is_refused(smoke_run, tmp_path):
     probe.run_probe(run_dir, steps=1)
 
 
+@pytest.mark.slow
 def test_precise_bn_makes_eval_mode_match_the_batch_statistics(smoke_run):
   _, run_dir, _ = smoke_run
   config, variables = checkpoints.restore_for_inference(run_dir)

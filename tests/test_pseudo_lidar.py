@@ -77,6 +77,7 @@ def smoke_config(variant):
 
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", pl.PSEUDO_LIDAR_VARIANTS)
 def test_variant_trains_with_finite_decreasing_loss(variant):
   c = smoke_config(variant)
@@ -100,6 +101,7 @@ def test_variant_trains_with_finite_decreasing_loss(variant):
   np.testing.assert_allclose(hist[0]["loss"], want, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_lifting_takes_no_gradient_to_the_depth_network():
   c = smoke_config("pseudo_lidar_unet")
   c.loss.pseudo_lidar_disparity_weight = 0.0             # the BEV CE alone

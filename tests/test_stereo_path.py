@@ -336,6 +336,7 @@ def test_right_image_shift_reaches_the_bev_at_the_matching_depth_in_train_mode(e
   assert int(np.argmin(np.abs(pos_other - up_k))) != want
 
 
+@pytest.mark.slow
 def test_right_image_gets_gradient_in_the_training_forward():
   """Default initialisation, train-mode loss: d loss / d right image is nonzero (the stereo
   path is connected in the path training takes), also in exact geometry."""
