@@ -384,6 +384,7 @@ def results(fx, tmp_path_factory):
                     _env())
 
 
+@pytest.mark.slow
 def test_every_bad_input_is_refused_with_exit_2_and_no_traceback(fx, results):
   cases = _cases(fx)
   assert len(cases) >= 25 and len({n for n, *_ in cases}) == len(cases)
@@ -395,6 +396,7 @@ def test_every_bad_input_is_refused_with_exit_2_and_no_traceback(fx, results):
   assert not os.path.isdir(pred) or not any(p.endswith(".png") for p in os.listdir(pred))
 
 
+@pytest.mark.slow
 def test_verbose_adds_the_traceback(results):
   for name in ("--verbose", "--verbosity=1"):
     r = results[name]
@@ -403,6 +405,7 @@ def test_verbose_adds_the_traceback(results):
     assert "train.py: error: config: optim.batch_size=0" in r["stderr"]
 
 
+@pytest.mark.slow
 def test_a_genuine_bug_keeps_its_traceback(tmp_path):
   """cli.run catches the user-error types only: any other exception is printed as usual."""
   script = tmp_path / "buggy.py"
@@ -420,6 +423,7 @@ def test_a_genuine_bug_keeps_its_traceback(tmp_path):
   assert user.returncode == 2 and user.stderr.strip() == "buggy.py: error: bad thing"
 
 
+@pytest.mark.slow
 def test_two_devices_and_batch_3_is_one_line_with_the_batches_that_work(fx):
   env = _env()
   env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"

@@ -183,6 +183,7 @@ def _git(repo, *args):
                  check=True, capture_output=True)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 def test_git_commit_is_head_and_dirty_means_a_tracked_file_changed(tmp_path):
   repo = tmp_path / "repo"

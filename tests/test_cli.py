@@ -110,6 +110,7 @@ def test_every_tool_has_help_with_a_description_and_every_flag_documented(name, 
     assert "default" in line or "required" in line, f"{name}: --{n}: {line}"
 
 
+@pytest.mark.slow
 def test_help_runs_as_a_command():
   r = subprocess.run([sys.executable, "-m", "sbevnet_jax.parity", "--help"], cwd=ROOT,
                      capture_output=True, text=True, timeout=300)

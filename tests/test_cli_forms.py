@@ -298,6 +298,7 @@ def test_documented_command_lines_use_their_tools_flags():
   assert not bad, "\n".join(bad)
 
 
+@pytest.mark.slow
 def test_exports_default_outside_the_source_tree():
   from sbevnet_jax.predict import export
   out = export.FLAGS["out"].default

@@ -62,6 +62,7 @@ def straight(tmp_path_factory):
   return _run(tmp_path_factory.mktemp("straight") / "run")
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_moments_and_inside_a_save_ends_bitwise_equal(tmp_path):
   spec = importlib.util.spec_from_file_location("kill_test", os.path.join(ROOT, "tools",
                                                                           "kill_test.py"))
@@ -79,6 +80,7 @@ def test_sigkill_at_random_moments_and_inside_a_save_ends_bitwise_equal(tmp_path
   assert "bitwise equal to the uninterrupted run" in lines[-1]
 
 
+@pytest.mark.slow
 def test_truncated_newest_checkpoint_falls_back_to_the_previous_step(straight, tmp_path, caplog):
   part = _run(tmp_path / "run", stop_after_steps=6)
   run_dir = part["run_dir"]
@@ -96,6 +98,7 @@ def test_truncated_newest_checkpoint_falls_back_to_the_previous_step(straight, t
   assert _logged_steps(run_dir) == list(range(1, 9))     # the records of 5, 6 replaced once
 
 
+@pytest.mark.slow
 def test_no_readable_checkpoint_is_an_error_never_a_fresh_start(tmp_path):
   run_dir = _run(tmp_path / "run", stop_after_steps=2)["run_dir"]
   _truncate_step(run_dir, 2)
@@ -106,6 +109,7 @@ def test_no_readable_checkpoint_is_an_error_never_a_fresh_start(tmp_path):
   assert checkpoints.latest_step(run_dir) is None
 
 
+@pytest.mark.slow
 def test_disk_full_during_a_save_keeps_the_previous_checkpoint(straight, tmp_path, monkeypatch):
   def full(step):
     if step == 4:
@@ -140,6 +144,7 @@ class _GoesBad(fakes.FakeSource):
     return super().__getitem__(i)
 
 
+@pytest.mark.slow
 def test_bad_file_mid_epoch_stops_naming_it_and_keeps_the_last_checkpoint(straight, tmp_path):
   marker = tmp_path / "bad"
   marker.write_text("x")

@@ -79,6 +79,7 @@ def test_allocator_reads_this_process_mappings(tmp_path):
   assert host_malloc.allocator(str(tmp_path / "absent")) == "system"   # not Linux
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="LD_PRELOAD is Linux's")
 def test_an_entry_point_runs_under_tcmalloc_exactly_when_it_is_installed(tmp_path):
   """A real process through cli.run: tcmalloc when installed (re-executed once, flags kept),

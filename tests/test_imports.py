@@ -13,6 +13,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = "sbevnet_jax"
 
@@ -124,6 +126,7 @@ def test_no_cycle_hides_behind_an_import_inside_a_function():
   assert cycle is None, "import cycle through a function-level import: " + " -> ".join(cycle)
 
 
+@pytest.mark.slow
 def test_every_module_imports_as_the_first_of_the_package():
   names = sorted(package_modules())
   code = f"""

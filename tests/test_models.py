@@ -236,6 +236,7 @@ def test_cost_volume_levels_shift_right_features():
     np.testing.assert_array_equal(vol[0, d, :, :d], 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_levels,w", [(4, 9), (6, 5)])   # W < D: shifts past the edge
 def test_volume_conv_equals_conv3d_of_built_cost_volume_values_and_gradients(n_levels, w):
   k = jax.random.split(jax.random.key(11), 4)
@@ -354,6 +355,7 @@ class _BNChain(nn.Module):
     return x
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("three_d", [False, True])
 def test_pending_bn_convolution_has_the_values_and_gradients_of_the_normalised_map(three_d):
   """A convolution of a deferred BatchNorm(+ReLU) output is the convolution of its value, and

@@ -19,6 +19,7 @@ BOUNDS = {"feat_left": 1e-4, "feat_right": 1e-4, "cost_volume": 1e-4, "cost_refi
           "top_seg": 1e-3}
 
 
+@pytest.mark.slow
 def test_parity_command_passes_and_saves_top_seg(tmp_path):
   out = tmp_path / "ours.npz"
   r = subprocess.run([sys.executable, "-m", "sbevnet_jax.parity", "--fixture", FIXTURE,
@@ -34,6 +35,7 @@ def test_parity_command_passes_and_saves_top_seg(tmp_path):
   assert ours.shape == ref.shape and np.abs(ours - ref).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_parity_fails_on_a_wrong_model(tmp_path, monkeypatch):
   """The check can fail: an eps of 1e-3 in every BatchNorm moves top_seg far past 1e-3."""
   from sbevnet_jax import parity

@@ -45,6 +45,7 @@ def read_authors_ids(path):
   return cv2.imread(path, cv2.IMREAD_UNCHANGED).T          # authors' orientation -> [Y, X]
 
 
+@pytest.mark.slow
 def test_predict_gives_the_same_prediction_as_evaluate(setup, capsys):
   c, variables, run_dir, root, split = setup
   ev_out = str(root / "eval")
@@ -77,6 +78,7 @@ def test_predict_gives_the_same_prediction_as_evaluate(setup, capsys):
   assert layout.shape[0] == runner.LAYOUT_HEIGHT
 
 
+@pytest.mark.slow
 def test_folder_of_three_frames_writes_three_panels_and_one_gif(setup, capsys):
   _, _, run_dir, root, split = setup
   out = str(root / "pred_seq")
@@ -95,6 +97,7 @@ def test_folder_of_three_frames_writes_three_panels_and_one_gif(setup, capsys):
     assert gif.size == panel.size
 
 
+@pytest.mark.slow
 def test_numpy_api_reuses_one_compiled_function_per_camera(setup):
   c, variables, _, _, split = setup
   pred_fn = predictor.Predictor(c, variables)
@@ -124,6 +127,7 @@ def test_numpy_api_reuses_one_compiled_function_per_camera(setup):
   assert any("baseline 0.300 m vs 0.200 m (+50.0%" in w for w in far.setup.warnings)
 
 
+@pytest.mark.slow
 def test_mismatched_camera_warns(setup, capsys):
   c, _, run_dir, root, split = setup
   g = c.geometry
@@ -150,6 +154,7 @@ def test_impossible_camera_refuses(setup):
   assert not any(f.endswith(".png") for f in os.listdir(out)) if out.exists() else True
 
 
+@pytest.mark.slow
 def test_user_pngs_of_another_size(setup, tmp_path, capsys):
   """A pair of 'own' PNGs at 2x the network size, outside any dataset layout."""
   c, _, run_dir, _, split = setup
@@ -179,6 +184,7 @@ def test_a_pair_of_two_sizes_is_an_error_naming_the_files(setup, tmp_path):
             "--out", str(tmp_path / "out"))
 
 
+@pytest.mark.slow
 def test_cmd_predicts_from_the_stereo_branch_without_any_ipm(setup, capsys):
   """SBEVNet-CMD at inference: no IPM is computed or read; the probabilities are the stereo
   head's, as make_predict_fn gives them on a batch that holds every input."""

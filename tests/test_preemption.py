@@ -46,6 +46,7 @@ def _sources():
 # ----------------------------------------------------------------------------- config changes
 
 
+@pytest.mark.slow
 def test_a_changed_seed_and_learning_rate_are_refused_naming_both(tmp_path):
   run_dir = _saved_run(tmp_path)
   before = open(os.path.join(run_dir, "config.json")).read()
@@ -151,6 +152,7 @@ def test_field_kinds():
 # ----------------------------------------------------------------------------- the lock
 
 
+@pytest.mark.slow
 def test_a_second_start_into_a_busy_workdir_is_refused_naming_the_holder(tmp_path):
   run_dir = str(tmp_path / "run")
   with run_lock.RunLock(run_dir) as held:
@@ -180,6 +182,7 @@ def _write_record(path, **record):
     json.dump(record, f)
 
 
+@pytest.mark.slow
 def test_a_stale_lock_of_a_dead_process_is_taken_over_with_a_log_line(tmp_path):
   run_dir = str(tmp_path / "run")
   path = os.path.join(run_dir, run_lock.LOCK_FILE)

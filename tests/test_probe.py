@@ -114,6 +114,7 @@ def test_probe_does_not_train_the_frozen_model(smoke_run):
   assert any(float(jnp.abs(x).max()) > 0.0 for x in jax.tree.leaves(g_head))
 
 
+@pytest.mark.slow
 def test_dataset_without_disparity_is_refused(smoke_run):
   c, run_dir, root = smoke_run
   with open(c.data.dataset_json) as f:
@@ -127,6 +128,7 @@ def test_dataset_without_disparity_is_refused(smoke_run):
     probe.run_probe(run_dir, steps=1, dataset_json=no_disp)
 
 
+@pytest.mark.slow
 def test_ipm_only_run_is_refused(smoke_run, tmp_path):
   c, _, _ = smoke_run
   c2 = synthetic.get_config("smoke")

@@ -103,6 +103,7 @@ def study(tmp_path_factory):
   return plan, first, done, logs, t
 
 
+@pytest.mark.slow
 def test_first_invocation_stops_after_max_runs(study):
   plan, first, done, logs, t = study
   got = [(r["name"], s) for r in first["rows"] for s in r["seeds"]]
@@ -111,6 +112,7 @@ def test_first_invocation_stops_after_max_runs(study):
   assert order == [("stereo", 0), ("ipm_unet", 0), ("stereo", 1), ("ipm_unet", 1)]
 
 
+@pytest.mark.slow
 def test_results_schema(study):
   plan, first, done, logs, t = study
   res = json.loads(done)
@@ -132,6 +134,7 @@ def test_results_schema(study):
     assert os.path.exists(os.path.join(plan.out_dir, name)), name
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumed_and_second_invocation_trains_nothing(study):
   plan, first, done, logs, t = study
   i = logs.index("--- second invocation ---")
@@ -142,6 +145,7 @@ def test_interrupted_run_resumed_and_second_invocation_trains_nothing(study):
   assert checkpoints.latest_step(t.run_dir) == 4                  # trained to the end
 
 
+@pytest.mark.slow
 def test_done_from_results_alone_and_dry_run(study, tmp_path):
   plan, first, done, logs, t = study
   # A clean clone: the committed results, no run directories at all.
@@ -157,6 +161,7 @@ def test_done_from_results_alone_and_dry_run(study, tmp_path):
   assert "4 done, 2 remaining: about" in studies.describe(more, json.loads(done))
 
 
+@pytest.mark.slow
 def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
   plan, first, done, logs, t = study
   # another study next to the ablation's output folder, one row with the same run as
@@ -189,6 +194,7 @@ def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
   assert res["rows"][0]["seeds"]["0"]["miou"] == ref["0"]["miou"]
 
 
+@pytest.mark.slow
 def test_ensemble_over_the_seeds_whose_runs_are_here(study, tmp_path):
   plan, first, done, logs, t = study
   row = next(r for r in json.loads(done)["rows"] if r["name"] == "stereo")
@@ -210,6 +216,7 @@ def test_ensemble_over_the_seeds_whose_runs_are_here(study, tmp_path):
   assert line.startswith("| stereo ensemble (seeds 0,1) | 2 |")
 
 
+@pytest.mark.slow
 def test_cli_dry_run_on_a_clean_output_folder(tmp_path):
   out = subprocess.run([sys.executable, "reproduce.py", "--config=configs/synthetic.py:smoke",
                         "--study=data_amount", "--seeds=0,1,2", f"--out={tmp_path / 'o'}",

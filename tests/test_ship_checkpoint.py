@@ -58,6 +58,7 @@ def run(tmp_path_factory):
     yield dict(root=root, config=c, variables=variables, run_dir=run_dir, rep=rep, logs=logs)
 
 
+@pytest.mark.slow
 def test_ships_the_variables_only_with_a_config_that_works_on_a_fresh_clone(run):
   root, rep = run["root"], run["rep"]
   out = rep["checkpoint"]
@@ -83,6 +84,7 @@ def test_ships_the_variables_only_with_a_config_that_works_on_a_fresh_clone(run)
   assert any(f"{rep['n_params'] / 1e6:.2f}M parameters" in line for line in run["logs"])
 
 
+@pytest.mark.slow
 def test_the_examples_are_the_dataset_pairs_and_the_reference_its_prediction(run):
   root, rep = run["root"], run["rep"]
   examples = str(root / "examples")
@@ -111,6 +113,7 @@ def test_the_examples_are_the_dataset_pairs_and_the_reference_its_prediction(run
           "--right examples/right/000000.png") in readme
 
 
+@pytest.mark.slow
 def test_the_shipped_model_checks_pass_on_it_and_fail_on_perturbed_weights(run):
   out, examples = run["rep"]["checkpoint"], str(run["root"] / "examples")
   with fakes.fast_compile():
@@ -123,6 +126,7 @@ def test_the_shipped_model_checks_pass_on_it_and_fail_on_perturbed_weights(run):
   assert min(agree.values()) < shipped_checks.MIN_AGREEMENT, agree
 
 
+@pytest.mark.slow
 def test_a_fresh_clone_evaluates_and_predicts_with_the_shipped_files(run, tmp_path, monkeypatch,
                                                                       capsys):
   """Only the shipped files (as git stores them: no empty folder), no dataset: evaluate renders
@@ -156,6 +160,7 @@ def test_a_fresh_clone_evaluates_and_predicts_with_the_shipped_files(run, tmp_pa
   shipped_checks.assert_layout_written("out", "000000.png", want)
 
 
+@pytest.mark.slow
 def test_an_example_with_its_own_camera_is_predicted_with_it(tmp_path):
   """Per-sample cameras (`confs` unlike the checkpoint's): the reference is the prediction
   with the example's camera, and the README's command passes it."""
@@ -188,6 +193,7 @@ def _tiny_run(root, c):
   return checkpoints.save_for_inference(str(root / "runs" / "ckpt_0"), c, v)
 
 
+@pytest.mark.slow
 def test_refuses_what_a_fresh_clone_could_not_use(run, tmp_path):
   root, run_dir = run["root"], run["run_dir"]
   ship = lambda **kw: tool.ship(run_dir, str(tmp_path / "o"), str(tmp_path / "e"),
@@ -210,6 +216,7 @@ def test_refuses_what_a_fresh_clone_could_not_use(run, tmp_path):
   assert not os.path.exists(tmp_path / "o") and not os.path.exists(tmp_path / "e")
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_the_shipped_files_and_nothing_else(run, tmp_path):
   root, run_dir = run["root"], run["run_dir"]
   out, ex = str(tmp_path / "o"), str(tmp_path / "e")
@@ -229,6 +236,7 @@ def test_overwrite_replaces_the_shipped_files_and_nothing_else(run, tmp_path):
     ship(1, overwrite=True)
 
 
+@pytest.mark.slow
 def test_help_documents_every_flag():
   r = subprocess.run([sys.executable, TOOL, "--help"], cwd=ROOT, capture_output=True, text=True,
                      timeout=300)

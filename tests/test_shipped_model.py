@@ -119,6 +119,7 @@ needs_shipped = pytest.mark.skipif(
            "docs/shipped_model.md)")
 
 
+@pytest.mark.slow
 @needs_shipped
 def test_the_shipped_model_still_predicts_its_reference():
   ref = load_reference(EXAMPLES)
@@ -138,6 +139,7 @@ def test_the_reference_notices_a_model_run_without_its_batchnorm_statistics():
   assert min(agree.values()) < MIN_AGREEMENT, agree
 
 
+@pytest.mark.slow
 @needs_shipped
 def test_predict_py_writes_the_layout_of_a_shipped_example(tmp_path):
   out = str(tmp_path / "predict")

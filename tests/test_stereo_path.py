@@ -74,6 +74,7 @@ def _conv3d_bn_train(vol, kernel, scale, bias):
   return (y - mean) * jax.lax.rsqrt(var + layers.BN_EPS) * scale + bias, mean, var
 
 
+@pytest.mark.slow
 def test_volume_conv_equals_conv3d_on_the_built_volume_in_train_mode():
   rng = np.random.default_rng(0)
   b, h, w4, c, o, levels, k = 2, 4, 10, 3, 5, 4, 2
@@ -292,6 +293,7 @@ def _lateral_spread(bev_stereo, cam, exact):
   return spread
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("exact", [True, False])
 def test_right_image_shift_reaches_the_bev_at_the_matching_depth_in_train_mode(exact):
   c = _e2e_config(exact)

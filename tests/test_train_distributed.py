@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 WORKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_worker.py")
 
@@ -52,6 +53,7 @@ def _assert_close(a, b):
       np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
 
 
+@pytest.mark.slow
 def test_two_devices_and_two_processes_match_one_device(tmp_path):
   single = _launch(tmp_path / "single", tmp_path / "w_single", _env())
   double = _launch(tmp_path / "double", tmp_path / "w_double",

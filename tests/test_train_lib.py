@@ -113,6 +113,7 @@ def test_nonfinite_step_keeps_the_previous_state():
 # ----------------------------------------------------------------------------- the loop
 
 
+@pytest.mark.slow
 def test_loop_lowers_loss_and_writes_everything(tmp_path):
   c = fakes.fake_config()
   c.optim.num_epochs = 4
@@ -134,6 +135,7 @@ def test_loop_lowers_loss_and_writes_everything(tmp_path):
   _assert_trees_equal(variables["params"], out["state"].params)
 
 
+@pytest.mark.slow
 def test_resume_after_interruption_ends_bitwise_equal(tmp_path):
   c = fakes.fake_config()  # 4 steps per epoch, 2 epochs, checkpoints every 2 steps
   c.data.num_workers = 1   # the grain state restored through a worker process (mp_prefetch)
@@ -152,6 +154,7 @@ def test_resume_after_interruption_ends_bitwise_equal(tmp_path):
   assert steps == list(range(1, 9))  # records past the resumed step were dropped, none doubled
 
 
+@pytest.mark.slow
 def test_nonfinite_loss_stops_with_step_and_keeps_last_checkpoint(tmp_path):
   c = fakes.fake_config()
   order = _local_indices(fakes.FakeSource(16), 8, global_batch=4, seed=0)
@@ -163,6 +166,7 @@ def test_nonfinite_loss_stops_with_step_and_keeps_last_checkpoint(tmp_path):
   assert checkpoints.latest_step(str(tmp_path / "run")) == good
 
 
+@pytest.mark.slow
 def test_collapse_is_reported_and_restarts_with_next_seed(tmp_path):
   c = fakes.fake_config(check_degenerate=True)
   c.optim.num_epochs = 1
@@ -178,6 +182,7 @@ def test_collapse_is_reported_and_restarts_with_next_seed(tmp_path):
   assert json.load(open(tmp_path / "run_seed2" / "COLLAPSED.json"))["seed"] == 2
 
 
+@pytest.mark.slow
 def test_restart_on_collapse_continues_with_a_healthy_seed(tmp_path, monkeypatch):
   c = fakes.fake_config(check_degenerate=True, restart_on_collapse=True)
   c.optim.num_epochs = 1
@@ -196,6 +201,7 @@ def test_restart_on_collapse_continues_with_a_healthy_seed(tmp_path, monkeypatch
   assert checkpoints.load_config(out["run_dir"]).seed == 1
 
 
+@pytest.mark.slow
 def test_init_from_another_run(tmp_path):
   c = fakes.fake_config()
   c.optim.num_epochs = 1
@@ -213,6 +219,7 @@ def test_init_from_another_run(tmp_path):
     _run(c3, tmp_path / "bad", model=fakes.FakeSBEVNet(width=6), stop_after_steps=0)
 
 
+@pytest.mark.slow
 def test_cmd_variant_logs_its_parts(tmp_path):
   c = fakes.fake_config()
   c.model.variant, c.model.cmd_k = "cmd", 2
@@ -223,6 +230,7 @@ def test_cmd_variant_logs_its_parts(tmp_path):
                              + last["train/cmd_l1"], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_train_fraction_trains_on_a_subset(tmp_path):
   c = fakes.fake_config()
   c.train_fraction = 0.5
