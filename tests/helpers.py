@@ -1,5 +1,5 @@
 """Helpers shared by the tests: the repository root, the environment of a test subprocess,
-breaking files on purpose, and a tiny config file."""
+and breaking files on purpose."""
 import os
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -25,19 +25,3 @@ def truncate_files(folder: str) -> None:
       p = os.path.join(dirpath, n)
       with open(p, "r+b") as f:
         f.truncate(os.path.getsize(p) // 2)
-
-
-TINY_CONFIG = '''"""A tiny config for the tests: the real architecture at tiny widths, 64x32 images."""
-from sbevnet_jax import config_lib as common
-
-
-def get_config(arg=None):
-  c = common.base_config()
-  common.tiny_model(c)
-  c.name = "tiny"
-  g = c.geometry
-  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
-  c.eval.distance_bins_m = (10.0, 20.0, 30.0)
-  return c
-'''

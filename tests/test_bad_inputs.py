@@ -26,38 +26,25 @@ import fakes
 from sbevnet_jax import checkpoints, config_lib, models
 from sbevnet_jax.data.synthetic import writer
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import helpers  # noqa: E402
+from helpers import ROOT  # noqa: E402
 RUNNER = os.path.join(ROOT, "tests", "cli_cases.py")
 
-CONFIG_TEMPLATE = '''"""A tiny config for tests/test_bad_inputs.py."""
-from sbevnet_jax import config_lib
+CONFIG_TEMPLATE = '''"""A tiny config for tests/test_bad_inputs.py: tests/fakes.py's, one quick epoch."""
+from tests import fakes
 
 
 def get_config(arg=None):
-  c = config_lib.base_config()
-  config_lib.tiny_model(c)
-  c.name = "tiny"
-  g = c.geometry
-  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
+  c = fakes.tiny_run_config()
   c.data.dataset_json = {dataset!r}
   c.optim.batch_size = 1
   c.optim.num_epochs = 1
   c.train.check_degenerate = False
   c.train.log_images = 0
-  c.eval.distance_bins_m = (10.0, 20.0, 30.0)
   if arg:
     raise ValueError(f"tiny.py: unknown variant {{arg!r}} (known: none)")
   return c
 '''
-
-
-def _env():
-  env = {k: v for k, v in os.environ.items()
-         if k not in ("XLA_FLAGS", "JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES",
-                      "JAX_PROCESS_ID", "SBEVNET_FAULT")}
-  env.update(JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
-  return env
 
 
 def _copy_dataset(src_json, dst_dir, edit=None, files=None):
@@ -81,14 +68,6 @@ def _write(path, text, mode="w"):
   with open(path, mode) as f:
     f.write(text)
   return path
-
-
-def _truncate_all(folder):
-  for dirpath, _, names in os.walk(folder):
-    for n in names:
-      p = os.path.join(dirpath, n)
-      with open(p, "r+b") as f:
-        f.truncate(os.path.getsize(p) // 2)
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +111,7 @@ def fx(tmp_path_factory):
   os.makedirs(f["empty_run"])
   trunc = str(root / "runs" / "truncated")
   shutil.copytree(f["run"], trunc)
-  _truncate_all(os.path.join(trunc, "checkpoints"))
+  helpers.truncate_files(os.path.join(trunc, "checkpoints"))
   f["truncated"], f["truncated_step"] = trunc, os.path.join(trunc, "checkpoints", "0")
   flipped = str(root / "runs" / "flipped")
   shutil.copytree(f["run"], flipped)
@@ -381,7 +360,7 @@ def _verbose_cases(f):
 def results(fx, tmp_path_factory):
   """Every case of the table and the --verbose ones, run in one subprocess."""
   return _run_cases(_cases(fx) + _verbose_cases(fx), str(tmp_path_factory.mktemp("runner")),
-                    _env())
+                    helpers.child_env())
 
 
 @pytest.mark.slow
@@ -416,16 +395,16 @@ def test_a_genuine_bug_keeps_its_traceback(tmp_path):
       "  return {}['missing']\n"
       "if __name__ == '__main__':\n  cli.run(main, FLAGS, __doc__)\n")
   bug = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                       env=_env(), timeout=120)
+                       env=helpers.child_env(), timeout=120)
   assert bug.returncode == 1 and "Traceback" in bug.stderr and "KeyError" in bug.stderr
   user = subprocess.run([sys.executable, str(script), "thing"], capture_output=True, text=True,
-                        env=_env(), timeout=120)
+                        env=helpers.child_env(), timeout=120)
   assert user.returncode == 2 and user.stderr.strip() == "buggy.py: error: bad thing"
 
 
 @pytest.mark.slow
 def test_two_devices_and_batch_3_is_one_line_with_the_batches_that_work(fx):
-  env = _env()
+  env = helpers.child_env()
   env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
   proc = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--config", fx["config"],
                          "--workdir", os.path.join(fx["out"], "work_2dev"),

@@ -24,7 +24,15 @@ from sbevnet_jax import cli, config_lib, models
 
 import jax  # noqa: E402  (after sbevnet_jax, which applies the CPU XLA flags)
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import helpers  # noqa: E402
+from helpers import ROOT  # noqa: E402
+
+
+def _bench_env() -> dict:
+  """A benchmark child's environment: compile fast, CPU only (tests/helpers.child_env)."""
+  return helpers.child_env(JAX_DISABLE_MOST_OPTIMIZATIONS="1")
+
+
 BENCH = os.path.join(ROOT, "bench")
 RESULTS = os.path.join(BENCH, "results")
 sys.path.insert(0, BENCH)
@@ -57,17 +65,12 @@ REQUIRED = ("median_s", "compile_s", "peak_rss_gb", "gflop", "device")
 FAST = ["--runs=1", "--warmup=0", "--nomatmul"]
 
 
-def _env():
-  env = dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="1", JAX_PLATFORMS="cpu")
-  env.pop("XLA_FLAGS", None)
-  return env
-
-
 def _speed(tmp_path, *args, timeout=600):
   out = tmp_path / "speed.json"
   cmd = [sys.executable, "bench/speed.py", "--config=configs/carla.py:smoke", f"--json={out}",
          *args]
-  r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=_env())
+  r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                     env=_bench_env())
   return r, (json.loads(out.read_text()) if out.exists() else None)
 
 
@@ -116,7 +119,7 @@ def test_speed_rejects_unknown_what_with_the_flag_name(tmp_path):
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_gpu_script_python_part_runs_on_cpu_with_a_tiny_config(tmp_path):
   out = tmp_path / "gpu.json"
-  env = _env() | {"SBEVNET_BENCH_ALLOW_CPU": "1", "PYTHON": sys.executable,
+  env = _bench_env() | {"SBEVNET_BENCH_ALLOW_CPU": "1", "PYTHON": sys.executable,
                   "SBEVNET_BENCH_CONFIG": "configs/carla.py:smoke",
                   "SBEVNET_BENCH_PLAN": "forward:2", "SBEVNET_BENCH_DTYPES": "float32,bfloat16",
                   "SBEVNET_BENCH_PARITY": "none", "SBEVNET_BENCH_EXTRA": " ".join(FAST)}
@@ -136,7 +139,7 @@ def test_gpu_script_python_part_runs_on_cpu_with_a_tiny_config(tmp_path):
 def test_gpu_script_refuses_to_run_without_a_gpu_unless_allowed(tmp_path):
   if shutil.which("nvidia-smi"):
     pytest.skip("a GPU is visible here")
-  env = _env() | {"PYTHON": sys.executable}
+  env = _bench_env() | {"PYTHON": sys.executable}
   env.pop("SBEVNET_BENCH_ALLOW_CPU", None)
   r = subprocess.run(["bash", "bench/gpu.sh", str(tmp_path / "x.json")], cwd=ROOT,
                      capture_output=True, text=True, timeout=60, env=env)

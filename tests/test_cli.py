@@ -17,7 +17,7 @@ from sbevnet_jax.data import check
 from sbevnet_jax.data.synthetic import __main__ as synthetic_cli
 from sbevnet_jax.models import torch_port
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 
 def bench_module(name):

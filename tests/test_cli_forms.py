@@ -22,7 +22,7 @@ import pytest
 
 from sbevnet_jax import cli
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 
 def _script(path):

@@ -24,7 +24,7 @@ CAM = G.Camera(179.2531, 256.0, 144.0, 0.2)                     # CARLA (configs
 GRID = G.BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
 W, H, MAXD, HEIGHT = 512, 288, 64, 1.5
 W4, H4 = W // 4, H // 4
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 FIXTURE = os.path.join(ROOT, "..", "shared", "parity", "carla")
 
 

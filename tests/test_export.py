@@ -16,7 +16,7 @@ from sbevnet_jax import checkpoints, config_lib, geometry, models
 from sbevnet_jax.data import authors_format
 from sbevnet_jax.predict import export, inference, predictor
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 
 def _config(name: str):

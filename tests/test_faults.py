@@ -23,7 +23,8 @@ import fakes
 from sbevnet_jax import checkpoints, errors, train_lib
 from sbevnet_jax.data import authors_format
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import helpers  # noqa: E402
+from helpers import ROOT  # noqa: E402
 
 
 def _config():
@@ -47,14 +48,6 @@ def _assert_same_state(a, b):
 def _logged_steps(run_dir):
   with open(os.path.join(run_dir, "metrics.jsonl")) as f:
     return [json.loads(l)["step"] for l in f if "train/loss" in l]
-
-
-def _truncate_step(run_dir, step):
-  for dirpath, _, names in os.walk(checkpoints.step_dir(run_dir, step)):
-    for n in names:
-      p = os.path.join(dirpath, n)
-      with open(p, "r+b") as f:
-        f.truncate(os.path.getsize(p) // 2)
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +78,7 @@ def test_truncated_newest_checkpoint_falls_back_to_the_previous_step(straight, t
   part = _run(tmp_path / "run", stop_after_steps=6)
   run_dir = part["run_dir"]
   assert checkpoints.latest_step(run_dir) == 6
-  _truncate_step(run_dir, 6)
+  helpers.truncate_files(checkpoints.step_dir(run_dir, 6))
   caplog.clear()
   with caplog.at_level("WARNING"):
     resumed = _run(tmp_path / "run")
@@ -101,7 +94,7 @@ def test_truncated_newest_checkpoint_falls_back_to_the_previous_step(straight, t
 @pytest.mark.slow
 def test_no_readable_checkpoint_is_an_error_never_a_fresh_start(tmp_path):
   run_dir = _run(tmp_path / "run", stop_after_steps=2)["run_dir"]
-  _truncate_step(run_dir, 2)
+  helpers.truncate_files(checkpoints.step_dir(run_dir, 2))
   with pytest.raises(errors.CheckpointError, match=r"no checkpoint of .* can be read"):
     _run(tmp_path / "run")
   with pytest.raises(errors.CheckpointError, match="corrupt_checkpoints.*remove"):

@@ -7,7 +7,7 @@ import pytest
 
 from sbevnet_jax import host_malloc
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 PROBE = """
 import os, sys

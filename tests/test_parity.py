@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 FIXTURE = os.path.join(ROOT, "..", "shared", "parity", "carla")
 pytestmark = pytest.mark.skipif(not os.path.exists(os.path.join(FIXTURE, "fixture.npz")),
                                 reason="../shared/parity/carla not beside the checkout")

@@ -27,7 +27,7 @@ from sbevnet_jax import (checkpoints, config_diff, config_lib, errors, preemptio
                          train_lib)
 from sbevnet_jax.data import pipeline
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 
 def _saved_run(tmp_path, config=None, step=4):

@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 
 import readme_tables  # noqa: E402

@@ -12,7 +12,7 @@ import pytest
 from sbevnet_jax import checkpoints, config_lib, studies, train_lib
 from sbevnet_jax.studies import runner
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
 COND = {"common": {"geometry.tx": {"ours": 0.8, "paper": 0.2}}, "rows": {}}
 

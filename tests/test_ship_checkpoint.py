@@ -20,7 +20,7 @@ import test_shipped_model as shipped_checks
 from sbevnet_jax import checkpoints, cli, eval_runs
 from sbevnet_jax.predict import predictor, runner
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 TOOL = os.path.join(ROOT, "tools", "ship_checkpoint.py")
 
 

@@ -25,7 +25,7 @@ from PIL import Image
 from sbevnet_jax import checkpoints, viz
 from sbevnet_jax.predict import predictor, runner
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 CHECKPOINT = os.environ.get("SBEVNET_SHIPPED_CHECKPOINT",
                             os.path.join(ROOT, "checkpoints", "synthetic"))
 EXAMPLES = os.environ.get("SBEVNET_SHIPPED_EXAMPLES", os.path.join(ROOT, "examples"))

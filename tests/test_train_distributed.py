@@ -11,15 +11,9 @@ import sys
 import numpy as np
 import pytest
 
+import helpers
+
 WORKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_worker.py")
-
-
-def _env(**extra):
-  env = {k: v for k, v in os.environ.items()
-         if k not in ("XLA_FLAGS", "JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES",
-                      "JAX_PROCESS_ID")}
-  env.update(JAX_PLATFORMS="cpu", **extra)
-  return env
 
 
 def _launch(out_dir, workdir, env):
@@ -55,14 +49,14 @@ def _assert_close(a, b):
 
 @pytest.mark.slow
 def test_two_devices_and_two_processes_match_one_device(tmp_path):
-  single = _launch(tmp_path / "single", tmp_path / "w_single", _env())
+  single = _launch(tmp_path / "single", tmp_path / "w_single", helpers.child_env())
   double = _launch(tmp_path / "double", tmp_path / "w_double",
-                   _env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+                   helpers.child_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
   _wait([single, double])
   port = _free_port()
   procs = [_launch(tmp_path / "procs", tmp_path / "w_procs",
-                   _env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
-                        JAX_PROCESS_ID=str(i)))
+                   helpers.child_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+                                     JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i)))
            for i in range(2)]
   _wait(procs)
   one = _load(tmp_path / "single" / "params_0.npz")

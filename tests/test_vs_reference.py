@@ -12,7 +12,7 @@ import pytest
 
 from sbevnet_jax import cli, config_lib
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 SCRIPT = os.path.join(ROOT, "bench", "vs_reference.py")
 sys.path.insert(0, os.path.join(ROOT, "bench"))
 import reference_shims  # noqa: E402
