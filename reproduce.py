@@ -34,7 +34,8 @@ flags.DEFINE_string("study", None, f"which study: {', '.join(sorted(studies.STUD
                     "--report)", **_F)
 flags.DEFINE_boolean("report", False, "rewrite every study's tables and pictures from its "
                      "recorded results (nothing is trained) and write docs/results.md", **_F)
-flags.DEFINE_list("seeds", ["0", "1", "2"], "seeds of every row", **_F)
+flags.DEFINE_list("seeds", [], "seeds of every row (default: the study's, 0,1,2; the parallax "
+                  "study's levers 0)", **_F)
 flags.DEFINE_list("variants", [], "only these rows of the study (names as in its table; "
                   "default: all)", **_F)
 flags.DEFINE_string("out", None, "output folder (default: results/<config.name>/<study>)", **_F)
@@ -58,7 +59,8 @@ def main(argv):
   if not FLAGS.study:
     raise app.UsageError("--study is required (or --report)")
   sharding.maybe_initialize_distributed()
-  plan = studies.make_plan(_CONFIG.value, FLAGS.study, seeds=[int(s) for s in FLAGS.seeds],
+  seeds = [int(s) for s in FLAGS.seeds] or None
+  plan = studies.make_plan(_CONFIG.value, FLAGS.study, seeds=seeds,
                            variants=FLAGS.variants, runs_root=FLAGS.runs_root, out_dir=FLAGS.out)
   if FLAGS.dry_run:
     print(studies.describe(plan, studies.load_results(plan.out_dir)))
@@ -73,7 +75,7 @@ def write_report() -> None:
   """Every study's outputs from its committed results, then the results page."""
   pages = []
   for study in REPORT_ORDER:
-    plan = studies.make_plan(_CONFIG.value, study, seeds=[int(s) for s in FLAGS.seeds],
+    plan = studies.make_plan(_CONFIG.value, study, seeds=[int(s) for s in FLAGS.seeds] or None,
                              runs_root=FLAGS.runs_root)
     if not os.path.exists(os.path.join(plan.out_dir, studies.RESULTS_FILE)):
       print(f"{study}: no results in {plan.out_dir}; left out")

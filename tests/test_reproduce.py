@@ -377,3 +377,13 @@ def test_report_rewrites_outputs_from_results_alone(tmp_path, monkeypatch):
   page = studies.results_page([("ablation", res, str(out / "ablation"))], str(tmp_path))
   assert "## The paper's ablation" in page and "**Training condition.**" in page
   assert "](results/synthetic/ablation/ablation.png)" in page
+
+
+@pytest.mark.parametrize("study", ["ablation", "data_amount", "geometry", "parallax"])
+def test_a_clean_clone_has_nothing_left_to_train_for_the_finished_studies(study, tmp_path):
+  base = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
+  plan = studies.make_plan(base, study, out_dir=os.path.join(ROOT, "results", "synthetic", study),
+                           runs_root=str(tmp_path / "no_runs"))
+  states = {s for _, s, _ in studies.status(plan, studies.load_results(plan.out_dir))}
+  assert states == {"recorded"}, states
+  assert plan.seeds == ([0] if study == "parallax" else [0, 1, 2])

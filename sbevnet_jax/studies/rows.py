@@ -115,6 +115,12 @@ SELF_SUPERVISED = tuple(
     for name, signal in DEPTH_SIGNALS.items() if name != "disparity loss")
 
 
+# Seeds a study runs when none are given: three, except the parallax study's levers, one seed
+# each (its two default rows are the ablation's, with their three).
+DEFAULT_SEEDS = {"parallax": (0,)}
+SEEDS = (0, 1, 2)
+
+
 STUDIES: dict[str, tuple[Row, ...]] = {
     "ablation": tuple(Row(v, _variant(v)) for v in ABLATION_VARIANTS),
     # Below 100% the authors' collapse check (after every epoch) is off: at 10% an epoch is 20
@@ -125,7 +131,8 @@ STUDIES: dict[str, tuple[Row, ...]] = {
                                       **({} if f == 1.0 else {"train.check_degenerate": False})))
                          for f in FRACTIONS),
     "geometry": (Row("stereo", _variant("stereo")),
-                 Row("stereo + exact geometry", _variant("stereo", **{"model.exact_geometry": True})),
+                 Row("stereo + exact geometry",
+                     _variant("stereo", **{"model.exact_geometry": True})),
                  Row("full", _variant("full")),
                  Row("full + exact geometry", _variant("full", **{"model.exact_geometry": True}))),
     "probe": (Row("stereo", _variant("stereo"), kind="probe"),

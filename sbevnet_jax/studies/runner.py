@@ -30,7 +30,7 @@ from sbevnet_jax.data import pipeline
 from sbevnet_jax.studies import report
 from sbevnet_jax.studies.identity import (apply_overrides, config_hash, run_dir, uses_stereo,
                                           with_seed)
-from sbevnet_jax.studies.rows import PAPER, STUDIES, Row
+from sbevnet_jax.studies.rows import DEFAULT_SEEDS, PAPER, SEEDS, STUDIES, Row
 from sbevnet_jax.studies.stats import summarise
 
 RESULTS_FILE = report.RESULTS_FILE
@@ -135,7 +135,8 @@ class Plan:
     return apply_overrides(self.base, row.overrides)
 
 
-def make_plan(base, study: str, *, seeds: Sequence[int], variants: Sequence[str] | None = None,
+def make_plan(base, study: str, *, seeds: Sequence[int] | None = None,
+              variants: Sequence[str] | None = None,
               runs_root: str | None = None, out_dir: str | None = None,
               studies: Mapping[str, Sequence[Row]] | None = None) -> Plan:
   studies = STUDIES if studies is None else studies
@@ -149,6 +150,8 @@ def make_plan(base, study: str, *, seeds: Sequence[int], variants: Sequence[str]
       raise errors.UserInputError(f"--variants: {unknown} are not rows of study {study!r} "
                        f"(rows: {[r.name for r in rows]})")
     rows = [r for r in rows if r.name in variants]
+  if seeds is None:
+    seeds = DEFAULT_SEEDS.get(study, SEEDS)
   if not seeds:
     raise errors.UserInputError("--seeds is empty")
   for r in rows:                      # every override names a real field, before any work
