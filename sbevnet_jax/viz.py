@@ -636,35 +636,47 @@ def _done_rows(results: Mapping) -> list:
   return [r for r in results["rows"] if r.get("mean") and "miou" in r["mean"]]
 
 
-def plot_study_rows(results: Mapping, path, paper: Mapping = {}, title: str | None = None
-                    ) -> bool:
-  """mIoU per row (seed mean ± std as bars, one dot per seed), the ensembles (stars) and the
-  paper's CARLA / KITTI mIoU of rows named as in `paper`. False when no row has a result."""
-  rows = _done_rows(results)
+def _seed_values(r: Mapping, metric: str) -> list:
+  """Percent values of `metric` ('miou' or 'stereo_gain') over a row's recorded seeds."""
+  if metric == "stereo_gain":
+    return [100 * s["stereo_gain"]["miou"] for s in r["seeds"].values() if "stereo_gain" in s]
+  return [100 * s["miou"] for s in r["seeds"].values() if "miou" in s]
+
+
+def plot_study_rows(results: Mapping, path, paper: Mapping = {}, title: str | None = None,
+                    metric: str = "miou") -> bool:
+  """`metric` per row ('miou', or 'stereo_gain': mIoU with parallax minus with right = left)
+  as seed mean ± std bars, one dot per seed, the ensembles (stars) and, for mIoU, the paper's
+  CARLA / KITTI values of rows named as in `paper`. False when no row has a value."""
+  rows = [r for r in _done_rows(results) if _seed_values(r, metric)]
   if not rows:
     return False
   fig = Figure(figsize=(max(6, 1.1 * len(rows) + 2), 4.2))
   ax = fig.subplots()
   x = np.arange(len(rows))
-  ax.bar(x, [100 * r["mean"]["miou"] for r in rows], yerr=[100 * r["std"]["miou"] for r in rows],
-         capsize=4, color="#6a9fd4", label="ours: seed mean ± std")
+  vals = [_seed_values(r, metric) for r in rows]
+  ax.bar(x, [np.mean(v) for v in vals], capsize=4, color="#6a9fd4",
+         yerr=[np.std(v, ddof=1) if len(v) > 1 else 0 for v in vals], label="ours: seed mean ± std")
   first_ensemble = True
-  for i, r in enumerate(rows):
-    vals = [100 * s["miou"] for s in r["seeds"].values() if "miou" in s]
-    ax.scatter(np.full(len(vals), i) + np.linspace(-0.15, 0.15, len(vals)), vals, s=12,
-               color="#1b3b6f", zorder=3)
-    if r.get("ensemble"):
-      ax.scatter([i], [100 * r["ensemble"]["miou"]], marker="*", s=120, color="#e08a1e",
-                 zorder=4, label="ours: ensemble" if first_ensemble else None)
+  for i, (r, v) in enumerate(zip(rows, vals)):
+    ax.scatter(np.full(len(v), i) + np.linspace(-0.15, 0.15, len(v)), v, s=12, color="#1b3b6f",
+               zorder=3)
+    ens = r.get("ensemble") or {}
+    y = (100 * ens["miou"] if metric == "miou" and "miou" in ens else
+         100 * ens["stereo_gain"]["miou"] if metric == "stereo_gain" and "stereo_gain" in ens
+         else None)
+    if y is not None:
+      ax.scatter([i], [y], marker="*", s=120, color="#e08a1e", zorder=4,
+                 label="ours: ensemble" if first_ensemble else None)
       first_ensemble = False
   for key, marker, color in (("carla", "D", "#c0392b"), ("kitti", "s", "#27ae60")):
     pts = [(i, paper.get(r["name"], {}).get(key, {}).get("miou")) for i, r in enumerate(rows)]
-    pts = [(i, v) for i, v in pts if v is not None]
+    pts = [(i, p) for i, p in pts if p is not None and metric == "miou"]
     if pts:
       ax.scatter(*zip(*pts), marker=marker, color=color, zorder=5, label=f"paper, {key.upper()}")
   ax.set_xticks(x, [r["name"] for r in rows], rotation=25, ha="right")
-  ax.set_ylabel("mIoU (%)")
-  counts = sorted({sum(1 for v in r["seeds"].values() if "miou" in v) for r in rows})
+  ax.set_ylabel("mIoU (%)" if metric == "miou" else "stereo gain (mIoU points)")
+  counts = sorted({len(v) for v in vals})
   n = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
   ax.set_title(title or f"{results['study']}: synthetic test town, {n} "
                f"seed{'s' if counts[-1] > 1 else ''} per row")

@@ -404,7 +404,9 @@ PLOTS = {
     "geometry": {"geometry.png": lambda r, p: viz.plot_study_rows(r, p, PAPER),
                  "distance.png": _distance_plot(("stereo", "stereo + exact geometry", "full",
                                                  "full + exact geometry"))},
-    "self_supervised": {"self_supervised.png": lambda r, p: viz.plot_study_rows(r, p, PAPER)},
+    "self_supervised": {"self_supervised.png": lambda r, p: viz.plot_study_rows(r, p, PAPER),
+                        "stereo_gain.png": lambda r, p: viz.plot_study_rows(
+                            r, p, metric="stereo_gain")},
 }
 
 
