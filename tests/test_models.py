@@ -47,8 +47,13 @@ def test_every_variant_outputs_normalised_bev_log_probs(variant):
   m = models.build_model(c)
   v = models.init_variables(m, jax.random.key(1), c)
   lp, aux = jax.jit(lambda v, b: m.apply(v, b, train=False))(v, random_batch(c))
-  assert lp.shape == (2, 20, 20, 6)
   np.testing.assert_allclose(np.exp(lp).sum(-1), 1.0, atol=1e-5)
+  _assert_inference_outputs(variant, lp, aux)
+
+
+def _assert_inference_outputs(variant, lp, aux):
+  """The inference forward's shapes and the branches `variant` runs (tiny_config, n=20)."""
+  assert lp.shape == (2, 20, 20, 6)
   assert ("bev_stereo" in aux) == (variant != "ipm_unet")
   # SBEVNet-CMD's IPM branch (features and head) runs only in training
   assert ("bev_ipm_feats" in aux) == (variant in ("stereo+feat_ipm", "full"))
@@ -66,13 +71,7 @@ def test_every_variant_has_the_output_shapes_and_aux_of_its_branches(variant):
   m = models.build_model(c)
   v = models.variable_shapes(m)
   lp, aux = jax.eval_shape(lambda v, b: m.apply(v, b, train=False), v, random_batch(c))
-  assert lp.shape == (2, 20, 20, 6)
-  assert ("bev_stereo" in aux) == (variant != "ipm_unet")
-  assert ("bev_ipm_feats" in aux) == (variant in ("stereo+feat_ipm", "full"))
-  assert "log_probs_ipm" not in aux
-  head_in = {"stereo": 16, "stereo+rgb_ipm": 19, "stereo+feat_ipm": 24, "full": 27, "cmd": 16,
-             "ipm_unet": 3}[variant]
-  assert aux["bev_concat"].shape[-1] == head_in
+  _assert_inference_outputs(variant, lp, aux)
   keys = m.spec.input_keys
   assert ("ipm_m" in keys) == (variant in ("stereo+feat_ipm", "full"))
   assert ("right" in keys) == (variant != "ipm_unet")
