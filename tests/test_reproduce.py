@@ -387,3 +387,23 @@ def test_a_clean_clone_has_nothing_left_to_train_for_the_finished_studies(study,
   states = {s for _, s, _ in studies.status(plan, studies.load_results(plan.out_dir))}
   assert states == {"recorded"}, states
   assert plan.seeds == ([0] if study == "parallax" else [0, 1, 2])
+
+
+def test_the_self_supervised_summary_compares_the_three_depth_signals():
+  def row(name, gains, car=0.3):
+    seeds = {str(i): {"miou": 0.4, "iou": dict.fromkeys(CLASSES, car),
+                      "stereo_gain": {"miou": g, "iou": {}}} for i, g in enumerate(gains)}
+    r = {"name": name, "seeds": seeds, "ensemble": None}
+    r["mean"], r["std"] = studies.summarise(seeds)
+    r["stereo_gain_mean"] = float(np.mean(gains)) if gains else None
+    return r
+  res = {"study": "self_supervised", "condition": COND, "rows": [
+      row("stereo (no depth loss)", [0.01]), row("stereo (photometric loss)", [0.06, 0.08]),
+      row("stereo (disparity loss)", [0.10, 0.18, 0.14])]}
+  lines = studies.report.depth_signal_summary(res)
+  assert lines[0] == ("- `stereo`: stereo gain +1.00 (1 seed) without a depth loss, +7.00 ± 1.41 "
+                      "(2 seeds) with the photometric loss, +14.00 ± 4.00 (3 seeds) with the "
+                      "disparity loss: the photometric loss, reading no label, reaches 50% of the "
+                      "disparity loss's gain (car IoU 30.00).")
+  assert lines[1].startswith("- `full`: stereo gain not run") and "reaches" not in lines[1]
+  assert lines[0] in studies.markdown_table(res)

@@ -214,9 +214,41 @@ def _table(results: Mapping) -> str:
     lines = ["|".join(_without(line.split("|"), cut)) for line in lines]
   failed = [f"{r['name']} seed {k}" for r in rows for k, v in r.get("seeds", {}).items()
             if "failed" in v]
+  if results.get("study") == "self_supervised":
+    lines += [""] + depth_signal_summary(results)
   lines += ["", _wall_line(results)] + ([f"Failed (left out): {', '.join(failed)}."]
                                          if failed else [])
   return "\n".join(lines) + "\n"
+
+
+def _gain_text(r: Mapping | None) -> str:
+  if not r:
+    return "not run"
+  gains = [100 * s["stereo_gain"]["miou"] for s in r["seeds"].values() if "stereo_gain" in s]
+  if not gains:
+    return "not run"
+  mean, std = metrics.seed_mean_std(gains)
+  spread = f" ± {float(std):.2f}" if len(gains) > 1 else ""
+  return f"{float(mean):+.2f}{spread} ({len(gains)} seed{'s' if len(gains) > 1 else ''})"
+
+
+def depth_signal_summary(results: Mapping) -> list[str]:
+  """One line per variant of the self-supervised study: its stereo gain without a depth loss,
+  with the photometric loss and with the disparity loss, and the share of the disparity
+  loss's gain (seed means) the photometric loss reaches."""
+  out = []
+  for v in ("stereo", "full"):
+    none, photo, gt = (row_entry(results, f"{v} ({k})") for k in
+                       ("no depth loss", "photometric loss", "disparity loss"))
+    line = (f"- `{v}`: stereo gain {_gain_text(none)} without a depth loss, {_gain_text(photo)} "
+            f"with the photometric loss, {_gain_text(gt)} with the disparity loss")
+    if photo.get("stereo_gain_mean") is not None and gt.get("stereo_gain_mean"):
+      share = photo["stereo_gain_mean"] / gt["stereo_gain_mean"]
+      car = (photo.get("mean") or {}).get("iou", {}).get("car")
+      line += (f": the photometric loss, reading no label, reaches {100 * share:.0f}% of the "
+               "disparity loss's gain" + (f" (car IoU {100 * car:.2f})" if car else ""))
+    out.append(line + ".")
+  return out
 
 
 def _wall_line(results: Mapping) -> str:
