@@ -395,7 +395,8 @@ def test_the_self_supervised_summary_compares_the_three_depth_signals():
                       "stereo_gain": {"miou": g, "iou": {}}} for i, g in enumerate(gains)}
     r = {"name": name, "seeds": seeds, "ensemble": None}
     r["mean"], r["std"] = studies.summarise(seeds)
-    r["stereo_gain_mean"] = float(np.mean(gains)) if gains else None
+    r["stereo_gain_mean"] = float(np.mean(gains))
+    r["stereo_gain_std"] = float(np.std(gains, ddof=1)) if len(gains) > 1 else 0.0
     return r
   res = {"study": "self_supervised", "condition": COND, "rows": [
       row("stereo (no depth loss)", [0.01]), row("stereo (photometric loss)", [0.06, 0.08]),
