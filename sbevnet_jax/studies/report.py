@@ -473,7 +473,9 @@ def results_page(studies: list[tuple[str, Mapping, str]], page_dir: str) -> str:
          "and claim below is the runner's own, headed by how its rows were trained). Metrics in "
          "percent on the synthetic test town; mean ± std over seeds. Training is deterministic on "
          "one CPU and library version, not across CPUs: a rerun elsewhere gives other numbers "
-         "within the seed spreads.", ""]
+         "within the seed spreads. Every run here was trained and evaluated on the project's "
+         "2-core AMD EPYC CPU (AVX2, no AVX-512, no AMX), jax 0.10, in December 2026; a record's "
+         "`config_hash` and `run_dir` in results.json name its run.", ""]
   for study, results, folder in studies:
     title, what = TITLES.get(study, (study, ""))
     out += [f"## {title}", "", what, "", f"`python reproduce.py --study={study}` · "
