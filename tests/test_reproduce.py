@@ -125,6 +125,9 @@ def test_results_schema(study):
       assert 0.0 <= rec["miou"] <= 1.0 and set(rec["iou"]) == set(CLASSES)
       assert os.path.exists(rec["run_dir"]) and rec["wall_s"] > 0
       assert ("stereo_gain" in rec) == (r["name"] == "stereo")     # the parallax control
+      prov = rec["provenance"]                                        # where and when trained
+      assert len(prov["commit"]) == 40 or prov["commit"] == "unknown"
+      assert prov["cpu"] and prov["date"].endswith("Z")
     assert set(r["mean"]) == {"miou", "iou"} and set(r["std"]["iou"]) == set(CLASSES)
     assert r["mean"]["miou"] == pytest.approx(np.mean([s["miou"] for s in r["seeds"].values()]))
     assert r["ensemble"]["seeds"] == ["0", "1"] and 0.0 <= r["ensemble"]["miou"] <= 1.0

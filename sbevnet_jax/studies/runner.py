@@ -25,7 +25,7 @@ import ml_collections
 import numpy as np
 
 from sbevnet_jax import (checkpoints, errors, eval_lib, eval_runs, fileio, metrics, probe,
-                         train_lib, validate)
+                         provenance, train_lib, validate)
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.studies import report
 from sbevnet_jax.studies.identity import (apply_overrides, config_hash, run_dir, uses_stereo,
@@ -321,6 +321,8 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
       if record is None:
         record = _seed_record(evaluate_run(task.run_dir, task.config),
                               os.path.basename(task.run_dir), task.run_dir, task.chash, None)
+      if state != "finished":         # trained by this call: where, when, at which commit
+        record["provenance"] = provenance.provenance()
     entry.setdefault("seeds", {})[str(task.seed)] = record
     remaining -= 1
     _save(plan, results)
@@ -373,7 +375,10 @@ def _do_probe(task: Task, state: str, steps: int, plan: Plan, log) -> dict:
     probe.run_probe(task.run_dir, steps=steps, out_dir=out_dir)
     wall = time.time() - t0
   with open(path) as f:
-    return _probe_record(task, json.load(f), task.chash, wall)
+    record = _probe_record(task, json.load(f), task.chash, wall)
+  if wall is not None:                # probed by this call
+    record["provenance"] = provenance.provenance()
+  return record
 
 
 def _write_wall(run_path: str, wall: float) -> None:

@@ -1,0 +1,58 @@
+"""Where and when something was computed: the checkout's commit, the CPU, the accelerator and
+the UTC date. The benchmarks' records and the study runner's seed records carry it."""
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import subprocess
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def git_commit(root: str = ROOT) -> tuple[str, bool | None]:
+  """(HEAD's commit, whether tracked files differ from it) of the git checkout whose top level
+  is `root`; ("unknown", None) when `root` is not one (an unpacked archive, no git)."""
+  def git(*args):
+    return subprocess.run(["git", "-C", root, *args], capture_output=True, text=True,
+                          timeout=60)
+  try:
+    top = git("rev-parse", "--show-toplevel", "HEAD")
+    lines = top.stdout.splitlines()
+    if top.returncode != 0 or len(lines) != 2 or (
+        os.path.realpath(lines[0]) != os.path.realpath(root)):
+      return "unknown", None
+    status = git("status", "--porcelain", "--untracked-files=no")
+  except (OSError, subprocess.SubprocessError):
+    return "unknown", None
+  return lines[1], (bool(status.stdout.strip()) if status.returncode == 0 else None)
+
+
+def cpu_model(path: str = "/proc/cpuinfo") -> str:
+  """The CPU's model name (the first `model name` line of `path`; else what `platform` says)
+  and the number of CPUs, e.g. "AMD EPYC 7B13, 2 CPUs"."""
+  name = ""
+  try:
+    with open(path) as f:
+      name = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), "")
+  except OSError:
+    pass
+  name = name or platform.processor() or platform.machine() or "unknown"
+  return f"{name}, {os.cpu_count()} CPUs"
+
+
+def accelerator() -> str | None:
+  """The device kind of jax's default device when it is an accelerator (None on the CPU)."""
+  import jax                      # here: the commit and the CPU need no jax backend
+  d = jax.devices()[0]
+  return None if d.platform == "cpu" else str(getattr(d, "device_kind", d.platform))
+
+
+def provenance(on_device: bool = True) -> dict:
+  """{commit, dirty, cpu, accelerator, date}: what a record needs to say where and when it was
+  measured. `on_device`: the measurement ran on jax's default device (a tool that only runs
+  CPU work, or other processes, passes False, so jax's backend is not started for this)."""
+  commit, dirty = git_commit()
+  return {"commit": commit, "dirty": dirty, "cpu": cpu_model(),
+          "accelerator": accelerator() if on_device else None,
+          "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
