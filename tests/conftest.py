@@ -26,3 +26,20 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 def pytest_unconfigure(config):
   if os.environ.get("SBEVNET_TEST_CACHE_OWNER") == str(os.getpid()):
     shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+
+
+import logging  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _keep_log_levels():
+  """A tool run in-process may set absl's verbosity (its logger's level) for the rest of the
+  process; later tests that read log records (caplog) must not depend on which tool ran before
+  them in the same worker, so every test ends with the levels it started with."""
+  loggers = [logging.getLogger(), logging.getLogger("absl")]
+  levels = [lg.level for lg in loggers]
+  yield
+  for lg, level in zip(loggers, levels):
+    lg.setLevel(level)
