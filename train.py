@@ -52,6 +52,8 @@ def main(argv):
                                           accept_changes=_ACCEPT.value)
   except preemption.Preempted as e:    # the step is saved; the log line says how to resume
     return e.code
+  finally:
+    preemption.ignore_from_now()       # the run has ended: a late signal changes nothing
   summary = " ".join(f"{k} {100 * v:.2f}%" for k, v in result.items()
                      if k.startswith(("miou", "iou/")))
   print(f"done: step {result['step']} in {result['wall_s']:.0f} s, {summary}; "

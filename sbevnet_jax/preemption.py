@@ -22,6 +22,9 @@ a single process SIGTERM keeps its default action there (the process ends at onc
 service a notice that early is held by JAX and not acted on, and the scheduler's SIGKILL
 ends the run.
 
+After the run (finished, or stopped and saved), a process that only has to exit calls
+`ignore_from_now()`: a late signal is ignored and leaves its exit status as it was.
+
 Evaluation between steps can be cut short in a single-process run: its per-batch callbacks
 call `interrupt_point()`, which raises `EvalInterrupted` once a stop is requested (the trained
 state is complete then; the loop saves it and marks its evaluation as still to do).
@@ -45,6 +48,17 @@ SIGNALS = (signal.SIGTERM, signal.SIGINT)
 def exit_status(signum: int) -> int:
   """The documented exit status after a stop by `signum`: 128 + its number."""
   return 128 + int(signum)
+
+
+def ignore_from_now() -> None:
+  """For a process whose run has ended (finished, or stopped with its step saved) and that
+  only has to exit: SIGTERM and SIGINT are ignored from now on, so that the process ends with
+  the status its run decided (0, or 143 / 130). Ignored, not handled in Python: the
+  interpreter puts Python handlers back to the default action while it shuts down (and JAX's
+  teardown can take a second), an ignored signal stays ignored."""
+  if threading.current_thread() is threading.main_thread():
+    for s in SIGNALS:
+      signal.signal(s, signal.SIG_IGN)
 
 
 class Preempted(SystemExit):

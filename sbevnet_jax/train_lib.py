@@ -605,7 +605,7 @@ def _train_locked(config: ml_collections.ConfigDict, run_dir: str, *, model: Any
                   sources: tuple[Any, Any] | None, stop_after_steps: int | None) -> dict:
   t0 = time.time()
   run = setup_run(config, run_dir, model=model, sources=sources)
-  finished = False
+  finished = closed = False
   try:
     sample = dict(run.train_source[0])
     assumed = run.mngr.latest_step() or 0
@@ -627,37 +627,52 @@ def _train_locked(config: ml_collections.ConfigDict, run_dir: str, *, model: Any
     logging.info("%s: %s (%s); steps %d..%d of %d (%d per epoch) on %d devices, %d processes",
                  run_dir, how, data_how, start, stop, run.total_steps, run.steps_per_epoch,
                  run.mesh.size, jax.process_count())
-    result_metrics = {}
+    # The handlers stay in place until the data workers, the checkpoint manager and the logs
+    # are closed: a signal after the last save changes nothing.
     with preemption.StopSignals(first_step=start) as run.stops:
-      if run.stops.should_stop(start):
-        raise _stopped_before_training(run, start)
-      if start and _take_pending_epoch_end(run, start):
-        logging.info("%s: the epoch end of step %d (evaluation, collapse check) was cut by a "
-                     "stop; running it now", run_dir, start)
-        try:
-          result_metrics = _epoch_end(run, start, state)
-        except preemption.EvalInterrupted:
-          raise _preempted(run, state, start, None, epoch_end_pending=True) from None
-        _done_pending_epoch_end(run)
-      if start < stop:
-        state, result_metrics = train_loop(run, state, start, stop)
-        run.save(state, stop)
-      if stop == run.total_steps and not result_metrics:
-        try:
-          result_metrics = log_eval(run, stop, state.variables)
-        except preemption.EvalInterrupted:
-          raise _preempted(run, state, stop, None, epoch_end_pending=True) from None
-      checkpoints.wait(run.mngr, stop)
+      try:
+        state, result_metrics = _train_steps(run, state, start, stop)
+        finished = True
+      finally:
+        closed = True
+        _close(run, quiet=not finished)
       if run.stops.requested:
         logging.warning("%s arrived after the last step of this run (step %d, saved): it "
                         "finished; exiting normally", run.stops.signal_name, stop)
-    finished = True
   finally:
     run.stops = None
-    _close(run, quiet=not finished)
+    if not closed:
+      _close(run, quiet=True)
   result = dict(result_metrics, step=stop, run_dir=run_dir, wall_s=time.time() - t0, how=how)
   result["state"] = state
   return result
+
+
+def _train_steps(run: Run, state: TrainState, start: int, stop: int) -> tuple[TrainState, dict]:
+  """The part of a run under `run.stops`: a cut epoch end of `start` first, the steps
+  `start..stop`, the final evaluation; saved and committed. Returns the state and the last
+  evaluation's metrics."""
+  result_metrics = {}
+  if run.stops.should_stop(start):
+    raise _stopped_before_training(run, start)
+  if start and _take_pending_epoch_end(run, start):
+    logging.info("%s: the epoch end of step %d (evaluation, collapse check) was cut by a "
+                 "stop; running it now", run.run_dir, start)
+    try:
+      result_metrics = _epoch_end(run, start, state)
+    except preemption.EvalInterrupted:
+      raise _preempted(run, state, start, None, epoch_end_pending=True) from None
+    _done_pending_epoch_end(run)
+  if start < stop:
+    state, result_metrics = train_loop(run, state, start, stop)
+    run.save(state, stop)
+  if stop == run.total_steps and not result_metrics:
+    try:
+      result_metrics = log_eval(run, stop, state.variables)
+    except preemption.EvalInterrupted:
+      raise _preempted(run, state, stop, None, epoch_end_pending=True) from None
+  checkpoints.wait(run.mngr, stop)
+  return state, result_metrics
 
 
 def _seed_dir(config: ml_collections.ConfigDict, workdir: str | None, attempt: int) -> str:

@@ -245,6 +245,18 @@ def test_the_first_signal_requests_a_stop_and_later_ones_change_nothing():
   assert preemption.exit_status(signal.SIGINT) == 130
 
 
+def test_after_the_run_a_signal_is_ignored_and_the_process_goes_on():
+  before = {s: signal.getsignal(s) for s in preemption.SIGNALS}
+  try:
+    preemption.ignore_from_now()
+    assert all(signal.getsignal(s) == signal.SIG_IGN for s in preemption.SIGNALS)
+    os.kill(os.getpid(), signal.SIGTERM)       # the default action would end pytest here
+    os.kill(os.getpid(), signal.SIGINT)        # and KeyboardInterrupt here
+  finally:
+    for s, h in before.items():
+      signal.signal(s, h)
+
+
 # ----------------------------------------------------------------------------- slow: training
 
 
@@ -365,6 +377,23 @@ def test_more_epochs_extend_a_finished_run_bitwise(straight, tmp_path, caplog):
   c.seed, c.optim.lr = 1, 0.5                       # the finished run, another seed and lr
   with pytest.raises(config_diff.ConfigChangedError, match="optim.lr 0.01 -> 0.5, seed 0 -> 1"):
     _run(c, tmp_path / "run")
+
+
+@pytest.mark.slow
+def test_a_signal_while_the_finished_run_closes_changes_nothing(straight, tmp_path, monkeypatch,
+                                                                 caplog):
+  close = train_lib.MetricWriter.close
+  def close_after_a_signal(self):               # the last thing the run closes
+    os.kill(os.getpid(), signal.SIGTERM)
+    close(self)
+  monkeypatch.setattr(train_lib.MetricWriter, "close", close_after_a_signal)
+  before = signal.getsignal(signal.SIGTERM)
+  with caplog.at_level("WARNING"):
+    done = _run(_config(), tmp_path / "run")   # returns: the signal found the run's handlers
+  assert done["step"] == 8 and done["miou"] == straight["miou"]
+  assert any("SIGTERM arrived after the last step of this run (step 8, saved)" in r.getMessage()
+             for r in caplog.records)
+  assert signal.getsignal(signal.SIGTERM) == before        # the run's handlers are gone
 
 
 def _kill_test():

@@ -83,7 +83,7 @@ def fake_worker(workdir: str, epochs: int = 6, delay: float = 0.02) -> None:
   """Trains tests/fakes.py's model (checkpoint every 2 steps, a loss record every step)."""
   sys.path.insert(0, os.path.join(ROOT, "tests"))
   import fakes  # noqa: PLC0415
-  from sbevnet_jax import train_lib  # noqa: PLC0415
+  from sbevnet_jax import preemption, train_lib  # noqa: PLC0415
 
   class SlowSource(fakes.FakeSource):
     def __getitem__(self, i):
@@ -95,8 +95,11 @@ def fake_worker(workdir: str, epochs: int = 6, delay: float = 0.02) -> None:
   c.optim.num_epochs = int(epochs)
   c.train.checkpoint_every = 2
   c.train.keep_checkpoints = 3
-  train_lib.train_and_evaluate(c, workdir, model=fakes.FakeSBEVNet(),
-                               sources=(SlowSource(16), fakes.FakeSource(4, seed=1)))
+  try:
+    train_lib.train_and_evaluate(c, workdir, model=fakes.FakeSBEVNet(),
+                                 sources=(SlowSource(16), fakes.FakeSource(4, seed=1)))
+  finally:
+    preemption.ignore_from_now()       # as train.py: a signal while it exits changes nothing
 
 
 def fake_command(epochs: int = 6, delay: float = 0.02) -> Callable[[str], list[str]]:
