@@ -411,3 +411,16 @@ def test_the_self_supervised_summary_compares_the_three_depth_signals():
                       "disparity loss's gain (car IoU 30.00).")
   assert lines[1].startswith("- `full`: stereo gain not run") and "reaches" not in lines[1]
   assert lines[0] in studies.markdown_table(res)
+
+
+def test_a_probe_dry_run_counts_the_runs_it_must_train_first(tmp_path):
+  # The committed probe results and their siblings give the times; seed 3 has no record and
+  # no run directory: each of its probes needs its run trained first, and the estimate says so.
+  base = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
+  plan = studies.make_plan(base, "probe", seeds=[3], runs_root=str(tmp_path / "none"),
+                           out_dir=os.path.join(ROOT, "results/synthetic/probe"))
+  results = studies.load_results(plan.out_dir)
+  n = len(plan.rows)
+  last = studies.describe(plan, results).splitlines()[-1]
+  assert last.startswith(f"0 done, {n} remaining: about ")
+  assert f"{n} probes at " in last and f"and {n} of their runs to train first" in last

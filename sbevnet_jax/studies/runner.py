@@ -501,6 +501,14 @@ def describe(plan: Plan, results: Mapping) -> str:
   eta = (f"about {n_todo * est / 3600:.1f} h at {est / 60:.1f} min per run (the mean of the "
          "finished runs)" if est and n_todo else "no estimate (no finished run records a wall "
          "time)" if n_todo else "nothing to do")
+  untrained = [t for t, s, _ in st if s == "todo" and t.row.kind == "probe"
+               and not _is_finished(t.run_dir, t.config)]
+  if untrained and est:
+    train_walls = [r["wall_s"] for r in recorded_elsewhere(plan).values() if r.get("wall_s")]
+    train_s = float(np.mean(train_walls)) if train_walls else est
+    eta = (f"about {(n_todo * est + len(untrained) * train_s) / 3600:.1f} h: {n_todo} probes at "
+           f"{est / 60:.1f} min, and {len(untrained)} of their runs to train first at "
+           f"{train_s / 60:.1f} min (the means of the finished ones)")
   lines.append(f"{n_done} done, {n_todo} remaining: {eta}")
   return "\n".join(lines)
 
