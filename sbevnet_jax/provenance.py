@@ -48,11 +48,13 @@ def accelerator() -> str | None:
   return None if d.platform == "cpu" else str(getattr(d, "device_kind", d.platform))
 
 
-def provenance(on_device: bool = True) -> dict:
+def provenance(on_device: bool = True, code: tuple[str, bool | None] | None = None) -> dict:
   """{commit, dirty, cpu, accelerator, date}: what a record needs to say where and when it was
   measured. `on_device`: the measurement ran on jax's default device (a tool that only runs
-  CPU work, or other processes, passes False, so jax's backend is not started for this)."""
-  commit, dirty = git_commit()
+  CPU work, or other processes, passes False, so jax's backend is not started for this).
+  `code`: the (commit, dirty) of `git_commit()` read when the job started, for a long job
+  (the checkout may move on while it runs; the record names the code the job ran)."""
+  commit, dirty = git_commit() if code is None else code
   return {"commit": commit, "dirty": dirty, "cpu": cpu_model(),
           "accelerator": accelerator() if on_device else None,
           "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}

@@ -237,6 +237,9 @@ def test_every_record_gets_the_commit_the_cpu_or_device_and_the_utc_date(tmp_pat
   monkeypatch.setattr(jax, "devices", lambda *a: [Gpu()])
   assert bench_common.provenance()["accelerator"] == "NVIDIA H100 80GB HBM3"
   assert bench_common.provenance(on_device=False)["accelerator"] is None
+  # a long job names the code it started with, read before the checkout moved on
+  started = bench_common.provenance(code=("a" * 40, True))
+  assert (started["commit"], started["dirty"]) == ("a" * 40, True)
 
 
 # ----------------------------------------------------------------------------- what bench/ holds

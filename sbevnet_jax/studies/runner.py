@@ -285,6 +285,7 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
   results = _skeleton(plan, results)
   new = 0
   t_start = time.time()
+  code = provenance.git_commit()        # the code this process runs, whatever HEAD is later
   todo = status(plan, results)
   remaining = sum(1 for _, s, _ in todo if s not in ("recorded",))
   check_datasets([t.config for t, s, _ in todo if s in ("todo", "partial")
@@ -298,7 +299,7 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
             f"{rec['recorded_in']}, mIoU {100 * rec['miou']:.2f}")
       continue
     if task.row.kind == "probe":
-      record = _do_probe(task, state, probe_steps, plan, log)
+      record = _do_probe(task, state, probe_steps, plan, log, code)
     else:
       if state != "finished":
         if max_runs is not None and new >= max_runs:
@@ -322,7 +323,7 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
         record = _seed_record(evaluate_run(task.run_dir, task.config),
                               os.path.basename(task.run_dir), task.run_dir, task.chash, None)
       if state != "finished":         # trained by this call: where, when, at which commit
-        record["provenance"] = provenance.provenance()
+        record["provenance"] = provenance.provenance(code=code)
     entry.setdefault("seeds", {})[str(task.seed)] = record
     remaining -= 1
     _save(plan, results)
@@ -361,7 +362,8 @@ def rewrite_outputs(plan: Plan, *, log: Callable[[str], None] = print) -> dict:
   return finalize(plan, results, log=log, ensembles=False)
 
 
-def _do_probe(task: Task, state: str, steps: int, plan: Plan, log) -> dict:
+def _do_probe(task: Task, state: str, steps: int, plan: Plan, log,
+              code: tuple[str, bool | None]) -> dict:
   """Trains the probed run when it is missing, then probes it."""
   out_dir = os.path.join(task.run_dir, "probe")
   path = os.path.join(out_dir, probe.PROBE_FILE)
@@ -377,7 +379,7 @@ def _do_probe(task: Task, state: str, steps: int, plan: Plan, log) -> dict:
   with open(path) as f:
     record = _probe_record(task, json.load(f), task.chash, wall)
   if wall is not None:                # probed by this call
-    record["provenance"] = provenance.provenance()
+    record["provenance"] = provenance.provenance(code=code)
   return record
 
 
