@@ -32,7 +32,7 @@ from sbevnet_jax.provenance import (accelerator, cpu_model, git_commit,  # noqa:
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The keys `provenance` adds to every record.
-PROVENANCE_KEYS = ("commit", "dirty", "cpu", "accelerator", "date")
+PROVENANCE_KEYS = ("commit", "dirty", "cpu", "accelerator", "jax", "date")
 
 # The authors' PyTorch network timed once on the project's 2-core AMD EPYC (torch 2.13, 2
 # threads, CARLA config, float32), with JAX's float32 2048^3 matmul at 345 GFLOP/s on the same

@@ -1,5 +1,6 @@
-"""Where and when something was computed: the checkout's commit, the CPU, the accelerator and
-the UTC date. The benchmarks' records and the study runner's seed records carry it."""
+"""Where and when something was computed: the checkout's commit, the CPU, the accelerator, the
+jax version and the UTC date. The benchmarks' records and the study runner's seed records
+carry it."""
 from __future__ import annotations
 
 import datetime
@@ -48,13 +49,27 @@ def accelerator() -> str | None:
   return None if d.platform == "cpu" else str(getattr(d, "device_kind", d.platform))
 
 
+def jax_version() -> str:
+  """jax's and jaxlib's versions, e.g. "0.10.2" (or "jax 0.10.2, jaxlib 0.10.1" when they
+  differ), read from the installed packages without starting jax."""
+  from importlib import metadata  # noqa: PLC0415
+  def version(name):
+    try:
+      return metadata.version(name)
+    except metadata.PackageNotFoundError:
+      return "unknown"
+  jax, jaxlib = version("jax"), version("jaxlib")
+  return jax if jax == jaxlib else f"jax {jax}, jaxlib {jaxlib}"
+
+
 def provenance(on_device: bool = True, code: tuple[str, bool | None] | None = None) -> dict:
-  """{commit, dirty, cpu, accelerator, date}: what a record needs to say where and when it was
-  measured. `on_device`: the measurement ran on jax's default device (a tool that only runs
-  CPU work, or other processes, passes False, so jax's backend is not started for this).
+  """{commit, dirty, cpu, accelerator, jax, date}: what a record needs to say where and when it
+  was measured (training is bitwise deterministic on one CPU and jax version, not across
+  them). `on_device`: the measurement ran on jax's default device (a tool that only runs CPU
+  work, or other processes, passes False, so jax's backend is not started for this).
   `code`: the (commit, dirty) of `git_commit()` read when the job started, for a long job
   (the checkout may move on while it runs; the record names the code the job ran)."""
   commit, dirty = git_commit() if code is None else code
   return {"commit": commit, "dirty": dirty, "cpu": cpu_model(),
-          "accelerator": accelerator() if on_device else None,
+          "accelerator": accelerator() if on_device else None, "jax": jax_version(),
           "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}

@@ -45,6 +45,8 @@ import speed  # noqa: E402
 import stage_times  # noqa: E402
 import vs_reference  # noqa: E402
 
+KEYS = list(bench_common.PROVENANCE_KEYS)      # first in every record
+
 _spec = importlib.util.spec_from_file_location("bench_pipeline", os.path.join(BENCH, "pipeline.py"))
 bench_pipeline = importlib.util.module_from_spec(_spec)   # bench/pipeline.py, not the package's
 _spec.loader.exec_module(bench_pipeline)
@@ -83,7 +85,7 @@ def test_speed_forward_train_pipeline_write_the_json_keys(tmp_path):
                   f"--config.data.dataset_json={tmp_path / 'absent' / 'dataset.json'}")
   assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
   assert rec["device"].startswith("cpu") and rec["jax"] and rec["jaxlib"]
-  assert list(rec)[:5] == list(bench_common.PROVENANCE_KEYS)    # where and when, first
+  assert list(rec)[:len(KEYS)] == KEYS    # where and when, first
   assert rec["commit"] == bench_common.git_commit()[0] and rec["accelerator"] is None
   by_what = {x["what"]: x for x in rec["results"]}
   assert set(by_what) == {"forward", "train", "pipeline"}
@@ -228,6 +230,7 @@ def test_every_record_gets_the_commit_the_cpu_or_device_and_the_utc_date(tmp_pat
   assert list(out) == [*bench_common.PROVENANCE_KEYS, "median_s"]
   assert (out["commit"], out["dirty"]) == bench_common.git_commit()
   assert out["cpu"] == bench_common.cpu_model() and out["accelerator"] is None     # the CPU here
+  assert out["jax"] == jax.__version__                       # jax and jaxlib agree here
   date = datetime.datetime.strptime(out["date"], "%Y-%m-%dT%H:%M:%SZ").replace(
       tzinfo=datetime.timezone.utc)
   assert before <= date <= datetime.datetime.now(datetime.timezone.utc)
@@ -329,7 +332,7 @@ def test_datagen_and_pipeline_benchmarks_write_their_records(tmp_path, capsys):
                   "32x24", "--n_hmap", "8", "--workers", "1", "--json", str(rec_path)) == 0
   rec = json.loads(rec_path.read_text())
   assert rec["samples"] == 5 and rec["seconds"] > 0 and rec["cpu_seconds"] > 0
-  assert list(rec)[:5] == list(bench_common.PROVENANCE_KEYS) and rec["accelerator"] is None
+  assert list(rec)[:len(KEYS)] == KEYS and rec["accelerator"] is None
   assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec
   assert (out / "dataset.json").exists()                 # --out kept
   pipe_path = tmp_path / "pipeline.json"
@@ -440,7 +443,7 @@ def test_bf16_forms_times_every_form_and_their_errors(tmp_path, capsys):
              for r in rows)
   assert set(rec["results"]["inprocess"]["matmul"]) == {"float32", "bf16_f32acc"}
   assert set(rec["cpu_features"]) == set(bf16_forms.CPU_FEATURES)
-  assert list(rec)[:5] == list(bench_common.PROVENANCE_KEYS)
+  assert list(rec)[:len(KEYS)] == KEYS
   assert len([l for l in rec["table"].splitlines() if l.startswith("| tiny")]) == 5
   assert run_tool(bf16_forms, "--flag_sets=nosuch", "--shapes=tiny") == 2
   assert "unknown ['nosuch']" in capsys.readouterr().err
