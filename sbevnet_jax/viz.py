@@ -687,6 +687,56 @@ def plot_study_rows(results: Mapping, path, paper: Mapping = {}, title: str | No
   return True
 
 
+def _depth_signal(results: Mapping, name: str) -> str:
+  """What supervised row `name`'s cost volume, from the results' training condition: 'disparity
+  loss', 'photometric loss' (both when both weigh) or 'no depth loss'."""
+  cond = results.get("condition") or {}
+  weights = {k: v.get("ours") for k, v in cond.get("common", {}).items()
+             if k in ("loss.disparity_weight", "loss.photometric_weight")}
+  weights.update(cond.get("rows", {}).get(name, {}))
+  on = [label for key, label in (("loss.disparity_weight", "disparity loss"),
+                                 ("loss.photometric_weight", "photometric loss"))
+        if float(weights.get(key) or 0) > 0]
+  return " + ".join(on) or "no depth loss"
+
+
+def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> bool:
+  """The disparity probe's 3-px error per probed row (lower: the frozen cost volume holds more
+  depth) as seed mean ± std bars, one dot per seed, and the paper's CARLA value of the row's
+  variant (`paper[variant]['probe_carla_bad3_pct']`). False when no row is probed."""
+  rows = [(r, [s["bad3_pct"] for s in r.get("seeds", {}).values() if "bad3_pct" in s])
+          for r in results["rows"]]
+  rows = [(r, v) for r, v in rows if v]
+  if not rows:
+    return False
+  fig = Figure(figsize=(8, 0.45 * len(rows) + 1.6))
+  ax = fig.subplots()
+  y = np.arange(len(rows))[::-1]
+  ax.barh(y, [np.mean(v) for _, v in rows], color="#6a9fd4", capsize=4,
+          xerr=[np.std(v, ddof=1) if len(v) > 1 else 0 for _, v in rows],
+          label="ours: seed mean ± std")
+  first = True
+  for yi, (r, v) in zip(y, rows):
+    ax.scatter(v, np.full(len(v), yi) + np.linspace(-0.15, 0.15, len(v)), s=12,
+               color="#1b3b6f", zorder=3)
+    variant = r.get("overrides", {}).get("model.variant", r["name"])
+    p = paper.get(variant, {}).get("probe_carla_bad3_pct")
+    if p is not None:
+      ax.scatter([p], [yi], marker="D", color="#c0392b", zorder=5,
+                 label="paper, CARLA (no depth loss)" if first else None)
+      first = False
+  ax.set_yticks(y, [f"{r.get('overrides', {}).get('model.variant', r['name'])}, "
+                    f"{_depth_signal(results, r['name'])} ({len(v)} seed"
+                    f"{'s' if len(v) > 1 else ''})" for r, v in rows])
+  ax.set_xlabel("3-px disparity error of the probe (%), lower is better")
+  ax.set_title("disparity probe: how much depth each frozen cost volume holds")
+  ax.legend(fontsize=8, loc="upper right")
+  ax.grid(axis="x", alpha=0.3)
+  fig.tight_layout()
+  fig.savefig(str(path), dpi=120)
+  return True
+
+
 def plot_study_distance(results: Mapping, path, names: Sequence[str] = ("stereo", "full")
                         ) -> bool:
   """IoU within / beyond d of the rows in `names`: seed mean (band: ± std) and ensembles."""

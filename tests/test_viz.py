@@ -268,3 +268,25 @@ def test_distance_curves_png(tmp_path):
   curves = {"m0": {"d": [10, 20], "within": {"miou": [0.5, None]}, "beyond": {"miou": [0.3, 0.2]}}}
   viz.plot_distance_curves(curves, tmp_path / "c.png", title="t")
   assert Image.open(tmp_path / "c.png").size == (1000, 400)
+
+
+def test_probe_picture_labels_each_row_by_variant_and_depth_signal(tmp_path):
+  cond = {"common": {"loss.disparity_weight": {"ours": 1.0, "paper": 0.0}},
+          "rows": {"stereo": {}, "cmd, no disparity loss": {"loss.disparity_weight": 0.0},
+                   "stereo, photometric loss": {"loss.disparity_weight": 0.0,
+                                                "loss.photometric_weight": 1.0}}}
+  seeds = lambda *v: {str(i): {"bad3_pct": x} for i, x in enumerate(v)}
+  rows = [{"name": "stereo", "overrides": {"model.variant": "stereo"}, "seeds": seeds(3, 4)},
+          {"name": "cmd, no disparity loss", "overrides": {"model.variant": "cmd"},
+           "seeds": seeds(20)},
+          {"name": "stereo, photometric loss", "overrides": {"model.variant": "stereo"},
+           "seeds": seeds(11, 12, 10)},
+          {"name": "full", "overrides": {"model.variant": "full"}, "seeds": {}}]
+  results = {"study": "probe", "rows": rows, "condition": cond}
+  assert [viz._depth_signal(results, r["name"]) for r in rows[:3]] == [
+      "disparity loss", "no depth loss", "photometric loss"]
+  path = tmp_path / "probe.png"
+  assert viz.plot_probe_rows(results, path, {"cmd": {"probe_carla_bad3_pct": 6.84}})
+  assert Image.open(path).size[1] > 150                  # three rows drawn, `full` has none
+  assert not viz.plot_probe_rows({"study": "probe", "rows": rows[3:]}, tmp_path / "none.png")
+  assert not (tmp_path / "none.png").exists()

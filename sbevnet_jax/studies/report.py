@@ -433,6 +433,7 @@ PLOTS = {
     "ablation": {"ablation.png": lambda r, p: viz.plot_study_rows(r, p, PAPER),
                  "distance.png": _distance_plot(("stereo", "full"))},
     "data_amount": {"data_amount.png": viz.plot_data_amount},
+    "probe": {"probe.png": lambda r, p: viz.plot_probe_rows(r, p, PAPER)},
     "geometry": {"geometry.png": lambda r, p: viz.plot_study_rows(r, p, PAPER),
                  "distance.png": _distance_plot(("stereo", "stereo + exact geometry", "full",
                                                  "full + exact geometry"))},
