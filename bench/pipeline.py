@@ -1,7 +1,7 @@
 """Measures input-pipeline throughput (decoded samples per second) with 0 and N workers.
 
 usage:
-  python bench/pipeline.py DATASET_JSON [--batch_size 4 --batches 60 --workers 0 2]
+  python bench/pipeline.py --dataset_json=PATH [--batch_size 4 --batches 60 --workers 0 2]
                            [--size WxH] [--json OUT.json]
 
 Reads the training split with the data package's reader and grain pipeline
@@ -20,7 +20,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # bench/ is not a package: its scripts find the repository and each other through sys.path.
 sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
-from absl import flags  # noqa: E402
+from absl import app, flags  # noqa: E402
 
 import common as bc  # noqa: E402  (bench/common.py)
 import speed  # noqa: E402  (bench/speed.py: time_pipeline)
@@ -29,6 +29,7 @@ from sbevnet_jax.data import authors_format as af  # noqa: E402
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
+cli.DEFINE_dataset_json("dataset.json whose training split is read (required)", FLAGS)
 flags.DEFINE_integer("batch_size", 4, "samples per batch", **_F)
 flags.DEFINE_integer("batches", 60, "timed batches per worker count", **_F)
 flags.DEFINE_list("workers", ["0", "2"], "grain worker counts to time", **_F)
@@ -37,10 +38,11 @@ flags.DEFINE_string("json", None, "also write the record here (default: not writ
 
 
 def main(argv) -> int:
-  if len(argv) != 2:
-    print(f"expected one DATASET_JSON argument, got {argv[1:]} (see --help)", file=sys.stderr)
-    return 2
-  dataset_json = argv[1]
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if not FLAGS.dataset_json:
+    raise app.UsageError("--dataset_json is required (e.g. data/synthetic/dataset.json)")
+  dataset_json = FLAGS.dataset_json
   spec = af.spec_from_files(dataset_json)
   if FLAGS.size:
     w, h = (int(v) for v in FLAGS.size.lower().split("x"))

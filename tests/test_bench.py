@@ -18,6 +18,7 @@ import sys
 import tempfile
 
 import pytest
+from absl import app
 
 import fakes
 from sbevnet_jax import cli, config_lib, models
@@ -336,14 +337,15 @@ def test_datagen_and_pipeline_benchmarks_write_their_records(tmp_path, capsys):
   assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec
   assert (out / "dataset.json").exists()                 # --out kept
   pipe_path = tmp_path / "pipeline.json"
-  assert run_tool(bench_pipeline, str(out / "dataset.json"), "--batch_size", "2", "--batches",
-                  "1", "--workers", "0", "--json", str(pipe_path)) == 0
+  assert run_tool(bench_pipeline, "--dataset_json", str(out / "dataset.json"), "--batch_size",
+                  "2", "--batches", "1", "--workers", "0", "--json", str(pipe_path)) == 0
   pipe = json.loads(pipe_path.read_text())
   assert pipe["image"] == "32x24" and pipe["n_hmap"] == 8 and DATE.match(pipe["date"])
   assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == pipe
   (row,) = pipe["runs"]
   assert row["workers"] == 0 and row["samples_per_s"] > 0 and row["cpu_s_per_sample"] >= 0
-  assert run_tool(bench_pipeline) == 2                   # no DATASET_JSON
+  with pytest.raises(app.UsageError, match="--dataset_json is required"):
+    run_tool(bench_pipeline)
 
 
 @pytest.mark.slow
