@@ -133,6 +133,17 @@ def help_text(flag_values: flags.FlagValues, doc: str) -> str:
   return "\n\n".join(parts) + "\n"
 
 
+def _print_help(text: str) -> None:
+  """Prints `text` and exits 0, also when the reader stops early (`--help | head`): the rest
+  of the output goes nowhere instead of a BrokenPipeError traceback."""
+  try:
+    print(text)
+    sys.stdout.flush()
+  except BrokenPipeError:
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+  sys.exit(0)
+
+
 def parse_flags(flag_values: flags.FlagValues, argv: Sequence[str], doc: str) -> list[str]:
   """--help / -h: prints `help_text` and exits 0. Else parses the tool's flags (any order),
   then absl's global flags on the rest; returns the positional arguments with argv[0] first.
@@ -141,8 +152,7 @@ def parse_flags(flag_values: flags.FlagValues, argv: Sequence[str], doc: str) ->
   global _VERBOSE
   argv = normalise_argv(list(argv), flag_values)
   if any(a in HELP_ARGS for a in argv[1:]):
-    print(help_text(flag_values, doc))
-    sys.exit(0)
+    _print_help(help_text(flag_values, doc))
   try:
     rest = flag_values(argv, known_only=True)
     rest = flags.FLAGS(rest)

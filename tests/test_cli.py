@@ -79,6 +79,21 @@ def test_help_text_has_a_one_line_description_and_every_default(capsys):
   assert "--out: output (default: none)" in out
 
 
+def test_help_into_a_reader_that_stops_early_exits_0_without_a_traceback(monkeypatch):
+  read, write = os.pipe()
+  os.close(read)                                   # `--help | head`: head has gone
+  pipe = os.fdopen(write, "w", buffering=1)
+  monkeypatch.setattr(sys, "stdout", pipe)
+  try:
+    with pytest.raises(SystemExit) as e:
+      cli.parse_flags(_flags(), ["e", "--help"], "Evaluates things.\n" + "more\n" * 20000)
+    assert e.value.code == 0
+    print("later output goes nowhere", file=pipe, flush=True)   # no BrokenPipeError either
+  finally:
+    monkeypatch.undo()
+    pipe.close()
+
+
 def test_a_bad_flag_exits_naming_it(capsys):
   with pytest.raises(SystemExit) as e:
     cli.parse_flags(_flags(), ["e", "--bogus", "1"], "doc")
