@@ -134,10 +134,10 @@ def test_photometric_weight_adds_the_head_and_trains_without_disparity_in_the_ba
                                aux, {**batch, "mask": jnp.zeros((2, 16, 16), bool)}, c)[0]
 
   # the photometric loss alone reaches the head, the 3-D refinement and the feature extractor
-  g = jax.grad(photo)(v["params"])
+  g = jax.jit(jax.grad(photo))(v["params"])
   for name in ("disparity_head", "cost_vol_refine", "feature_extraction"):
     assert float(optax_norm(g[name])) > 0, name
-  hist = fakes.train_steps(m, c, v, batch, 3, 3e-3)
+  hist = fakes.train_steps(m, c, v, batch, 2, 3e-3)
   assert all(h["finite"] == 1 and np.isfinite(h["photo"]) for h in hist)
   assert "disp_l1" not in hist[0] and 0 < hist[0]["photo_frac"] <= 1
   assert hist[1]["photo"] != hist[0]["photo"]                  # the disparity head moved

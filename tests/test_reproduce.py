@@ -80,6 +80,11 @@ def test_summaries_and_table_against_hand_values():
   assert "+1.35" in full_line and "| 2 |" in full_line           # the failed seed not counted
 
 
+# The tests of the `study` fixture run in one pytest-xdist worker (`--dist loadgroup`,
+# pyproject), so that its trainings happen once, not once per worker.
+ON_THE_STUDY = pytest.mark.xdist_group("reproduce_study")
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
   """Two smoke variants x two seeds, run twice; the first pass is interrupted after 1 run."""
@@ -104,6 +109,7 @@ def study(tmp_path_factory):
 
 
 @pytest.mark.slow
+@ON_THE_STUDY
 def test_first_invocation_stops_after_max_runs(study):
   plan, first, done, logs, t = study
   got = [(r["name"], s) for r in first["rows"] for s in r["seeds"]]
@@ -113,6 +119,7 @@ def test_first_invocation_stops_after_max_runs(study):
 
 
 @pytest.mark.slow
+@ON_THE_STUDY
 def test_results_schema(study):
   plan, first, done, logs, t = study
   res = json.loads(done)
@@ -138,6 +145,7 @@ def test_results_schema(study):
 
 
 @pytest.mark.slow
+@ON_THE_STUDY
 def test_interrupted_run_resumed_and_second_invocation_trains_nothing(study):
   plan, first, done, logs, t = study
   i = logs.index("--- second invocation ---")
@@ -149,6 +157,7 @@ def test_interrupted_run_resumed_and_second_invocation_trains_nothing(study):
 
 
 @pytest.mark.slow
+@ON_THE_STUDY
 def test_done_from_results_alone_and_dry_run(study, tmp_path):
   plan, first, done, logs, t = study
   # A clean clone: the committed results, no run directories at all.
@@ -165,6 +174,7 @@ def test_done_from_results_alone_and_dry_run(study, tmp_path):
 
 
 @pytest.mark.slow
+@ON_THE_STUDY
 def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
   plan, first, done, logs, t = study
   # another study next to the ablation's output folder, one row with the same run as
@@ -198,6 +208,7 @@ def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
 
 
 @pytest.mark.slow
+@ON_THE_STUDY
 def test_ensemble_over_the_seeds_whose_runs_are_here(study, tmp_path):
   plan, first, done, logs, t = study
   row = next(r for r in json.loads(done)["rows"] if r["name"] == "stereo")
