@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sbevnet_jax import checkpoints, config_lib, studies, train_lib
-from sbevnet_jax.studies import runner
+from sbevnet_jax.studies import report, runner
 
 from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
@@ -435,3 +435,22 @@ def test_a_probe_dry_run_counts_the_runs_it_must_train_first(tmp_path):
   last = studies.describe(plan, results).splitlines()[-1]
   assert last.startswith(f"0 done, {n} remaining: about ")
   assert f"{n} probes at " in last and f"and {n} of their runs to train first" in last
+
+
+def test_probe_claims_compare_3px_errors_lower_is_better():
+  seeds = lambda *v: {str(i): {"bad3_pct": x} for i, x in enumerate(v)}
+  res = {"study": "probe", "condition": COND, "rows": [
+      {"name": "stereo, no disparity loss", "seeds": seeds(24.0, 25.0)},
+      {"name": "cmd, no disparity loss", "seeds": seeds(30.0, 33.0)},
+      {"name": "stereo, photometric loss", "seeds": seeds(11.0, 12.0, 10.0)}]}
+  found = report.claims(res)
+  assert len(found) == 2                     # the rows with a disparity loss are missing
+  cmd = next(c for c in found if c["claim"].startswith("CMD"))
+  # cmd - stereo = 31.5 - 24.5 = +7.0 points, SE sqrt(0.5 / 2 + 4.5 / 2): CMD is worse
+  assert cmd["ours"]["diff"] == pytest.approx(0.07)
+  assert cmd["ours"]["se"] == pytest.approx(math.sqrt(2.5) / 100)
+  assert cmd["verdict"] == "contradicts" and cmd["paper"] == "-1.08 CARLA"
+  photo = next(c for c in found if c["claim"].startswith("the photometric"))
+  assert photo["ours"]["diff"] == pytest.approx(-0.135) and photo["verdict"] == "supports"
+  table = report.claims_table(res)
+  assert "difference ± SE (3-px error points)" in table and "| +7.00 ± 1.58 | 2/2 |" in table

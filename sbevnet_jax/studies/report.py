@@ -359,6 +359,21 @@ def _distance_claim(results, name: str = "full") -> dict | None:
           "paper": "falls for every method (Sec. 4.6.1)", "verdict": verdict}
 
 
+def _probe_claim(results, claim: str, base: str, other: str, paper: str) -> dict | None:
+  """'`other`'s cost volume holds more depth than `base`'s': the difference of their seed
+  means of the probe's 3-px error (`other` - `base`; negative supports), its SE, a verdict."""
+  a, b = row_entry(results, base), row_entry(results, other)
+  if not a or not b:
+    return None
+  c = compare(a, b, key="bad3_pct")
+  if c["diff"] is None:
+    return None
+  ours = {k: (None if c.get(k) is None else c[k] / 100) for k in ("diff", "se")}  # fractions
+  ours["n"] = c["n"]
+  verdict = {"lower": "supports", "higher": "contradicts"}.get(c["verdict"], "cannot resolve")
+  return {"claim": claim, "ours": ours, "paper": paper, "verdict": verdict}
+
+
 def claims(results: Mapping) -> list[dict]:
   """The paper's comparative claims this study's results can speak to, each with our
   difference of seed means, its standard error and a verdict (`compare`: resolved when the
@@ -381,6 +396,20 @@ def claims(results: Mapping) -> list[dict]:
     out += [c for c in (_pair_claim(results, *p) for p in pairs) if c]
     out += [c for c in (_ensemble_claim(results), _distance_claim(results, "full"),
                         _distance_claim(results, "stereo")) if c]
+  elif study == "probe":
+    paper = f"{PAPER['cmd']['probe_carla_bad3_pct'] - PAPER['stereo']['probe_carla_bad3_pct']:+.2f}"
+    out += [c for c in (
+        _probe_claim(results, "CMD's volume holds more depth than stereo only's, no depth loss "
+                     "(the paper's condition)", "stereo, no disparity loss",
+                     "cmd, no disparity loss", paper + " CARLA"),
+        _probe_claim(results, "CMD's volume holds more depth than stereo only's, both with the "
+                     "disparity loss", "stereo", "cmd", "not in the paper"),
+        _probe_claim(results, "the photometric loss gives stereo only's volume more depth than "
+                     "no depth loss", "stereo, no disparity loss", "stereo, photometric loss",
+                     "not in the paper"),
+        _probe_claim(results, "the disparity loss gives stereo only's volume more depth than the "
+                     "photometric loss", "stereo, photometric loss", "stereo",
+                     "not in the paper")) if c]
   elif study == "data_amount":
     c = _pair_claim(results, "100% of the data above 10%", "full, 10% of the data",
                     "full, 100% of the data")
@@ -404,11 +433,12 @@ def claims_table(results: Mapping) -> str:
   rows = claims(results)
   if not rows:
     return ""
-  return _with_condition(results, _claims_lines(rows))
+  unit = "3-px error points" if results.get("study") == "probe" else "mIoU points"
+  return _with_condition(results, _claims_lines(rows, unit))
 
 
-def _claims_lines(rows: list[dict]) -> str:
-  lines = ["| claim (paper) | paper | ours: difference ± SE (mIoU points) | seeds | verdict |",
+def _claims_lines(rows: list[dict], unit: str = "mIoU points") -> str:
+  lines = [f"| claim (paper) | paper | ours: difference ± SE ({unit}) | seeds | verdict |",
            "|---|---|---|---|---|"]
   for c in rows:
     o = c["ours"]

@@ -32,7 +32,8 @@ def summarise(seeds: Mapping[str, Mapping]) -> tuple[dict | None, dict | None]:
 def compare(a: Mapping, b: Mapping, key: str = "miou", beyond: float | None = None) -> dict:
   """`b - a` on the seed means of two rows, its standard error (Welch, from the seed spreads)
   and a verdict: 'higher' / 'lower' when |diff| > 2 SE (about 95% with few seeds), else
-  'unresolved'. Rows are results.json rows. `beyond=d` compares the mIoU of the cells beyond
+  'unresolved'. Rows are results.json rows; `key` is 'miou', 'stereo_gain' or a number each
+  seed record holds (a probe's 'bad3_pct'). `beyond=d` compares the mIoU of the cells beyond
   d metres (a distance of the seeds' `distance` curves) instead of the whole grid's."""
   def values(row):
     out = []
@@ -46,6 +47,9 @@ def compare(a: Mapping, b: Mapping, key: str = "miou", beyond: float | None = No
         out.append(r["miou"])
       elif key == "stereo_gain" and "stereo_gain" in r:
         out.append(r["stereo_gain"]["miou"])
+      elif key not in ("miou", "stereo_gain") and isinstance(r.get(key), (int, float)):
+        out.append(r[key])                 # a probe's score, e.g. 'bad3_pct'
+
     return np.asarray(out, np.float64)
 
   va, vb = values(a), values(b)
