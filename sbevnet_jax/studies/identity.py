@@ -6,6 +6,7 @@ change, including a `--config.X=...` override, gives new directories: runs never
 """
 from __future__ import annotations
 
+import base64
 import copy
 import hashlib
 import json
@@ -55,8 +56,9 @@ def _get_path(d: dict, path: str, default=None):
 
 
 def config_hash(config: ml_collections.ConfigDict) -> str:
-  """12 hex digits of sha1 over the config without seed, the `NEUTRAL` fields and the
-  `OPTIONAL` features that are off."""
+  """The run identity: the first 6 bytes of sha1 over the config without seed, the `NEUTRAL`
+  fields and the `OPTIONAL` features that are off, as 10 lowercase base32 characters (a-z,
+  2-7; not hexadecimal, so that it never reads as a commit)."""
   d = json.loads(config.to_json())
   for path in NEUTRAL:
     _drop(d, path)
@@ -64,7 +66,8 @@ def config_hash(config: ml_collections.ConfigDict) -> str:
     if _get_path(d, switch, off) == off:
       for path in (switch,) + options:
         _drop(d, path)
-  return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+  digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).digest()
+  return base64.b32encode(digest[:6]).decode().rstrip("=").lower()
 
 
 def run_dir(runs_root: str, config: ml_collections.ConfigDict, seed: int) -> str:
