@@ -409,6 +409,9 @@ def claims(results: Mapping) -> list[dict]:
                      "not in the paper"),
         _probe_claim(results, "the disparity loss gives stereo only's volume more depth than the "
                      "photometric loss", "stereo, photometric loss", "stereo",
+                     "not in the paper"),
+        _probe_claim(results, "twice the texture gives the photometric loss's volume more depth",
+                     "stereo, photometric loss", "stereo, photometric loss, texture x2",
                      "not in the paper")) if c]
   elif study == "data_amount":
     c = _pair_claim(results, "100% of the data above 10%", "full, 10% of the data",

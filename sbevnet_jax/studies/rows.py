@@ -147,7 +147,13 @@ STUDIES: dict[str, tuple[Row, ...]] = {
                   kind="probe"),
               Row("full, photometric loss", levers("full", **DEPTH_SIGNALS["photometric loss"]),
                   kind="probe"),
-              Row("full", _variant("full"), kind="probe")),
+              Row("full", _variant("full"), kind="probe"),
+              # the self_supervised study's texture x2 rows: does more texture give the
+              # photometric loss's volume more depth?
+              Row("stereo, no disparity loss, texture x2",
+                  levers(texture=2.0, **DEPTH_SIGNALS["no depth loss"]), kind="probe"),
+              Row("stereo, photometric loss, texture x2",
+                  levers(texture=2.0, **DEPTH_SIGNALS["photometric loss"]), kind="probe")),
     "parallax": PARALLAX,
     "self_supervised": SELF_SUPERVISED,
 }
