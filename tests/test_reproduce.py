@@ -421,7 +421,12 @@ def test_the_self_supervised_summary_compares_the_three_depth_signals():
                       "disparity loss: the photometric loss, reading no label, reaches 50% of the "
                       "disparity loss's gain (car IoU 30.00).")
   assert lines[1].startswith("- `full`: stereo gain not run") and "reaches" not in lines[1]
+  assert len(lines) == 2                       # no texture x2 row: no texture line
   assert lines[0] in studies.markdown_table(res)
+  res["rows"].append(row("stereo (photometric loss, texture x2)", [0.0624, -0.0022]))
+  assert studies.report.depth_signal_summary(res)[2] == (
+      "- `stereo` at texture x2: stereo gain not run without a depth loss (no seeds), "
+      "+3.01 ± 4.57 (2 seeds) with the photometric loss (seed 0 +6.24, seed 1 -0.22).")
 
 
 def test_a_probe_dry_run_counts_the_runs_it_must_train_first(tmp_path):

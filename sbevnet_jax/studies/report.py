@@ -248,7 +248,20 @@ def depth_signal_summary(results: Mapping) -> list[str]:
       line += (f": the photometric loss, reading no label, reaches {100 * share:.0f}% of the "
                "disparity loss's gain" + (f" (car IoU {100 * car:.2f})" if car else ""))
     out.append(line + ".")
+  none, photo = (row_entry(results, f"stereo ({k}, texture x2)")
+                 for k in ("no depth loss", "photometric loss"))
+  if none or photo:
+    out.append(f"- `stereo` at texture x2: stereo gain {_gain_text(none)} without a depth loss "
+               f"({_seed_gains(none)}), {_gain_text(photo)} with the photometric loss "
+               f"({_seed_gains(photo)}).")
   return out
+
+
+def _seed_gains(r: Mapping) -> str:
+  """'seed 0 +6.24, seed 1 +9.56' : a row's stereo gain per seed, or 'no seeds'."""
+  gains = [f"seed {k} {100 * v['stereo_gain']['miou']:+.2f}"
+           for k, v in (r.get("seeds") or {}).items() if "stereo_gain" in v]
+  return ", ".join(gains) or "no seeds"
 
 
 def _wall_line(results: Mapping) -> str:
