@@ -235,7 +235,8 @@ def _gain_text(r: Mapping | None) -> str:
 def depth_signal_summary(results: Mapping) -> list[str]:
   """One line per variant of the self-supervised study: its stereo gain without a depth loss,
   with the photometric loss and with the disparity loss, and the share of the disparity
-  loss's gain (seed means) the photometric loss reaches."""
+  loss's gain (seed means) the photometric loss reaches; then, when the texture x2 rows are
+  recorded, one line with their stereo gains and each seed's."""
   out = []
   for v in ("stereo", "full"):
     none, photo, gt = (row_entry(results, f"{v} ({k})") for k in
@@ -258,7 +259,7 @@ def depth_signal_summary(results: Mapping) -> list[str]:
 
 
 def _seed_gains(r: Mapping) -> str:
-  """'seed 0 +6.24, seed 1 +9.56' : a row's stereo gain per seed, or 'no seeds'."""
+  """A row's stereo gain per seed ('seed 0 +6.24, seed 1 +9.56'), or 'no seeds'."""
   gains = [f"seed {k} {100 * v['stereo_gain']['miou']:+.2f}"
            for k, v in (r.get("seeds") or {}).items() if "stereo_gain" in v]
   return ", ".join(gains) or "no seeds"
