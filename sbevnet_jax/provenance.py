@@ -30,16 +30,35 @@ def git_commit(root: str = ROOT) -> tuple[str, bool | None]:
 
 
 def cpu_model(path: str = "/proc/cpuinfo") -> str:
-  """The CPU's model name (the first `model name` line of `path`; else what `platform` says)
-  and the number of CPUs, e.g. "AMD EPYC 7B13, 2 CPUs"."""
-  name = ""
+  """The CPU's model name (the first `model name` line of `path`; else what `platform` says),
+  the number of CPUs and its widest vector units (`vector_units`), e.g. "AMD EPYC, 2 CPUs,
+  AVX-512 + BF16". Cloud CPUs often hide their model ("AMD EPYC"), and training is not bitwise
+  the same across vector units, so the record names them."""
+  name, flags = "", ""
   try:
     with open(path) as f:
-      name = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), "")
+      for line in f:
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and not name:
+          name = value.strip()
+        elif key in ("flags", "Features") and not flags:
+          flags = value
   except OSError:
     pass
   name = name or platform.processor() or platform.machine() or "unknown"
-  return f"{name}, {os.cpu_count()} CPUs"
+  units = vector_units(flags.split())
+  return f"{name}, {os.cpu_count()} CPUs" + (f", {units}" if units else "")
+
+
+def vector_units(flags) -> str:
+  """The x86 vector extensions among /proc/cpuinfo's `flags` that change what XLA's CPU code
+  does: "AVX2", "AVX-512", with "+ BF16" (avx512_bf16) and "+ AMX" (amx_tile); "" for none
+  of them (another architecture, or no flags line)."""
+  flags = set(flags)
+  parts = ["AVX-512"] if "avx512f" in flags else ["AVX2"] if "avx2" in flags else []
+  parts += [tag for flag, tag in (("avx512_bf16", "BF16"), ("amx_tile", "AMX")) if flag in flags]
+  return " + ".join(parts)
 
 
 def accelerator() -> str | None:

@@ -217,9 +217,23 @@ def test_cpu_model_reads_the_model_name_and_counts_the_cpus(tmp_path):
                   "model name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: fpu amx_tile\n"
                   "processor\t: 1\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\n")
   n = os.cpu_count()
-  assert bench_common.cpu_model(str(info)) == f"Intel(R) Xeon(R) Platinum 8480+, {n} CPUs"
+  assert bench_common.cpu_model(str(info)) == f"Intel(R) Xeon(R) Platinum 8480+, {n} CPUs, AMX"
+  info.write_text("model name\t: AMD EPYC\nflags\t\t: fpu avx2\n")
+  assert bench_common.cpu_model(str(info)) == f"AMD EPYC, {n} CPUs, AVX2"
+  info.write_text("model name\t: AMD EPYC\n")                # no flags line: nothing claimed
+  assert bench_common.cpu_model(str(info)) == f"AMD EPYC, {n} CPUs"
   fallback = bench_common.cpu_model(str(tmp_path / "missing"))    # e.g. macOS: platform's word
   assert fallback.endswith(f", {n} CPUs") and not fallback.startswith(",")
+
+
+def test_the_vector_units_are_the_widest_avx_with_bf16_and_amx():
+  from sbevnet_jax.provenance import vector_units
+  assert vector_units("fpu sse2 avx avx2 fma".split()) == "AVX2"
+  assert vector_units("avx2 avx512f avx512bw avx512_bf16".split()) == "AVX-512 + BF16"
+  assert vector_units("avx2 avx512f avx512_bf16 amx_bf16 amx_tile".split()) == (
+      "AVX-512 + BF16 + AMX")
+  assert vector_units("avx2 avx512f".split()) == "AVX-512"
+  assert vector_units("fp asimd sve".split()) == ""           # aarch64 names none of them
 
 
 def test_every_record_gets_the_commit_the_cpu_or_device_and_the_utc_date(tmp_path, monkeypatch):
