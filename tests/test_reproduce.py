@@ -393,6 +393,23 @@ def test_report_rewrites_outputs_from_results_alone(tmp_path, monkeypatch):
   assert "](results/synthetic/ablation/ablation.png)" in page
 
 
+def test_the_results_page_counts_the_seeds_trained_on_other_vector_units():
+  def rec(cpu):
+    return {"miou": 0.4, "provenance": {"cpu": cpu}} if cpu else {"miou": 0.4}
+  res = {"rows": [{"name": "a", "seeds": {"0": rec(None), "1": rec("AMD EPYC, 2 CPUs"),
+                                          "2": rec("AMD EPYC, 2 CPUs, AVX2")}},
+                  {"name": "b", "seeds": {"0": rec("AMD EPYC, 2 CPUs, AVX-512 + BF16"),
+                                          "1": rec("Intel Xeon, 8 CPUs, AVX-512 + BF16 + AMX"),
+                                          "2": rec("AMD EPYC, 2 CPUs, AVX-512 + BF16")}}]}
+  line = report.machines_line([("x", res, "")])
+  assert line.endswith(", except the 3 seed records whose `provenance.cpu` names other vector "
+                       "units: 2 on `AMD EPYC, 2 CPUs, AVX-512 + BF16`; 1 on `Intel Xeon, 8 "
+                       "CPUs, AVX-512 + BF16 + AMX`.")
+  assert "AVX2 (no AVX-512" in line
+  res["rows"].pop()                                   # AVX2 and unnamed only: no exception
+  assert report.machines_line([("x", res, "")]).endswith("(no AVX-512, no AMX).")
+
+
 @pytest.mark.parametrize("study", ["ablation", "data_amount", "geometry", "parallax"])
 def test_a_clean_clone_has_nothing_left_to_train_for_the_finished_studies(study, tmp_path):
   base = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))

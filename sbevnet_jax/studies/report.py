@@ -512,6 +512,30 @@ TITLES = {
 }
 
 
+VECTOR_UNITS = ("AVX2", "AVX-512", "BF16", "AMX")   # the parts of `provenance.vector_units`
+
+
+def machines_line(studies: list[tuple[str, Mapping, str]]) -> str:
+  """Where the studies' seeds were trained: the project's AVX2 AMD EPYC unless a seed record's
+  `provenance.cpu` names other vector units (`provenance.cpu_model`), counted per CPU."""
+  other: dict[str, int] = {}
+  for _, results, _ in studies:
+    for r in results.get("rows", []):
+      for rec in r.get("seeds", {}).values():
+        cpu = (rec.get("provenance") or {}).get("cpu", "") if isinstance(rec, Mapping) else ""
+        units = cpu.rsplit(", ", 1)[-1].split(" + ") if cpu.count(", ") >= 2 else []
+        if units and all(u in VECTOR_UNITS for u in units) and units != ["AVX2"]:
+          other[cpu] = other.get(cpu, 0) + 1
+  line = ("Every run here was trained and evaluated in December 2026 with jax 0.10 on a 2-core "
+          "AMD EPYC CPU with AVX2 (no AVX-512, no AMX)")
+  if not other:
+    return line + "."
+  n = sum(other.values())
+  return (line + f", except the {n} seed record{'s' if n > 1 else ''} whose `provenance.cpu` "
+          "names other vector units: " + "; ".join(f"{k} on `{cpu}`" for cpu, k in
+                                                  sorted(other.items())) + ".")
+
+
 def results_page(studies: list[tuple[str, Mapping, str]], page_dir: str) -> str:
   """docs/results.md: for each (study, results, its output folder), the table and claims the
   runner wrote, each headed by its training condition, and the study's pictures (linked
@@ -521,9 +545,8 @@ def results_page(studies: list[tuple[str, Mapping, str]], page_dir: str) -> str:
          "and claim below is the runner's own, headed by how its rows were trained). Metrics in "
          "percent on the synthetic test town; mean ± std over seeds. Training is deterministic on "
          "one CPU and library version, not across CPUs: a rerun elsewhere gives other numbers "
-         "within the seed spreads. Every run here was trained and evaluated on the project's "
-         "2-core AMD EPYC CPU (AVX2, no AVX-512, no AMX), jax 0.10, in December 2026; a record's "
-         "`config_hash` and `run_dir` in results.json name its run.", ""]
+         "within the seed spreads. " + machines_line(studies) + " A record's `config_hash` and "
+         "`run_dir` in results.json name its run.", ""]
   for study, results, folder in studies:
     title, what = TITLES.get(study, (study, ""))
     out += [f"## {title}", "", what, "", f"`python reproduce.py --study={study}` · "
