@@ -61,6 +61,16 @@ def vector_units(flags) -> str:
   return " + ".join(parts)
 
 
+VECTOR_UNITS = ("AVX2", "AVX-512", "BF16", "AMX")   # the parts `vector_units` joins
+
+
+def recorded_units(cpu: str) -> str:
+  """The vector units a recorded `cpu_model()` string names ("AVX-512 + BF16"), "" when it
+  names none (a record made before they were named, or a CPU without them)."""
+  last = cpu.rsplit(", ", 1)[-1] if cpu.count(", ") >= 2 else ""
+  return last if last and all(u in VECTOR_UNITS for u in last.split(" + ")) else ""
+
+
 def accelerator() -> str | None:
   """The device kind of jax's default device when it is an accelerator (None on the CPU)."""
   import jax                      # here: the commit and the CPU need no jax backend

@@ -236,6 +236,17 @@ def test_the_vector_units_are_the_widest_avx_with_bf16_and_amx():
   assert vector_units("fp asimd sve".split()) == ""           # aarch64 names none of them
 
 
+def test_a_recorded_cpu_string_gives_back_its_vector_units(tmp_path):
+  from sbevnet_jax.provenance import cpu_model, recorded_units
+  assert recorded_units("AMD EPYC, 2 CPUs, AVX-512 + BF16") == "AVX-512 + BF16"
+  assert recorded_units("AMD EPYC, 2 CPUs, AVX2") == "AVX2"
+  assert recorded_units("AMD EPYC, 2 CPUs") == ""                     # named none
+  assert recorded_units("Some CPU, rev 2, 4 CPUs") == ""              # a comma in the name
+  info = tmp_path / "cpuinfo"                                          # what cpu_model writes
+  info.write_text("model name\t: AMD EPYC\nflags\t\t: avx2 avx512f avx512_bf16\n")
+  assert recorded_units(cpu_model(str(info))) == "AVX-512 + BF16"
+
+
 def test_every_record_gets_the_commit_the_cpu_or_device_and_the_utc_date(tmp_path, monkeypatch):
   path = tmp_path / "deep" / "rec.json"
   before = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)

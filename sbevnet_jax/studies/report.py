@@ -8,7 +8,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from sbevnet_jax import config_lib, fileio, metrics, viz
+from sbevnet_jax import config_lib, fileio, metrics, provenance, viz
 from sbevnet_jax.studies.rows import PAPER, PAPER_SETUP
 from sbevnet_jax.studies.stats import compare
 
@@ -512,19 +512,15 @@ TITLES = {
 }
 
 
-VECTOR_UNITS = ("AVX2", "AVX-512", "BF16", "AMX")   # the parts of `provenance.vector_units`
-
-
 def machines_line(studies: list[tuple[str, Mapping, str]]) -> str:
   """Where the studies' seeds were trained: the project's AVX2 AMD EPYC unless a seed record's
-  `provenance.cpu` names other vector units (`provenance.cpu_model`), counted per CPU."""
+  `provenance.cpu` names other vector units (`provenance.recorded_units`), counted per CPU."""
   other: dict[str, int] = {}
   for _, results, _ in studies:
     for r in results.get("rows", []):
       for rec in r.get("seeds", {}).values():
         cpu = (rec.get("provenance") or {}).get("cpu", "") if isinstance(rec, Mapping) else ""
-        units = cpu.rsplit(", ", 1)[-1].split(" + ") if cpu.count(", ") >= 2 else []
-        if units and all(u in VECTOR_UNITS for u in units) and units != ["AVX2"]:
+        if provenance.recorded_units(cpu) not in ("", "AVX2"):
           other[cpu] = other.get(cpu, 0) + 1
   line = ("Every run here was trained and evaluated in December 2026 with jax 0.10 on a 2-core "
           "AMD EPYC CPU with AVX2 (no AVX-512, no AMX)")
