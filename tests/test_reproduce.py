@@ -476,3 +476,15 @@ def test_probe_claims_compare_3px_errors_lower_is_better():
   assert photo["ours"]["diff"] == pytest.approx(-0.135) and photo["verdict"] == "supports"
   table = report.claims_table(res)
   assert "difference ± SE (3-px error points)" in table and "| +7.00 ± 1.58 | 2/2 |" in table
+  # the texture claim: x2 - x1 = 11.5 - 11.0 = +0.5 points, within 2 SE: cannot resolve
+  res["rows"].append({"name": "stereo, photometric loss, texture x2", "seeds": seeds(9.0, 14.0)})
+  tex = next(c for c in report.claims(res) if c["claim"].startswith("twice the texture"))
+  assert tex["ours"]["diff"] == pytest.approx(0.005) and tex["verdict"] == "cannot resolve"
+
+
+def test_every_probe_claim_names_rows_the_probe_study_has():
+  # a claim whose row names drifted from the study's would silently drop out of claims.md
+  res = {"study": "probe", "condition": COND, "rows": [
+      {"name": r.name, "seeds": {"0": {"bad3_pct": 10.0 + i}, "1": {"bad3_pct": 11.0 + i}}}
+      for i, r in enumerate(studies.STUDIES["probe"])]}
+  assert len(report.claims(res)) == 5
