@@ -102,6 +102,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.loss.cmd_stop_grad_ipm = False  # True: the L1 pulls only the stereo features
   c.loss.disparity_weight = 0.0    # > 0: smooth-L1 disparity loss on a small head over the
                                    # refined volume (needs `disparity` in the data); 0 = paper
+  c.loss.disparity_key = "disparity"  # the dataset key it reads: `disparity` (ground truth) or
+                                   # `proxy_disparity` (a matcher's confident pixels, no label;
+                                   # sbevnet_jax.data.proxy_disparity)
   c.loss.photometric_weight = 0.0  # > 0: self-supervised stereo loss (losses.photometric_loss)
                                    # on the same head's disparity; images only; 0 = paper
   c.loss.photometric_ssim = 0.85   # its SSIM share (the rest is L1)
@@ -184,7 +187,8 @@ NEUTRAL_FIELDS = ("workdir_root", "data.num_workers", "data.prefetch", "data.rea
 # switch and its options change nothing (a config saved before the feature existed lacks them).
 OPTIONAL_FEATURES = {"loss.photometric_weight": (0.0, ("loss.photometric_ssim",
                                                        "loss.photometric_automask",
-                                                       "loss.smoothness_weight"))}
+                                                       "loss.smoothness_weight")),
+                     "loss.disparity_key": ("disparity", ())}
 
 
 # ----------------------------------------------------------------------------- loading

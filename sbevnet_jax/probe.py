@@ -9,7 +9,8 @@ model's cost volume holds, although it was trained for the BEV layout only.
 `run_probe(run_dir, steps=...)` restores a trained run, freezes everything up to the refined
 cost volume (`aux['cost_refined']` [B, D, H/4, W/4, C], an eval-mode forward: BatchNorm uses
 the run's running statistics, and the volume is under `jax.lax.stop_gradient`), trains a fresh
-`models.disparity.DisparityHead` on it with Adam on the training split's `disparity` (smooth-L1
+`models.disparity.DisparityHead` on it with Adam on the training split's ground-truth
+`disparity`, whatever depth signal trained the run (smooth-L1
 over the pixels with known disparity, 0 < d < max_disp), sets the head's BatchNorm statistics
 to their mean over a few training batches (`precise_bn_stats`), then scores the head on the
 test split:
@@ -219,6 +220,7 @@ def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
   config, variables = checkpoints.restore_for_inference(run_dir, ckpt_step)
   if dataset_json:
     config.data.dataset_json = dataset_json
+  config.loss.disparity_key = "disparity"   # scored against the ground truth, whatever trained
   model = models.build_model(config)
   if not model.spec.uses_stereo:
     raise errors.UserInputError(

@@ -25,6 +25,11 @@ import numpy as np
 from sbevnet_jax import checkpoints, errors, geometry, models, sharding
 
 
+# The dataset keys the disparity loss can read (`loss.disparity_key`): the ground truth, or the
+# proxy of `sbevnet_jax.data.proxy_disparity`.
+DISPARITY_KEYS = ("disparity", "proxy_disparity")
+
+
 def _get(config: Any, path: str, default: Any = None) -> Any:
   node = config
   for part in path.split("."):
@@ -154,6 +159,13 @@ def _check_training(p: _Problems, config: Any) -> None:
   for f in ("disparity_weight", "photometric_weight", "smoothness_weight"):
     p.number(f"loss.{f}", lo=0, what="0 = off")
   p.number("loss.photometric_ssim", lo=0, hi=1, what="the SSIM share of the photometric error")
+  key = _get(config, "loss.disparity_key", "disparity")
+  if key not in DISPARITY_KEYS:
+    p.add(f"loss.disparity_key={key!r}: must be one of {', '.join(DISPARITY_KEYS)} (the "
+          "dataset key the disparity loss reads)")
+  elif key != "disparity" and not _get(config, "loss.disparity_weight", 0.0):
+    p.add(f"loss.disparity_key={key!r} has no effect while loss.disparity_weight=0 (the "
+          "disparity loss is off); set loss.disparity_weight > 0")
   for f in ("log_every", "checkpoint_every", "keep_checkpoints", "eval_every_epochs"):
     p.number(f"train.{f}", lo=1, integer=True)
   p.number("train.collapse_samples", lo=1, integer=True)

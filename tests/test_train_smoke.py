@@ -26,3 +26,25 @@ def test_synthetic_smoke_trains_and_evaluate_can_load_it(tmp_path):
   for a, b in zip(jax.tree.leaves(variables[0]["params"]), jax.tree.leaves(out["state"].params),
                   strict=True):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.slow
+def test_training_on_the_proxy_renders_computes_it_and_reads_no_ground_truth(tmp_path,
+                                                                             monkeypatch):
+  import cv2
+  import os
+
+  from sbevnet_jax.data import proxy_disparity
+  c = synthetic.get_config("smoke")
+  c.data.dataset_json = str(tmp_path / "data" / "dataset.json")
+  c.data.synthetic.num_train, c.data.synthetic.num_test = 6, 2
+  c.data.synthetic.workers = 0
+  c.workdir_root = str(tmp_path / "runs")
+  c.loss.disparity_key = "proxy_disparity"
+  opened = []
+  real = cv2.imread
+  monkeypatch.setattr(cv2, "imread", lambda p, *a: opened.append(str(p)) or real(p, *a))
+  out = train_lib.train_and_evaluate(c)
+  assert np.isfinite(out["miou"]) and proxy_disparity.has_proxy(c.data.dataset_json)
+  assert any(f"{os.sep}{proxy_disparity.FOLDER}{os.sep}" in p for p in opened)
+  assert not [p for p in opened if f"{os.sep}disparity{os.sep}" in p]

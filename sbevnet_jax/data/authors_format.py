@@ -12,6 +12,9 @@ Layout (see docs/data.md for every convention): `dataset.json` holds the splits 
   top_ipm_m            .npy, 11 floats: 3x3 homography row-major, image height, image width
   confs                (optional) .npy [f, cx, cy, tx], per-sample camera
   disparity            (optional, ours) left disparity PNG, uint16 = disparity * 256, 0 unknown
+  proxy_disparity      (optional, ours) the same, a matcher's confident pixels
+                       (`data.proxy_disparity`); read in place of `disparity` when
+                       `loss.disparity_key` names it
   rgb_seg              (optional, ours) left-image semantic PNG, uint8 label ids (BEV ids)
 
 A decoded sample is a dict of numpy arrays (the batch contract; BEV arrays in the network
@@ -23,7 +26,8 @@ order [Y, X]: rows lateral from ymin, columns depth from xmin):
   ipm_rgb      float32 [N, N, 3]  normalised
   ipm_m        float32 (11,)
   cam          float32 (4,)       [f, cx, cy, tx]: `confs` when present, else the config camera
-  disparity    float32 [H, W]     only when the split lists `disparity`; 0 = unknown
+  disparity    float32 [H, W]     only when the split lists the reader's `disparity_key`
+                                  (`disparity`, or `proxy_disparity`); 0 = unknown
   seg          int32 [H, W]       only when the split lists `rgb_seg`: left-image label ids
   index        int32 ()           sample index in the split
 
@@ -48,7 +52,8 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 SPLITS = ("train", "test")
 REQUIRED_KEYS = ("rgb_left", "rgb_right", "top_seg", "mask", "top_ipm")
-OPTIONAL_KEYS = ("top_ipm_m", "confs", "disparity", "rgb_seg")
+OPTIONAL_KEYS = ("top_ipm_m", "confs", "disparity", "proxy_disparity", "rgb_seg")
+DISPARITY_KEYS = ("disparity", "proxy_disparity")   # a reader reads one of them (disparity_key)
 SAMPLE_KEYS = ("left", "right", "label", "mask", "ipm_rgb", "ipm_m", "cam", "index")
 
 
@@ -305,13 +310,17 @@ class ReaderSpec:
   grid: geometry.BEVGrid | None = None      # used with camera_height when there is no top_ipm_m
   camera_height: float = 1.5
   fixed_cam: bool = True                    # False: `confs` are required
+  disparity_key: str = "disparity"          # which listed disparity becomes `disparity`; the
+                                            # other is never opened
 
   @classmethod
   def from_config(cls, config: Any) -> "ReaderSpec":
     g = config.geometry
     return cls(int(g.image_w), int(g.image_h), int(g.n_hmap), int(config.model.n_classes),
                geometry.Camera.from_config(g), geometry.BEVGrid.from_config(g),
-               float(g.camera_height), bool(g.fixed_cam))
+               float(g.camera_height), bool(g.fixed_cam),
+               str(config.loss.get("disparity_key", "disparity")) if "loss" in config
+               else "disparity")
 
 
 class AuthorsDataset:
@@ -327,7 +336,9 @@ class AuthorsDataset:
     if split not in index:
       raise DatasetError(f"split not in dataset.json (has {sorted(index)})", split=split,
                          path=dataset_json)
-    lists = index[split]
+    # The disparity the reader does not read is not listed, so none of its files is opened.
+    lists = {k: v for k, v in index[split].items()
+             if k not in DISPARITY_KEYS or k == spec.disparity_key}
     missing = [k for k in REQUIRED_KEYS if k not in lists]
     if missing:
       raise DatasetError(f"missing keys {missing} (has {sorted(lists)})", split=split,
@@ -343,7 +354,7 @@ class AuthorsDataset:
     self.split = split
     self.spec = spec
     self.lists = lists
-    self.has_disparity = "disparity" in lists
+    self.has_disparity = spec.disparity_key in lists
     self.has_seg = "rgb_seg" in lists
     self._fallback_ipm_m = None
     if "top_ipm_m" not in lists:
@@ -430,7 +441,8 @@ class AuthorsDataset:
     else:
       out["cam"] = s.camera.as_array()
     if self.has_disparity:
-      out["disparity"] = self._decode("disparity", index, decode_disparity, s.image_w, s.image_h)
+      out["disparity"] = self._decode(s.disparity_key, index, decode_disparity, s.image_w,
+                                      s.image_h)
     if self.has_seg:
       seg = self._decode("rgb_seg", index, decode_seg, s.image_w, s.image_h)
       if seg.max() >= s.n_classes:

@@ -43,7 +43,7 @@ import jax
 import numpy as np
 
 from sbevnet_jax import errors, sharding
-from sbevnet_jax.data import authors_format
+from sbevnet_jax.data import authors_format, proxy_disparity
 from sbevnet_jax.data.synthetic import writer
 
 
@@ -67,7 +67,33 @@ def ensure_dataset(config: Any) -> str:
         "(https://huggingface.co/datasets/divamgupta/sbevnet_data) and unzip it so that this "
         f"file exists (e.g. datasets/{config.name}/dataset.json), or pass "
         "--config.data.dataset_json=/path/to/dataset.json; docs/data.md describes the layout.")
+  writer.check_geometry_matches(path, config.geometry)
+  ensure_disparity_key(config)
   return path
+
+
+def ensure_disparity_key(config: Any) -> None:
+  """The training split lists the key the disparity loss reads (`loss.disparity_key`, when
+  `loss.disparity_weight > 0`). `proxy_disparity` is computed on first use for a dataset the
+  config renders itself (`data.generate_if_missing`: the synthetic towns; process 0 computes,
+  the others wait); any other missing key is refused, naming it and the tool that makes it."""
+  key = str(config.loss.get("disparity_key", "disparity")) if "loss" in config else "disparity"
+  if key == "disparity" or not float(config.loss.get("disparity_weight", 0.0)):
+    return
+  path = config.data.dataset_json
+  if proxy_disparity.has_proxy(path):
+    return
+  if key == proxy_disparity.KEY and config.data.get("generate_if_missing", False):
+    if sharding.is_main_process():
+      proxy_disparity.ensure_for_config(config)
+    sharding.barrier("proxy_disparity")
+    if proxy_disparity.has_proxy(path):
+      return
+  raise errors.ConfigError(
+      f"config.loss.disparity_key={key!r}, but the train split of {path} lists no {key!r}; "
+      f"make it with `python -m sbevnet_jax.data.proxy_disparity --dataset_json {path}` "
+      "(add --config=CONFIG for its image size and disparity range), or train on the ground "
+      "truth (--config.loss.disparity_key=disparity)")
 
 
 def open_split(config: Any, split: str) -> authors_format.AuthorsDataset:
