@@ -309,3 +309,28 @@ def test_bounce_moves_the_horizon_and_height_but_no_disparity():
   a = writer.make_sample(opts, "train", 5)[1]
   b = writer.make_sample(opts, "train", 5)[1]
   assert a == b and a.cam.cy != base.cam.cy                  # deterministic per sample
+
+
+def test_the_default_config_refuses_towns_rendered_with_another_baseline(tmp_path):
+  from sbevnet_jax import config_lib, errors
+  from sbevnet_jax.data import pipeline
+  from sbevnet_jax.data.synthetic import __main__ as cli
+  c = config_lib.load_config("configs/synthetic.py")
+  g = dict(c.geometry.to_dict(), tx=0.2)               # CARLA's baseline, the config's rest
+  path = writer.generate(str(tmp_path / "d"), num_train=1, num_test=1, geometry=g,
+                         workers=0, progress=False, supersample=1)
+  c.data.dataset_json = path
+  c.data.generate_if_missing = False                   # pointed at a folder it did not render
+  with pytest.raises(errors.ConfigError) as e:
+    pipeline.open_split(c, "train")
+  text = str(e.value)
+  assert "geometry.tx: dataset 0.2, config 0.8" in text
+  assert "--overwrite --config=CONFIG" in text and "--config.geometry.tx=0.2" in text
+  # the renderer's command line renders what a config trains: its geometry and options
+  cli.FLAGS(["prog", "--out", str(tmp_path / "x")])
+  try:
+    opts = cli.options(config_lib.load_config("configs/synthetic.py"), cli.FLAGS)
+  finally:
+    cli.FLAGS.unparse_flags()
+  assert float(opts["geometry"].tx) == 0.8 and opts["num_train"] == 600
+  assert (opts["image_w"], opts["image_h"], opts["n_hmap"]) == (None, None, None)

@@ -326,15 +326,29 @@ def check_options_match(dataset_json: str, options: Mapping) -> None:
 
 
 def check_geometry_matches(dataset_json: str, geometry_cfg: Any, tol: float = 1e-4) -> None:
-  """Raises errors.ConfigError when a synthetic dataset was rendered for another geometry."""
+  """Raises errors.ConfigError when a synthetic dataset (its `synthetic.json`) was rendered for
+  another geometry than `geometry_cfg` (baseline, camera, image size, BEV range and cells; the
+  disparity range is the network's, not the renderer's): the message names every field that
+  differs with both values, and the two ways out."""
   meta_path = os.path.join(os.path.dirname(dataset_json), "synthetic.json")
   if not os.path.exists(meta_path):
     return
-  with open(meta_path) as fh:
-    rec = json.load(fh)["geometry"]
+  try:
+    with open(meta_path) as fh:
+      rec = json.load(fh)["geometry"]
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise errors.ConfigError(f"{meta_path}: unreadable ({type(e).__name__}: {e}); re-render "
+                             "the dataset") from None
   get = geometry_cfg.get if hasattr(geometry_cfg, "get") else lambda k: getattr(geometry_cfg, k)
   diff = {k: (rec[k], get(k)) for k in GEOMETRY_FIELDS
-          if k != "max_disp" and get(k) is not None and abs(float(rec[k]) - float(get(k))) > tol * max(1.0, abs(float(rec[k])))}
+          if k != "max_disp" and k in rec and get(k) is not None
+          and abs(float(rec[k]) - float(get(k))) > tol * max(1.0, abs(float(rec[k])))}
   if diff:
-    raise errors.ConfigError(f"{dataset_json} was rendered for another geometry (dataset vs config: "
-                     f"{diff}); regenerate it (--overwrite) or change the config")
+    fields = "; ".join(f"geometry.{k}: dataset {a:g}, config {b:g}" for k, (a, b) in diff.items())
+    folder = os.path.dirname(dataset_json) or "."
+    overrides = " ".join(f"--config.geometry.{k}={a:g}" for k, (a, _) in diff.items())
+    raise errors.ConfigError(
+        f"{dataset_json} was rendered for another geometry ({meta_path}): {fields}. Either "
+        f"re-render it for this config (`python -m sbevnet_jax.data.synthetic --out {folder} "
+        "--overwrite --config=CONFIG`, or delete the folder and let the config render it), or "
+        f"train for the dataset's geometry ({overrides})")
