@@ -14,7 +14,9 @@ A study is a list of rows (`Row`: a name and config overrides on top of the base
                    parallax minus with right = left) against baseline, schedule, image size,
                    disparity levels, texture, geometry, the disparity loss (`levers`)
   self_supervised  the stereo branch's depth signal: none (the paper), the self-supervised
-                   photometric loss, the ground-truth disparity loss; stereo and full
+                   photometric loss, the ground-truth disparity loss, the disparity loss on
+                   a classical matcher's proxy (no label), proxy + photometric; stereo and
+                   full
 
 `PAPER` holds the paper's numbers; `PAPER_SETUP` the training setup of its CARLA rows, which
 every results table states its own differences from (`report.training_condition`).
@@ -45,8 +47,8 @@ def _variant(v: str, **more) -> dict:
 # The rendering and training levers of the embedded default (configs/synthetic.py; a test
 # checks they agree): a 0.8 m baseline and the disparity loss on the cost volume.
 DEFAULT_LEVERS = dict(tx=0.8, max_disp=32, width=192, epochs=3, exact=False,
-                      disparity_weight=1.0, photometric_weight=0.0, texture=1.0,
-                      pitch_jitter=0.0)
+                      disparity_weight=1.0, disparity_key="disparity", photometric_weight=0.0,
+                      texture=1.0, pitch_jitter=0.0)
 
 
 def levers(variant: str = "stereo", **changes) -> dict:
@@ -55,7 +57,8 @@ def levers(variant: str = "stereo", **changes) -> dict:
   rig's baseline `tx` (m), the disparity range `max_disp` (px: max_disp/4 cost-volume
   levels), the image `width` (CARLA's field of view, the camera scaled, height 112/192 of
   it), the schedule (`epochs`), `exact` geometry, the `disparity_weight` of the disparity
-  loss, the `texture` amplitude of the rendered towns and the vehicle's `pitch_jitter`
+  loss and the `disparity_key` it reads (the ground truth, or the matcher's proxy), the
+  `photometric_weight` of the photometric loss, the `texture` amplitude of the rendered towns and the vehicle's `pitch_jitter`
   (horizon shift, with 0.1 m of bounce). Each distinct rendering gets its own dataset folder;
   the default's is data/synthetic."""
   unknown = set(changes) - set(DEFAULT_LEVERS)
@@ -78,6 +81,8 @@ def levers(variant: str = "stereo", **changes) -> dict:
           "loss.disparity_weight": float(v["disparity_weight"]),
           **({"loss.photometric_weight": float(v["photometric_weight"])}
              if v["photometric_weight"] else {}),
+          **({"loss.disparity_key": str(v["disparity_key"])}
+             if v["disparity_key"] != DEFAULT_LEVERS["disparity_key"] else {}),
           "data.synthetic.texture": float(v["texture"]),
           "data.synthetic.pitch_jitter": float(v["pitch_jitter"]),
           "data.synthetic.height_jitter": 0.1 if v["pitch_jitter"] else 0.0,
@@ -104,15 +109,21 @@ PARALLAX = (
 
 
 # Depth signals of the stereo branch at the default rig (0.8 m): none (the paper), the
-# self-supervised photometric loss, the ground-truth disparity loss (the default).
+# self-supervised photometric loss, the ground-truth disparity loss (the default), and the
+# disparity loss on a classical matcher's proxy (no label read), alone and with the
+# photometric loss.
+PROXY = dict(disparity_key="proxy_disparity")
 DEPTH_SIGNALS = {"no depth loss": dict(disparity_weight=0.0),
                  "photometric loss": dict(disparity_weight=0.0, photometric_weight=1.0),
-                 "disparity loss": dict()}
+                 "disparity loss": dict(),
+                 "proxy disparity loss": dict(PROXY),
+                 "proxy + photometric loss": dict(PROXY, photometric_weight=1.0)}
+TEXTURE_X2_SIGNALS = ("no depth loss", "photometric loss")
 SELF_SUPERVISED = tuple(
     Row(f"{v} ({name})", levers(v, **signal)) for v in ("stereo", "full")
     for name, signal in DEPTH_SIGNALS.items()) + tuple(
-    Row(f"stereo ({name}, texture x2)", levers(texture=2.0, **signal))
-    for name, signal in DEPTH_SIGNALS.items() if name != "disparity loss")
+    Row(f"stereo ({name}, texture x2)", levers(texture=2.0, **DEPTH_SIGNALS[name]))
+    for name in TEXTURE_X2_SIGNALS)
 
 
 # Seeds a study runs when none are given: three, except the parallax study's levers, one seed
@@ -153,7 +164,11 @@ STUDIES: dict[str, tuple[Row, ...]] = {
               Row("stereo, no disparity loss, texture x2",
                   levers(texture=2.0, **DEPTH_SIGNALS["no depth loss"]), kind="probe"),
               Row("stereo, photometric loss, texture x2",
-                  levers(texture=2.0, **DEPTH_SIGNALS["photometric loss"]), kind="probe")),
+                  levers(texture=2.0, **DEPTH_SIGNALS["photometric loss"]), kind="probe"),
+              # the self_supervised study's proxy rows: depth without a label
+              *(Row(f"{v}, {name}", levers(v, **DEPTH_SIGNALS[name]), kind="probe")
+                for v in ("stereo", "full")
+                for name in ("proxy disparity loss", "proxy + photometric loss"))),
     "parallax": PARALLAX,
     "self_supervised": SELF_SUPERVISED,
 }
