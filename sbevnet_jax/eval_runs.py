@@ -12,7 +12,6 @@ train.py or `checkpoints.save_for_inference` (converted authors' weights).
 from __future__ import annotations
 
 import glob
-import json
 import math
 import os
 import re
@@ -21,7 +20,8 @@ from typing import Any, Mapping, Sequence
 import jax
 import numpy as np
 
-from sbevnet_jax import checkpoints, errors, eval_lib, geometry, metrics, models, validate, viz
+from sbevnet_jax import (checkpoints, errors, eval_lib, fileio, geometry, metrics, models,
+                         validate, viz)
 from sbevnet_jax.data import pipeline
 
 _GRID_FIELDS = ("xmin", "xmax", "ymin", "ymax", "n_hmap", "camera_ext_x", "camera_ext_y",
@@ -143,18 +143,18 @@ def output_paths(out_dir: str) -> dict:
 
 
 def write_outputs(rep: Mapping, out_dir: str) -> dict:
-  """metrics.json, table.md, distance_curves.json and .png in `out_dir`; returns the paths."""
+  """table.md, distance_curves.json and .png, then metrics.json in `out_dir`, each written
+  atomically (`fileio`); metrics.json comes last, so its presence says the evaluation is
+  complete (what the study runner reads back). Returns the paths."""
   os.makedirs(out_dir, exist_ok=True)
   paths = output_paths(out_dir)
-  with open(paths["metrics"], "w") as f:
-    json.dump({k: v for k, v in rep.items() if k != "distance_curves"}, f, indent=2)
-  with open(paths["table"], "w") as f:
-    f.write(eval_lib.markdown_table(rep))
-  with open(paths["curves_json"], "w") as f:
-    json.dump(rep["distance_curves"], f, indent=2)
+  fileio.atomic_write(paths["table"], eval_lib.markdown_table(rep))
+  fileio.atomic_write_json(paths["curves_json"], rep["distance_curves"], indent=2)
   curves = {n: c for n, c in rep["distance_curves"].items()
             if not n.endswith(eval_lib.NO_PARALLAX)}
   viz.plot_distance_curves(curves, paths["curves_png"])
+  fileio.atomic_write_json(paths["metrics"],
+                           {k: v for k, v in rep.items() if k != "distance_curves"}, indent=2)
   return paths
 
 

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from sbevnet_jax import checkpoints, cli, errors, losses, models
+from sbevnet_jax import checkpoints, cli, errors, fileio, losses, models
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.models.disparity import DisparityHead
 from sbevnet_jax.models.layers import BN_MOMENTUM
@@ -301,8 +301,7 @@ def run_probe(run_dir: str, *, steps: int = 1000, out_dir: str | None = None,
       eval_seconds=round(time.time() - t0, 2), wall_seconds=round(time.time() - t_start, 2))
   out_dir = out_dir or os.path.join(run_dir, "probe")
   os.makedirs(out_dir, exist_ok=True)
-  with open(os.path.join(out_dir, PROBE_FILE), "w") as f:
-    json.dump(result, f, indent=1)
+  fileio.atomic_write_json(os.path.join(out_dir, PROBE_FILE), result, indent=1)
   result["out_dir"] = out_dir
   return result
 

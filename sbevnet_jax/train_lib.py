@@ -358,8 +358,7 @@ def check_collapse(run: Run, step: int, variables: Any) -> None:
   if collapsed:
     info = {"step": step, "seed": int(c.seed), "class": cls, "fraction": frac}
     if sharding.is_main_process():
-      with open(os.path.join(run.run_dir, COLLAPSED_FILE), "w") as f:
-        json.dump(info, f)
+      fileio.atomic_write_json(os.path.join(run.run_dir, COLLAPSED_FILE), info)
     raise TrainingCollapsed(
         f"training collapsed at step {step} (seed {c.seed}): class {cls} takes {frac:.1%} of "
         f"the predicted BEV cells on {n} training samples (threshold {threshold:.0%}); "

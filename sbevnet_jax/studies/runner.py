@@ -6,8 +6,16 @@ same config hash (a clean clone with committed results has nothing to do), when 
 study's results beside it record the same run, or when its run directory holds the final
 checkpoint and its evaluation (`eval/metrics.json`), which is then harvested. Anything else
 is trained (an interrupted run resumes from its last checkpoint) and evaluated;
-`results.json` is rewritten after every run, atomically. `max_runs` stops after that many new
-runs. `describe` is the dry run: what is done and what remains, with a time estimate.
+`results.json` is rewritten after every run. `max_runs` stops after that many new runs.
+`describe` is the dry run: what is done and what remains, with a time estimate.
+
+Crash consistency. Every file the runner or the evaluator reads back is written atomically
+(`fileio`), and the evaluation's `metrics.json` after its curves, so it marks a complete
+evaluation; a run's evaluation or probe that is missing or unreadable is redone, never a
+crash. Each training call writes its own part file (`study_parts/part_*.json`: the
+provenance of the code that trains, before it starts, then its wall time), so nothing is
+read, changed and written back, and a run's record says what trained it even when the study
+was killed between the training and its record.
 
 Outputs (`report.write_outputs`): `results.json` (metrics as fractions; each row's config
 overrides, records per seed, mean and std over seeds, ensemble; the training condition),
@@ -47,6 +55,42 @@ def _eval_file(run_path: str) -> str:
   return os.path.join(run_path, "eval", "metrics.json")
 
 
+PARTS_DIR = "study_parts"            # in a run directory: one file per training call
+SAME_CODE = ("commit", "dirty", "cpu", "accelerator", "jax")   # what makes parts differ
+
+
+def _read_json(path: str) -> dict | None:
+  """The JSON object in `path`, or None when it is missing, truncated or not an object."""
+  try:
+    with open(path) as f:
+      out = json.load(f)
+  except (OSError, ValueError):
+    return None
+  return out if isinstance(out, dict) else None
+
+
+def run_parts(run_path: str) -> tuple[float | None, dict | None]:
+  """(wall time, provenance) of a run trained by the study: the sum of its training calls'
+  wall times (`study_parts/`, and the single total older runs kept in
+  `eval/study_wall_s.json`), and the provenance of its last call, with every call's under
+  'parts' when they differ in commit, tree state, CPU, device or jax. (None, None) for a run
+  the study did not train."""
+  folder = os.path.join(run_path, PARTS_DIR)
+  names = sorted(os.listdir(folder)) if os.path.isdir(folder) else []
+  parts = [p for p in (_read_json(os.path.join(folder, n)) for n in names) if p]
+  walls = [float(p["wall_s"]) for p in parts if p.get("wall_s") is not None]
+  legacy = _read_json(os.path.join(run_path, "eval", "study_wall_s.json"))
+  if legacy and legacy.get("wall_s") is not None:
+    walls.append(float(legacy["wall_s"]))
+  provs = [p["provenance"] for p in parts if isinstance(p.get("provenance"), dict)]
+  prov = None
+  if provs:
+    prov = dict(provs[-1])
+    if len({tuple(str(q.get(k)) for k in SAME_CODE) for q in provs}) > 1:
+      prov["parts"] = provs
+  return (sum(walls) if walls else None), prov
+
+
 def _seed_record(rep: Mapping, name: str, run_path: str, chash: str, wall_s: float | None
                  ) -> dict:
   """The per-seed entry of results.json from an evaluation report."""
@@ -73,36 +117,38 @@ def evaluate_run(run_path: str, config) -> dict:
                                     parallax_control=uses_stereo(config), progress=False)
 
 
-def train_run(config, run_path: str) -> float:
-  """Trains (or resumes) one run; returns the wall time of this call."""
+def train_run(config, run_path: str, code: tuple[str, bool | None] | None = None) -> float:
+  """Trains (or resumes) one run; returns the wall time of this call. Its part file
+  (`run_parts`) records the provenance (`code`: the process's `git_commit()`) before the
+  training starts and the wall time after it ends."""
   t0 = time.time()
+  prov = provenance.provenance(code=code)
+  part = os.path.join(run_path, PARTS_DIR,
+                      f"part_{time.strftime('%Y%m%dT%H%M%S', time.gmtime(t0))}_{os.getpid()}.json")
+  fileio.atomic_write_json(part, {"provenance": prov, "wall_s": None}, indent=1)
   train_lib.train_and_evaluate(config, run_path)
-  return time.time() - t0
+  wall = time.time() - t0
+  fileio.atomic_write_json(part, {"provenance": prov, "wall_s": wall}, indent=1)
+  return wall
 
 
 def harvest(run_path: str, chash: str) -> dict | None:
-  """The seed record of a finished run directory (final checkpoint + eval), else None."""
-  path = _eval_file(run_path)
-  if not os.path.exists(path):
+  """The seed record of a finished run directory (final checkpoint + eval), with the wall
+  time and provenance of its training (`run_parts`); None when its evaluation (metrics.json
+  and distance_curves.json) is missing or unreadable, so that it is evaluated again."""
+  rep = _read_json(_eval_file(run_path))
+  curves = _read_json(os.path.join(run_path, "eval", "distance_curves.json"))
+  if rep is None or curves is None or not rep.get("members"):
     return None
-  with open(path) as f:
-    rep = json.load(f)
-  name = rep["members"][0]
-  rep["distance_curves"] = _load_curves(os.path.join(run_path, "eval"))
-  wall = None
-  timing = os.path.join(run_path, "eval", "study_wall_s.json")
-  if os.path.exists(timing):
-    with open(timing) as f:
-      wall = json.load(f)["wall_s"]
-  return _seed_record(rep, name, run_path, chash, wall)
-
-
-def _load_curves(out_dir: str) -> dict:
-  path = os.path.join(out_dir, "distance_curves.json")
-  if not os.path.exists(path):
-    return {}
-  with open(path) as f:
-    return json.load(f)
+  rep["distance_curves"] = curves
+  wall, prov = run_parts(run_path)
+  try:
+    record = _seed_record(rep, rep["members"][0], run_path, chash, wall)
+  except (KeyError, TypeError):          # an evaluation of another schema: evaluate again
+    return None
+  if prov is not None:
+    record["provenance"] = prov
+  return record
 
 
 def _is_finished(run_path: str, config) -> bool:
@@ -114,8 +160,7 @@ def _is_finished(run_path: str, config) -> bool:
   if step is None:
     return False
   if os.path.exists(meta):
-    with open(meta) as f:
-      total = json.load(f).get("total_steps")
+    total = (_read_json(meta) or {}).get("total_steps")
     return total is None or int(total) == int(step)
   return True
 
@@ -308,7 +353,7 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
         log(f"[{plan.study}] {task.row.name} seed {task.seed}: training in {task.run_dir} "
             f"({'resuming' if state == 'partial' else 'new'}; {remaining} not done)")
         try:
-          wall = train_run(task.config, task.run_dir)
+          train_run(task.config, task.run_dir, code)
           evaluate_run(task.run_dir, task.config)
         except (train_lib.TrainingCollapsed, train_lib.NonFiniteError) as e:
           entry.setdefault("seeds", {})[str(task.seed)] = {
@@ -317,13 +362,10 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
           _save(plan, results)
           log(f"[{plan.study}] {task.row.name} seed {task.seed}: FAILED ({e})")
           continue
-        _write_wall(task.run_dir, wall)
       record = harvest(task.run_dir, task.chash)
-      if record is None:
-        record = _seed_record(evaluate_run(task.run_dir, task.config),
-                              os.path.basename(task.run_dir), task.run_dir, task.chash, None)
-      if state != "finished":         # trained by this call: where, when, at which commit
-        record["provenance"] = provenance.provenance(code=code)
+      if record is None:                # no evaluation, or a damaged one: evaluate again
+        evaluate_run(task.run_dir, task.config)
+        record = harvest(task.run_dir, task.chash)
     entry.setdefault("seeds", {})[str(task.seed)] = record
     remaining -= 1
     _save(plan, results)
@@ -367,31 +409,28 @@ def _do_probe(task: Task, state: str, steps: int, plan: Plan, log,
   """Trains the probed run when it is missing, then probes it."""
   out_dir = os.path.join(task.run_dir, "probe")
   path = os.path.join(out_dir, probe.PROBE_FILE)
+  prov_path = os.path.join(out_dir, PROBE_PROVENANCE_FILE)
   wall = None
-  if state != "finished":
+  result = _read_json(path) if state == "finished" else None
+  if result is None:                  # not probed, or its probe.json is unreadable: probe
     if not _is_finished(task.run_dir, task.config):
       log(f"[{plan.study}] {task.row.name} seed {task.seed}: training the probed run first")
-      _write_wall(task.run_dir, train_run(task.config, task.run_dir))
+      train_run(task.config, task.run_dir, code)
       evaluate_run(task.run_dir, task.config)
+    # written before probe.json (the done marker), so a probe that finished has it
+    fileio.atomic_write_json(prov_path, provenance.provenance(code=code), indent=1)
     t0 = time.time()
     probe.run_probe(task.run_dir, steps=steps, out_dir=out_dir)
     wall = time.time() - t0
-  with open(path) as f:
-    record = _probe_record(task, json.load(f), task.chash, wall)
-  if wall is not None:                # probed by this call
-    record["provenance"] = provenance.provenance(code=code)
+    result = _read_json(path)
+  record = _probe_record(task, result, task.chash, wall)
+  prov = _read_json(prov_path)
+  if prov is not None:
+    record["provenance"] = prov
   return record
 
 
-def _write_wall(run_path: str, wall: float) -> None:
-  os.makedirs(os.path.join(run_path, "eval"), exist_ok=True)
-  path = os.path.join(run_path, "eval", "study_wall_s.json")
-  prev = 0.0
-  if os.path.exists(path):            # a resumed run adds to its earlier part
-    with open(path) as f:
-      prev = json.load(f)["wall_s"]
-  with open(path, "w") as f:
-    json.dump({"wall_s": prev + float(wall)}, f)
+PROBE_PROVENANCE_FILE = "provenance.json"   # beside probe.json: the code that probed
 
 
 def _skeleton(plan: Plan, results: Mapping) -> dict:

@@ -272,8 +272,7 @@ def generate(out_dir: str, *, num_train: int = 600, num_test: int = 100,
               counts=counts, towns={"train": [t.name for t in sc.TRAIN_TOWNS],
                                     "test": [sc.TEST_TOWN.name]},
               seconds=round(time.time() - t0, 2), workers=workers)
-  with open(os.path.join(out_dir, "synthetic.json"), "w") as fh:
-    json.dump(meta, fh, indent=1)
+  fileio.atomic_write_json(os.path.join(out_dir, "synthetic.json"), meta, indent=1)
   index = {split: {key: [rel_path(split, key, i) for i in range(n)] for key in KEYS}
            for split, n in counts.items()}
   fileio.atomic_write_json(json_path, index)
