@@ -16,9 +16,9 @@ from sbevnet_jax import host_malloc
 if __name__ == "__main__":           # run, not imported (tests import the module)
   host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
 
-from absl import app, flags  # noqa: E402
+from absl import app, flags
 
-from sbevnet_jax import cli, eval_lib, eval_runs  # noqa: E402
+from sbevnet_jax import cli, eval_lib, eval_runs
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)

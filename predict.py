@@ -18,10 +18,10 @@ from sbevnet_jax import host_malloc
 if __name__ == "__main__":           # run, not imported (tests import the module)
   host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
 
-from absl import app, flags, logging  # noqa: E402
+from absl import app, flags, logging
 
-from sbevnet_jax import cli  # noqa: E402
-from sbevnet_jax.predict import runner  # noqa: E402
+from sbevnet_jax import cli
+from sbevnet_jax.predict import runner
 
 # Own FlagValues: this module imports next to evaluate.py (which defines --out and --step too).
 FLAGS = flags.FlagValues()

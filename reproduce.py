@@ -16,12 +16,12 @@ from sbevnet_jax import host_malloc
 if __name__ == "__main__":           # run, not imported (tests import the module)
   host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
 
-from absl import app, flags  # noqa: E402
+import os
 
-import os  # noqa: E402
+from absl import app, flags
 
-from sbevnet_jax import cli, fileio, sharding, studies  # noqa: E402
-from sbevnet_jax.studies import runner  # noqa: E402
+from sbevnet_jax import cli, fileio, sharding, studies
+from sbevnet_jax.studies import runner
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)

@@ -21,9 +21,9 @@ from sbevnet_jax import host_malloc
 if __name__ == "__main__":           # run, not imported (tests import the module)
   host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
 
-from absl import app, flags, logging  # noqa: E402
+from absl import app, flags, logging
 
-from sbevnet_jax import cli, preemption, sharding, train_lib  # noqa: E402
+from sbevnet_jax import cli, preemption, sharding, train_lib
 
 FLAGS = flags.FlagValues()
 _CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "training config: a config file "

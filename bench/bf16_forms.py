@@ -124,11 +124,12 @@ def form_fns(jnp, lax):
 
 def measure(shapes: list, runs: int, matmul: int) -> dict:
   """Times every form on every shape (and the yardstick matmuls) in this process."""
-  import sbevnet_jax  # noqa: F401,PLC0415  (the project's XLA flags unless opted out)
-  import jax  # noqa: PLC0415
-  import jax.numpy as jnp  # noqa: PLC0415
-  from jax import lax  # noqa: PLC0415
-  import common as bc  # noqa: PLC0415  (bench/common.py)
+  import common as bc
+  import jax
+  import jax.numpy as jnp
+  from jax import lax
+
+  import sbevnet_jax  # noqa: F401  (the project's XLA flags unless opted out)
 
   def timed(fn, *args):
     compiled = jax.jit(fn).lower(*args).compile()
@@ -219,7 +220,7 @@ def main(argv) -> int:
     print(f"bench/bf16_forms.py: --flag_sets: unknown {bad}; choose from "
           f"{list(FLAG_SETS) + ['inprocess']}", file=sys.stderr)
     return 2
-  import tempfile  # noqa: PLC0415
+  import tempfile
   results = {}
   with tempfile.TemporaryDirectory(prefix="bf16_forms_") as tmp:
     for s in _SETS.value:
@@ -233,7 +234,7 @@ def main(argv) -> int:
          "shapes": _SHAPES.value, "flag_sets": {s: FLAG_SETS.get(s, {}) for s in _SETS.value},
          "results": results, "table": table, "load_avg": list(os.getloadavg())}
   if _JSON.value:
-    import common as bc  # noqa: PLC0415  (bench/common.py; imports jax, so only here)
+    import common as bc
     bc.write_record(_JSON.value, rec, on_device=False)
     print(f"wrote {_JSON.value}")
   failed = [s for s, r in results.items() if "error" in r]
@@ -243,5 +244,5 @@ def main(argv) -> int:
 
 
 if __name__ == "__main__":
-  from sbevnet_jax import cli  # noqa: E402
+  from sbevnet_jax import cli
   cli.run(main, FLAGS, __doc__)

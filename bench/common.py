@@ -17,18 +17,17 @@ import resource
 import statistics
 import sys
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tqdm
 
 import sbevnet_jax  # noqa: F401  (first: applies the CPU XLA flags before jax is imported)
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import tqdm  # noqa: E402
-
-from sbevnet_jax import fileio, host_malloc, models, sharding  # noqa: E402
-from sbevnet_jax.provenance import (accelerator, cpu_model, git_commit,  # noqa: E402,F401
-                                    provenance)
+from sbevnet_jax import fileio, host_malloc, models, sharding
+from sbevnet_jax.provenance import accelerator, cpu_model, git_commit, provenance  # noqa: F401
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The keys `provenance` adds to every record.

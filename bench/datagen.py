@@ -21,9 +21,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # bench/ is not a package: its scripts find the repository and each other through sys.path.
 sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
+import common as bc  # noqa: E402  (bench/common.py)
 from absl import flags  # noqa: E402
 
-import common as bc  # noqa: E402  (bench/common.py)
 from sbevnet_jax import cli  # noqa: E402
 from sbevnet_jax.data.synthetic import writer  # noqa: E402
 

@@ -20,10 +20,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # bench/ is not a package: its scripts find the repository and each other through sys.path.
 sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
-from absl import app, flags  # noqa: E402
-
 import common as bc  # noqa: E402  (bench/common.py)
 import speed  # noqa: E402  (bench/speed.py: time_pipeline)
+from absl import app, flags  # noqa: E402
+
 from sbevnet_jax import cli  # noqa: E402
 from sbevnet_jax.data import authors_format as af  # noqa: E402
 

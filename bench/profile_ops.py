@@ -30,13 +30,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # bench/ is not a package: its scripts find the repository and each other through sys.path.
 sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
-import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
-
-from absl import flags  # noqa: E402
-import jax  # noqa: E402
-
 import common as bc  # noqa: E402  (bench/common.py)
+import jax  # noqa: E402
 import speed  # noqa: E402  (bench/speed.py: the functions it times)
+from absl import flags  # noqa: E402
+
+import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
 from sbevnet_jax import cli  # noqa: E402
 
 FLAGS = flags.FlagValues()
@@ -165,7 +164,7 @@ def main(argv) -> int:
   for k, v in by_class.items():
     print(f"  {k:40s} {v:8.3f} s  {100 * v / total:5.1f}%")
   print(f"\ntop {_TOP.value} instructions:")
-  for per_call, name, opcode, stage, op_name, n in rows[:_TOP.value]:
+  for per_call, name, opcode, stage, op_name, _n in rows[:_TOP.value]:
     print(f"  {per_call * 1e3:9.1f} ms  {name:28s} {opcode:12s} {stage:32s} {op_name}")
   if _JSON.value:
     bc.write_record(_JSON.value, {

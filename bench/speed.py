@@ -38,21 +38,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # bench/ is not a package: its scripts find the repository and each other through sys.path.
 sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
-import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
-
-from absl import app, flags  # noqa: E402
+import common as bc  # noqa: E402  (bench/common.py)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from absl import app, flags  # noqa: E402
 
-import common as bc  # noqa: E402  (bench/common.py)
-from sbevnet_jax import (cli, config_lib, models, parity, sharding,  # noqa: E402
-                         train_lib)
-from sbevnet_jax.predict import inference  # noqa: E402
-from sbevnet_jax.models import torch_port  # noqa: E402
+import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
+from sbevnet_jax import cli, config_lib, models, parity, sharding, train_lib  # noqa: E402
 from sbevnet_jax.data import authors_format as af  # noqa: E402
 from sbevnet_jax.data import pipeline as pl  # noqa: E402
 from sbevnet_jax.data import synthetic  # noqa: E402
+from sbevnet_jax.models import torch_port  # noqa: E402
+from sbevnet_jax.predict import inference  # noqa: E402
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)

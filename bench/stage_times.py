@@ -30,13 +30,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # bench/ is not a package: its scripts find the repository and each other through sys.path.
 sys.path[:0] = [ROOT, os.path.join(ROOT, "bench")]
 
-import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
-
+import common as bc  # noqa: E402  (bench/common.py)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from absl import flags  # noqa: E402
 
-import common as bc  # noqa: E402  (bench/common.py)
+import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
 from sbevnet_jax import cli, geometry, models  # noqa: E402
 from sbevnet_jax.models.bev import StereoBEVReduce, make_tail_plan  # noqa: E402
 from sbevnet_jax.models.cost_volume import CostVolumeRefine  # noqa: E402
@@ -149,7 +148,7 @@ def time_stages(config, runs: int, *, train: bool = False, batch: int | None = N
     compiled = jax.jit(with_backward(name, fn) if train else fn).lower(v, x).compile()
     todo.append((name, compiled, lambda c=compiled: c(v, x)))
   if train:
-    import speed  # noqa: PLC0415  (bench/speed.py: train.py's step on a random batch)
+    import speed
     step, compiled, _ = speed.compile_train(config, batch)
     todo.append((WHOLE_TRAIN, compiled, step))
   else:

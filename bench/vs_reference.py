@@ -67,10 +67,10 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 sys.path.insert(0, HERE)
 
+import reference_shims  # noqa: E402  (bench/reference_shims.py; imports torch only when used)
 from absl import flags  # noqa: E402
 
 from sbevnet_jax import cli  # noqa: E402
-import reference_shims  # noqa: E402  (bench/reference_shims.py; imports torch only when used)
 
 ITEMS = {"forward_f32": ("forward", "float32"), "forward_bf16": ("forward", "bfloat16"),
          "train_f32": ("train", "float32"), "train_bf16": ("train", "bfloat16"),
@@ -498,7 +498,7 @@ def main(argv):
                          "ours": "XLA's CPU thread pool follows the affinity mask"},
       "summary": summaries, "records": records, "table": table}
   if _JSON.value:
-    import common as bc  # noqa: PLC0415  (bench/common.py; imports jax, so only here)
+    import common as bc
     bc.write_record(_JSON.value, result, on_device=False)
     print(f"wrote {_JSON.value}")
   failed = any(s[side]["rounds_failed"] for s in summaries for side in ("ours", "theirs"))

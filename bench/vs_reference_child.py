@@ -115,8 +115,9 @@ def timed_stages(stages: dict):
 
 def setup_ours(job: dict):
   sys.path.insert(0, os.path.dirname(HERE))
-  import sbevnet_jax  # noqa: F401  (the CPU XLA flags, before jax is imported)
   import jax
+
+  import sbevnet_jax  # noqa: F401  (the CPU XLA flags, before jax is imported)
   from sbevnet_jax import config_lib, models, train_lib
   from sbevnet_jax.predict import inference
   config = config_lib.load_config(job["config_json"])
@@ -136,7 +137,7 @@ def setup_ours(job: dict):
         lambda n: {}
   if job["kind"] == "stages":
     sys.path.insert(0, HERE)
-    import stage_times as st                 # bench/stage_times.py
+    import stage_times as st  # bench/stage_times.py
     x = st.stage_inputs(model.spec, job["batch"])
     calls = {}
     for name, fn in st.stage_fns(model.spec, train=True).items():
@@ -177,7 +178,7 @@ def setup_ours(job: dict):
 def setup_theirs(job: dict):
   import numpy as np
   import torch
-  import torch.nn.functional as F
+  import torch.nn.functional as F  # noqa: N812 (torch's own spelling)
   torch.set_num_threads(job["threads"])
   sys.path.insert(0, HERE)
   import reference_shims

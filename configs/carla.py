@@ -1,8 +1,9 @@
-"""CARLA, the authors' settings (README training command of divamgupta/sbevnet-stereo-layout-estimation).
+"""CARLA, the authors' settings (the README training command of
+divamgupta/sbevnet-stereo-layout-estimation).
 
 Run:    python train.py --config=configs/carla.py [--config.seed=3 --config.model.variant=cmd]
-Smoke:  python train.py --config=configs/carla.py:smoke   (tiny widths, 2 steps, synthetic data in the
-        CARLA geometry; finishes in well under a minute on a laptop CPU)
+Smoke:  python train.py --config=configs/carla.py:smoke   (tiny widths, 2 steps, synthetic data
+        in the CARLA geometry; finishes in well under a minute on a laptop CPU)
 Data:   put the authors' CARLA data so that `datasets/carla/dataset.json` exists (or pass
         --config.data.dataset_json=...). Paper: SBEVNet mIoU 47.92 (8-seed ensemble), single models
         about 44 +- 2.5; 20 epochs of 4000 samples at batch 3.

@@ -38,14 +38,14 @@ import shutil
 import signal
 import sys
 import time
-from typing import Any, Callable, Mapping
-
-from absl import logging
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import jax
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
+from absl import logging
 
 from sbevnet_jax import config_lib, errors, fileio
 
@@ -252,7 +252,7 @@ def save(mngr: ocp.CheckpointManager, step: int, *, variables: Mapping, train: M
     if save_hook is not None:
       save_hook(step)
     ok = mngr.save(step, args=ocp.args.Composite(**items), force=True)
-  except Exception as e:  # noqa: BLE001  (re-raised unless it is the disk's)
+  except Exception as e:
     if _is_disk_error(e):
       raise save_failed(mngr, step, e) from e
     raise
@@ -264,7 +264,7 @@ def wait(mngr: ocp.CheckpointManager, step: int | None = None) -> None:
   """`mngr.wait_until_finished()`, a failed background write as `save_failed`."""
   try:
     mngr.wait_until_finished()
-  except Exception as e:  # noqa: BLE001  (re-raised unless it is the disk's)
+  except Exception as e:
     if _is_disk_error(e):
       raise save_failed(mngr, step, e) from e
     raise

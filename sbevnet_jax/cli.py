@@ -40,7 +40,7 @@ import sys
 import textwrap
 import traceback
 import weakref
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from absl import app, flags
 from ml_collections import config_flags
@@ -254,7 +254,7 @@ def DEFINE_config(name: str, default: str | None, help_string: str,   # noqa: N8
   return holder
 
 
-_DATASET_CONFIG: "weakref.WeakKeyDictionary[flags.FlagValues, str]" = weakref.WeakKeyDictionary()
+_DATASET_CONFIG: weakref.WeakKeyDictionary[flags.FlagValues, str] = weakref.WeakKeyDictionary()
 
 
 def DEFINE_dataset_json(help_string: str,  # noqa: N802 (absl style)

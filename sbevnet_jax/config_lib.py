@@ -11,7 +11,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-import sys
 
 import ml_collections
 
@@ -63,8 +62,8 @@ def base_config() -> ml_collections.ConfigDict:
 
   # Model
   c.model = ml_collections.ConfigDict()
-  c.model.variant = "full"         # stereo | stereo+rgb_ipm | stereo+feat_ipm | full | cmd | ipm_unet
-                                   # | pseudo_lidar_unet | pseudo_lidar_seg (the baselines)
+  c.model.variant = "full"         # stereo | stereo+rgb_ipm | stereo+feat_ipm | full | cmd
+                                   # | ipm_unet | pseudo_lidar_unet | pseudo_lidar_seg
   c.model.n_classes = 25           # raw dataset label ids, as the reference
   c.model.dtype = "float32"        # compute dtype (params stay float32): float32 | bfloat16
   c.model.backbone_widths = (32, 32, 64, 128, 128)  # firstconv, layer1..layer4

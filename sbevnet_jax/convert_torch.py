@@ -63,7 +63,7 @@ def load_state_dict(path: str, *, trust_pickle: bool = False) -> dict:
       raise errors.InputFileError(
           f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
   try:
-    import torch  # noqa: PLC0415  (optional dependency, needed only for .pth files)
+    import torch
   except ImportError as e:
     raise errors.InputFileError(f"{path}: reading a PyTorch file needs torch; install it with "
                                 "`pip install -e .[torch]` (or save the state_dict as .npz)") from e

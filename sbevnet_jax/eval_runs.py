@@ -15,13 +15,23 @@ import glob
 import math
 import os
 import re
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import numpy as np
 
-from sbevnet_jax import (checkpoints, errors, eval_lib, fileio, geometry, metrics, models,
-                         validate, viz)
+from sbevnet_jax import (
+  checkpoints,
+  errors,
+  eval_lib,
+  fileio,
+  geometry,
+  metrics,
+  models,
+  validate,
+  viz,
+)
 from sbevnet_jax.data import pipeline
 
 _GRID_FIELDS = ("xmin", "xmax", "ymin", "ymax", "n_hmap", "camera_ext_x", "camera_ext_y",
@@ -31,7 +41,7 @@ _GRID_FIELDS = ("xmin", "xmax", "ymin", "ymax", "n_hmap", "camera_ext_x", "camer
 def check_compatible(configs: Sequence[Any], names: Sequence[str]) -> None:
   """Raises errors.CheckpointError naming the member and field when members differ in BEV
   grid or classes."""
-  Mismatch = errors.CheckpointError  # noqa: N806
+  Mismatch = errors.CheckpointError
   ref, ref_name = configs[0], names[0]
   for cfg, name in zip(configs[1:], names[1:]):
     for f in _GRID_FIELDS:
@@ -124,7 +134,8 @@ class PredictionWriter:
       idx = int(batch["index"][b]) if "index" in batch else self.count
       pred = preds[self.pred_index, b]
       v.save_png(os.path.join(self.pred_dir, f"{idx:06d}.png"), v.to_authors_png(pred))
-      v.save_png(os.path.join(self.pred_dir, f"{idx:06d}_color.png"), v.colorize(pred, self.palette))
+      v.save_png(os.path.join(self.pred_dir, f"{idx:06d}_color.png"),
+                 v.colorize(pred, self.palette))
       if len(self.panels) < self.n_panels:
         ipm = batch["ipm_rgb"][b] if "ipm_rgb" in batch else None
         pic = v.panel(batch["left"][b], ipm, batch["label"][b], pred, batch["mask"][b],

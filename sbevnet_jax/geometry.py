@@ -47,11 +47,11 @@ class Camera:
   tx: float
 
   @classmethod
-  def from_config(cls, g: Any) -> "Camera":
+  def from_config(cls, g: Any) -> Camera:
     return cls(float(g.f), float(g.cx), float(g.cy), float(g.tx))
 
   @classmethod
-  def from_array(cls, a) -> "Camera":
+  def from_array(cls, a) -> Camera:
     a = np.asarray(a, np.float64).reshape(-1)
     if a.shape != (4,):
       raise ValueError(f"a camera is 4 values [f, cx, cy, tx], got shape {a.shape}")
@@ -60,7 +60,7 @@ class Camera:
   def as_array(self) -> np.ndarray:
     return np.array([self.f, self.cx, self.cy, self.tx], np.float32)
 
-  def scaled(self, sx: float, sy: float) -> "Camera":
+  def scaled(self, sx: float, sy: float) -> Camera:
     """The camera of the image resized by (sx, sy) (continuous pixel convention)."""
     if abs(sx - sy) > 1e-3 * max(sx, sy):
       raise ValueError(f"resize changes the aspect ratio (sx={sx:.5f}, sy={sy:.5f}); fx=fy=f "
@@ -90,7 +90,7 @@ class BEVGrid:
                        f"camera_ext_x={self.ext_x} m; the stereo and IPM warps need depth > 0")
 
   @classmethod
-  def from_config(cls, g: Any) -> "BEVGrid":
+  def from_config(cls, g: Any) -> BEVGrid:
     return cls(float(g.xmin), float(g.xmax), float(g.ymin), float(g.ymax), int(g.n_hmap),
                float(g.camera_ext_x), float(g.camera_ext_y))
 
@@ -117,7 +117,8 @@ def bev_cell_points(grid: BEVGrid):
   idx = np.arange(grid.n, dtype=np.float64)
   x = grid.xmin + (grid.xmax - grid.xmin) * idx / grid.n
   y = grid.ymin + (grid.ymax - grid.ymin) * idx / grid.n
-  return np.broadcast_to(x[None, :], (grid.n, grid.n)), np.broadcast_to(y[:, None], (grid.n, grid.n))
+  shape = (grid.n, grid.n)
+  return np.broadcast_to(x[None, :], shape), np.broadcast_to(y[:, None], shape)
 
 
 def depth_to_disparity(depth, f, tx):
@@ -363,7 +364,8 @@ def homography_from_ipm_m(vec):
   """Inverse of `ipm_m_vector`: returns (M float64 (3,3), image_h, image_w)."""
   vec = np.asarray(vec, np.float64).reshape(-1)
   if vec.shape != (11,):
-    raise ValueError(f"top_ipm_m must hold 11 values (3x3 homography, height, width), got {vec.size}")
+    raise ValueError("top_ipm_m must hold 11 values (3x3 homography, height, width), got "
+                     f"{vec.size}")
   return vec[:9].reshape(3, 3), int(round(vec[9])), int(round(vec[10]))
 
 

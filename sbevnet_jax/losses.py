@@ -8,7 +8,8 @@ float [B, H, W] in full-resolution pixels of the left image, 0 = unknown.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp

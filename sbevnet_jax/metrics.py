@@ -17,7 +17,7 @@ Metrics are fractions in [0, 1]; tables print percent.
 """
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax.numpy as jnp
 import numpy as np

@@ -144,7 +144,8 @@ def compare(name: str, ours_torch_layout: np.ndarray, arrays: dict):
   if name in arrays:
     ref, got, mode = arrays[name], ours_torch_layout, "full"
   elif f"{name}__b0" in arrays:
-    ref, got, mode = arrays[f"{name}__b0"], ours_torch_layout[:1].reshape(arrays[f"{name}__b0"].shape), "b0"
+    ref = arrays[f"{name}__b0"]
+    got, mode = ours_torch_layout[:1].reshape(ref.shape), "b0"
   elif f"{name}__sample_idx" in arrays:
     idx = arrays[f"{name}__sample_idx"]
     ref, got, mode = arrays[f"{name}__sample_val"], ours_torch_layout.reshape(-1)[idx], "sample"

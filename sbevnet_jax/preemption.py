@@ -35,12 +35,12 @@ import os
 import signal
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
-from absl import logging
 import jax
-from jax.experimental import multihost_utils
 import numpy as np
+from absl import logging
+from jax.experimental import multihost_utils
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
@@ -92,7 +92,7 @@ class StopSignals:
 
   # -- installing
 
-  def __enter__(self) -> "StopSignals":
+  def __enter__(self) -> StopSignals:
     if threading.current_thread() is not threading.main_thread():
       self.log("training outside the main thread: SIGTERM / SIGINT keep their default action")
       return self

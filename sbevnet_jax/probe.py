@@ -28,16 +28,16 @@ pipeline; the probe step and the evaluation step are each compiled once.
 from __future__ import annotations
 
 import collections
-import json
 import os
 import time
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
-from absl import app, flags, logging
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from absl import app, flags, logging
 
 from sbevnet_jax import checkpoints, cli, errors, fileio, losses, models
 from sbevnet_jax.data import pipeline

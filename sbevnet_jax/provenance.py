@@ -73,7 +73,7 @@ def recorded_units(cpu: str) -> str:
 
 def accelerator() -> str | None:
   """The device kind of jax's default device when it is an accelerator (None on the CPU)."""
-  import jax                      # here: the commit and the CPU need no jax backend
+  import jax  # here: the commit and the CPU need no jax backend
   d = jax.devices()[0]
   return None if d.platform == "cpu" else str(getattr(d, "device_kind", d.platform))
 
@@ -81,7 +81,7 @@ def accelerator() -> str | None:
 def jax_version() -> str:
   """jax's and jaxlib's versions, e.g. "0.10.2" (or "jax 0.10.2, jaxlib 0.10.1" when they
   differ), read from the installed packages without starting jax."""
-  from importlib import metadata  # noqa: PLC0415
+  from importlib import metadata
   def version(name):
     try:
       return metadata.version(name)

@@ -25,7 +25,7 @@ import socket
 import sys
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from absl import logging
 
@@ -133,7 +133,7 @@ class RunLock:
 
   # -- acquiring
 
-  def acquire(self) -> "RunLock":
+  def acquire(self) -> RunLock:
     """Takes the lock, or raises `WorkdirBusyError` naming the live holder. A stale record
     (its process gone) is taken over with a warning naming it."""
     self._make_run_dir()
@@ -290,7 +290,7 @@ class RunLock:
     if fd is not None:
       os.close(fd)
 
-  def __enter__(self) -> "RunLock":
+  def __enter__(self) -> RunLock:
     return self.acquire()
 
   def __exit__(self, *exc) -> None:

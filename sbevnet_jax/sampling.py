@@ -7,8 +7,8 @@ faster.
 from __future__ import annotations
 
 import jax
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 
 
 def apply_table(src, idx, w):

@@ -36,20 +36,34 @@ import functools
 import json
 import os
 import time
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any
 
-from absl import logging
 import flax
 import jax
-from jax.experimental import multihost_utils
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
 import tqdm
+from absl import logging
+from jax.experimental import multihost_utils
 
-from sbevnet_jax import (checkpoints, config_diff, eval_lib, fileio, geometry, losses, metrics,
-                         models, preemption, run_lock, sharding, validate, viz)
+from sbevnet_jax import (
+  checkpoints,
+  config_diff,
+  eval_lib,
+  fileio,
+  geometry,
+  losses,
+  metrics,
+  models,
+  preemption,
+  run_lock,
+  sharding,
+  validate,
+  viz,
+)
 from sbevnet_jax.data import authors_format, pipeline
 from sbevnet_jax.metric_writer import MetricWriter
 
@@ -61,7 +75,7 @@ class NonFiniteError(FloatingPointError):
   """A non-finite loss or gradient norm; the state of the step before it is kept."""
 
 
-class TrainingCollapsed(RuntimeError):
+class TrainingCollapsed(RuntimeError):  # noqa: N818 (a public name: an outcome, not a bug)
   """The authors' collapse check fired: one class covers most predicted BEV cells."""
 
 
@@ -539,7 +553,7 @@ def _close(run: Run, quiet: bool) -> None:
       continue
     try:
       close()
-    except Exception as e:  # noqa: BLE001  (only while another error propagates)
+    except Exception as e:
       if not quiet:
         raise
       logging.warning("while stopping after an error: %s: %s", type(e).__name__, e)

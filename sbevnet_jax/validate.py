@@ -24,7 +24,6 @@ import numpy as np
 
 from sbevnet_jax import checkpoints, errors, geometry, models, sharding
 
-
 # The dataset keys the disparity loss can read (`loss.disparity_key`): the ground truth, or the
 # proxy of `sbevnet_jax.data.proxy_disparity`.
 DISPARITY_KEYS = ("disparity", "proxy_disparity")

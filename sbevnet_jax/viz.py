@@ -35,7 +35,7 @@ as `palette=`.
 from __future__ import annotations
 
 import math
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -244,7 +244,8 @@ def bev_picture(top: np.ndarray, grid: geometry.BEVGrid | None, *, height: int =
     g = height
     pic = _resize_nearest(top, g, round(g * n_cols / n_rows))
     if mask is not None:
-      pic = dim_outside(pic, _resize_nearest(top_view(np.asarray(mask, np.uint8)), *pic.shape[:2]) > 0)
+      seen = _resize_nearest(top_view(np.asarray(mask, np.uint8)), *pic.shape[:2]) > 0
+      pic = dim_outside(pic, seen)
     return pic
   font = _font(10)
   left_m, right_m, bottom_m = 24, 8, 14

@@ -22,7 +22,7 @@ import tempfile
 import time
 import traceback
 
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
+from helpers import ROOT
 
 
 class CaseTimeout(BaseException):

@@ -7,9 +7,9 @@ and batch_stats and trains in a few steps; FakeSource makes samples whose label 
 import functools
 
 import flax.linen as nn
-import ml_collections
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from sbevnet_jax import config_lib as common
@@ -48,7 +48,8 @@ class FakeSource:
   """Random-access samples; label = CLASSES[argmax of ipm_rgb channels]."""
 
   def __init__(self, n: int, *, image_hw=(16, 32), n_hmap=8, seed=0, nan_index=None):
-    self.n, self.image_hw, self.n_hmap, self.seed, self.nan_index = n, image_hw, n_hmap, seed, nan_index
+    self.n, self.image_hw, self.n_hmap = n, image_hw, n_hmap
+    self.seed, self.nan_index = seed, nan_index
 
   def __len__(self):
     return self.n
@@ -120,7 +121,7 @@ def tiny_runs(root, c, seeds=(0,)):
   return variables, dirs
 
 
-class fast_compile:
+class fast_compile:  # noqa: N801 (read as a function: `with fast_compile():`)
   """Context manager: `jax_disable_most_optimizations` on (compile speed only), restored after."""
 
   def __enter__(self):

@@ -19,18 +19,18 @@ import shutil
 import subprocess
 import sys
 
+import fakes
+import helpers
 import numpy as np
 import pytest
+from helpers import ROOT
 
-import fakes
-from sbevnet_jax import checkpoints, config_lib, models
+from sbevnet_jax import checkpoints, models
 from sbevnet_jax.data.synthetic import writer
 
-import helpers  # noqa: E402
-from helpers import ROOT  # noqa: E402
 RUNNER = os.path.join(ROOT, "tests", "cli_cases.py")
 
-CONFIG_TEMPLATE = '''"""A tiny config for tests/test_bad_inputs.py: tests/fakes.py's, one quick epoch."""
+CONFIG_TEMPLATE = '''"""A tiny config for tests/test_bad_inputs.py: tests/fakes.py's, one epoch."""
 from tests import fakes
 
 
@@ -434,6 +434,7 @@ def test_trust_pickle_loads_what_the_safe_loader_refuses(fx, tmp_path):
   if not fx["pickle_pth"]:
     pytest.skip("torch is not installed")
   import torch
+
   from sbevnet_jax import convert_torch, errors
   safe = str(tmp_path / "safe.pth")
   torch.save({"state_dict": {"w": torch.arange(3.0)}}, safe)

@@ -17,16 +17,14 @@ import subprocess
 import sys
 import tempfile
 
+import fakes
+import helpers
+import jax
 import pytest
 from absl import app
+from helpers import ROOT
 
-import fakes
 from sbevnet_jax import cli, config_lib, models
-
-import jax  # noqa: E402  (after sbevnet_jax, which applies the CPU XLA flags)
-
-import helpers  # noqa: E402
-from helpers import ROOT  # noqa: E402
 
 
 def _bench_env() -> dict:

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sbevnet_jax import config_lib as common
 from sbevnet_jax import checkpoints
+from sbevnet_jax import config_lib as common
 
 
 def _variables(seed=0):

@@ -6,18 +6,17 @@ import os
 import subprocess
 import sys
 
+import fakes
 import numpy as np
 import pytest
 from absl import flags
+from helpers import ROOT
 
-import fakes
 import predict
-from sbevnet_jax import checkpoints, cli, config_lib, convert_torch, models, parity
+from sbevnet_jax import checkpoints, cli, convert_torch, models, parity
 from sbevnet_jax.data import check
 from sbevnet_jax.data.synthetic import __main__ as synthetic_cli
 from sbevnet_jax.models import torch_port
-
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 
 def bench_module(name):

@@ -19,10 +19,9 @@ import subprocess
 import sys
 
 import pytest
+from helpers import ROOT
 
 from sbevnet_jax import cli
-
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 
 def _script(path):

@@ -21,7 +21,8 @@ def _write_handmade(root, n_samples=2, seed=0):
   """A dataset in the authors' layout, written with plain cv2 / PIL / numpy."""
   rng = np.random.default_rng(seed)
   os.makedirs(root / "d", exist_ok=True)
-  entries = {k: [] for k in ("rgb_left", "rgb_right", "top_seg", "mask", "top_ipm", "top_ipm_m", "confs")}
+  entries = {k: [] for k in ("rgb_left", "rgb_right", "top_seg", "mask", "top_ipm", "top_ipm_m",
+                             "confs")}
   truth = []
   for i in range(n_samples):
     left = rng.integers(0, 256, (H, W, 3), np.uint8)
@@ -33,8 +34,8 @@ def _write_handmade(root, n_samples=2, seed=0):
     mask_file[0, 0] = 1
     ipm_file = rng.integers(0, 256, (N, N, 3), np.uint8)          # RGB, rows depth
     ipm_m = rng.normal(size=11).astype(np.float32)
-    for key, name in (("rgb_left", f"l{i}.png"), ("rgb_right", f"r{i}.png"), ("top_seg", f"s{i}.png"),
-                      ("mask", f"m{i}.png"), ("top_ipm", f"i{i}.png"),
+    for key, name in (("rgb_left", f"l{i}.png"), ("rgb_right", f"r{i}.png"),
+                      ("top_seg", f"s{i}.png"), ("mask", f"m{i}.png"), ("top_ipm", f"i{i}.png"),
                       ("top_ipm_m", f"M{i}.npy"), ("confs", f"c{i}.npy")):
       entries[key].append(f"d/{name}")
     Image.fromarray(left).save(root / f"d/l{i}.png")
@@ -69,7 +70,8 @@ def test_handmade_sample_conventions(tmp_path):
       assert s["label"][Y, X] == t["seg_file"][X, Y]
       assert s["mask"][Y, X] == (t["mask_file"][X, Y] > 0)
       np.testing.assert_array_equal(
-          s["ipm_rgb"][Y, X], (t["ipm_file"][X, Y].astype(np.float32) / np.float32(255) - MEAN) / STD)
+          s["ipm_rgb"][Y, X],
+          (t["ipm_file"][X, Y].astype(np.float32) / np.float32(255) - MEAN) / STD)
   assert s["label"].dtype == np.int32 and s["mask"].dtype == bool
   assert s["mask"][0, 0]            # > 0 is visible, even 1
   np.testing.assert_array_equal(s["ipm_m"], t["ipm_m"])
@@ -147,7 +149,8 @@ def test_mismatched_list_lengths_and_bad_json(tmp_path):
   js["train"]["mask"] = js["train"]["mask"][:1]
   with open(path, "w") as fh:
     json.dump(js, fh)
-  with pytest.raises(af.DatasetError, match=r"train: .*dataset\.json: lists have different lengths"):
+  with pytest.raises(af.DatasetError,
+                     match=r"train: .*dataset\.json: lists have different lengths"):
     af.AuthorsDataset(path, "train", _spec())
   del js["train"]["mask"]
   with open(path, "w") as fh:
@@ -180,7 +183,8 @@ def test_reader_round_trips_writer(tiny, tmp_path):
     np.testing.assert_array_equal(got["right"], af.normalize_rgb(want["right"]))
     np.testing.assert_array_equal(got["label"], want["label"])
     np.testing.assert_array_equal(got["mask"], want["mask"])
-    np.testing.assert_array_equal(got["ipm_rgb"], af.normalize_rgb(want["ipm_file"]).transpose(1, 0, 2))
+    np.testing.assert_array_equal(got["ipm_rgb"],
+                                  af.normalize_rgb(want["ipm_file"]).transpose(1, 0, 2))
     np.testing.assert_array_equal(got["ipm_m"], want["ipm_m"])
     np.testing.assert_array_equal(got["cam"], want["cam"])
     np.testing.assert_allclose(got["disparity"], want["disparity"], atol=1 / 512 + 1e-6)

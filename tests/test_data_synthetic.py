@@ -5,7 +5,8 @@ import pytest
 
 from sbevnet_jax import geometry
 from sbevnet_jax.data import authors_format as af
-from sbevnet_jax.data.synthetic import render, scene as sc, textures, writer
+from sbevnet_jax.data.synthetic import render, textures, writer
+from sbevnet_jax.data.synthetic import scene as sc
 from sbevnet_jax.predict import cameras
 
 # CARLA's field of view at 128 x 72, a 32 x 32 BEV over CARLA's range.
@@ -255,7 +256,7 @@ def test_samples_are_deterministic_and_towns_differ():
 
 def test_jittered_cameras_are_stored_per_sample():
   opts = _opts(jitter_camera=True)
-  cams, ms = [], []
+  cams = []
   for i in range(3):
     _, view, s = writer.make_sample(opts, "train", i)
     cams.append(s["cam"])

@@ -1,10 +1,9 @@
 """The disparity head (soft-argmin, cost upsampling) and SBEVNet's optional disparity loss."""
+import fakes
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import fakes
 
 from sbevnet_jax import config_lib as common
 from sbevnet_jax import losses, models

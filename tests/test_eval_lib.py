@@ -49,7 +49,8 @@ def _batch(labels, preds, masks, valid=None):
   ipm = np.zeros((b, n, n, 3), np.float32)
   ipm[..., 0] = preds
   out = {"left": np.zeros((b, 8, 8, 3), np.float32), "right": np.zeros((b, 8, 8, 3), np.float32),
-         "ipm_rgb": ipm, "ipm_m": np.zeros((b, 11), np.float32), "cam": np.zeros((b, 4), np.float32),
+         "ipm_rgb": ipm, "ipm_m": np.zeros((b, 11), np.float32),
+         "cam": np.zeros((b, 4), np.float32),
          "label": labels, "mask": np.asarray(masks, bool), "index": np.arange(b, dtype=np.int32)}
   if valid is not None:
     out["valid"] = np.asarray(valid, bool)
@@ -158,7 +159,8 @@ def test_eval_step_compiles_once_across_batches_and_calls():
   traced = eval_lib.TRACE_COUNTS["eval_step"]
   res = eval_lib.run_evaluation([model], [_echo_vars()], _batches(labels, preds, masks, 2), cfg,
                                 progress=False)
-  assert eval_lib.TRACE_COUNTS["eval_step"] == traced   # 3 batches (last padded), 2nd call: 0 traces
+  # 3 batches (the last padded); the second call traces nothing
+  assert eval_lib.TRACE_COUNTS["eval_step"] == traced
   assert res.frames == 5 and res.frames_per_s > 0
 
 
@@ -182,7 +184,8 @@ def test_fake_model_gives_expected_table():
   assert iou["sidewalk"] == iou["building"] == iou["vegetation"] == 0.0
   assert rep["models"]["fake"]["miou"] == pytest.approx(2 * 14 / 16 / 5)
   table = eval_lib.markdown_table(rep)
-  assert table.splitlines()[0] == "| method | mIoU | road | sidewalk | car | building | vegetation |"
+  assert table.splitlines()[0] == ("| method | mIoU | road | sidewalk | car | building | "
+                                   "vegetation |")
   assert table.splitlines()[2] == "| fake | 35.00 | 87.50 | 0.00 | 87.50 | 0.00 | 0.00 |"
 
 

@@ -5,14 +5,14 @@ import os
 import subprocess
 import sys
 
+import fakes
 import numpy as np
 import pytest
 from PIL import Image
 
 import evaluate
-from sbevnet_jax.data import pipeline
 from sbevnet_jax import checkpoints, cli, config_lib, eval_lib, eval_runs, models, viz
-import fakes
+from sbevnet_jax.data import pipeline
 
 
 def tiny_config():

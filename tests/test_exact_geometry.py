@@ -25,6 +25,7 @@ GRID = G.BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
 W, H, MAXD, HEIGHT = 512, 288, 64, 1.5
 W4, H4 = W // 4, H // 4
 from helpers import ROOT  # noqa: E402  (tests/helpers.py)
+
 FIXTURE = os.path.join(ROOT, "..", "shared", "parity", "carla")
 
 
@@ -196,7 +197,8 @@ def test_exact_tables_differ_from_the_reference_by_the_documented_slips():
   assert 3.9 < max(np.nanmax(area["du"]), np.nanmax(area["dv"])) < 4.1
   # the IPM slip grows with depth (rows compress at range): cells nearer, by distance
   rows = {(b, r): mx for b, r, mx, *_ in G.slip_summary(s, GRID)}
-  assert rows[("ipm_feat", "1-5 m")] < 0.5 < rows[("ipm_feat", "10-20 m")] < 5 < rows[("ipm_feat", "30-39 m")]
+  feat = {r: v for (b, r), v in rows.items() if b == "ipm_feat"}
+  assert feat["1-5 m"] < 0.5 < feat["10-20 m"] < 5 < feat["30-39 m"]
 
 
 # --------------------------------------------------------------------------- the model

@@ -11,12 +11,11 @@ import types
 import jax
 import numpy as np
 import pytest
+from helpers import ROOT
 
 from sbevnet_jax import checkpoints, config_lib, geometry, models
 from sbevnet_jax.data import authors_format
 from sbevnet_jax.predict import export, inference, predictor
-
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 
 def _config(name: str):

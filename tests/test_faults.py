@@ -13,18 +13,16 @@ import errno
 import importlib.util
 import json
 import os
-import shutil
 
+import fakes
+import helpers
 import jax
 import numpy as np
 import pytest
+from helpers import ROOT
 
-import fakes
 from sbevnet_jax import checkpoints, errors, train_lib
 from sbevnet_jax.data import authors_format
-
-import helpers  # noqa: E402
-from helpers import ROOT  # noqa: E402
 
 
 def _config():

@@ -75,7 +75,8 @@ def test_stereo_table_puts_a_point_in_its_cell():
   x, y = G.bev_cell_points(GRID)
   u, _, d = G.project_points(CAM, GRID, x[yi, xi], y[yi, xi], 0.7, HEIGHT)   # height irrelevant
   vol = np.zeros((W, MAXD), np.float32)
-  vol[int(np.floor(u - 0.5)):int(np.floor(u - 0.5)) + 2, int(np.floor(d - 0.5)):int(np.floor(d - 0.5)) + 2] = 1
+  u0, d0 = int(np.floor(u - 0.5)), int(np.floor(d - 0.5))
+  vol[u0:u0 + 2, d0:d0 + 2] = 1
   idx, w = G.stereo_table(CAM, GRID, W, MAXD)
   bev = (vol.reshape(-1)[idx] * w).sum(-1).reshape(100, 100)
   assert bev[yi, xi] == pytest.approx(1.0, abs=1e-5)
@@ -128,7 +129,8 @@ def test_ipm_table_reads_the_projected_ground_point():
   rows, cols = _table_read_positions(idx, w, W)
   x, y = G.bev_cell_points(GRID)
   u, v, _ = G.project_points(CAM, GRID, x, y, 0.0, HEIGHT)
-  inside = (w.sum(-1) > 0.999) & (u.reshape(-1) > 2) & (u.reshape(-1) < W - 2) & (v.reshape(-1) < H - 2)
+  uf, vf = u.reshape(-1), v.reshape(-1)
+  inside = (w.sum(-1) > 0.999) & (uf > 2) & (uf < W - 2) & (vf < H - 2)
   assert inside.sum() > 3000
   np.testing.assert_allclose(((cols + 0.5) * (W - 1) / W)[inside], u.reshape(-1)[inside], atol=3e-4)
   np.testing.assert_allclose(((rows + 0.5) * (H - 1) / H)[inside], v.reshape(-1)[inside], atol=3e-4)

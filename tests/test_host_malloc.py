@@ -4,10 +4,9 @@ import subprocess
 import sys
 
 import pytest
+from helpers import ROOT
 
 from sbevnet_jax import host_malloc
-
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 PROBE = """
 import os, sys

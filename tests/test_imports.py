@@ -14,8 +14,8 @@ import subprocess
 import sys
 
 import pytest
+from helpers import ROOT
 
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 PACKAGE = "sbevnet_jax"
 
 

@@ -2,10 +2,10 @@
 import jax
 import numpy as np
 import pytest
+from test_models import random_batch, tiny_config
 
 import sbevnet_jax
 from sbevnet_jax import models
-from test_models import random_batch, tiny_config
 
 
 @pytest.mark.slow

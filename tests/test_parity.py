@@ -5,8 +5,8 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import ROOT
 
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 FIXTURE = os.path.join(ROOT, "..", "shared", "parity", "carla")
 pytestmark = pytest.mark.skipif(not os.path.exists(os.path.join(FIXTURE, "fixture.npz")),
                                 reason="../shared/parity/carla not beside the checkout")
@@ -26,7 +26,8 @@ def test_parity_command_passes_and_saves_top_seg(tmp_path):
                       "--save", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=900)
   assert r.returncode == 0, r.stdout + r.stderr
   assert "PASS" in r.stdout
-  lines = {l.split()[0]: l.split() for l in r.stdout.splitlines() if l.split() and l.split()[0] in BOUNDS}
+  lines = {l.split()[0]: l.split() for l in r.stdout.splitlines()
+           if l.split() and l.split()[0] in BOUNDS}
   assert set(lines) == set(BOUNDS), r.stdout               # every stored stage was compared
   for stage, cols in lines.items():
     assert float(cols[3]) <= BOUNDS[stage], (stage, cols)

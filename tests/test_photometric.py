@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sbevnet_jax import config_lib as common
 from sbevnet_jax import losses, models, sampling
 from tests import fakes
 
@@ -26,7 +25,8 @@ def test_fractional_disparity_interpolates_linearly_along_the_row():
   right = jnp.asarray(np.arange(10, dtype=np.float32)[None, None, :, None] ** 2)  # (1,1,10,1)
   warped, valid = sampling.warp_by_disparity(right, jnp.full((1, 1, 10), 2.25))
   u = np.arange(10) - 2.25
-  want = np.where(u >= 0, (np.floor(u) ** 2) * 0.25 + ((np.floor(u) + 1) ** 2) * 0.75, 0)  # frac .75
+  # fraction .75
+  want = np.where(u >= 0, (np.floor(u) ** 2) * 0.25 + ((np.floor(u) + 1) ** 2) * 0.75, 0)
   np.testing.assert_allclose(np.asarray(warped)[0, 0, 3:, 0], want[3:], rtol=1e-6)
   assert not bool(valid[0, 0, 2]) and bool(valid[0, 0, 3])
 
@@ -147,6 +147,7 @@ def test_the_train_step_traces_without_disparity_in_the_batch():
   """The whole train step (forward, the photometric loss, gradients, Adam) traced, not
   compiled, on a batch without `disparity`: nothing in it reads the label."""
   import functools
+
   from sbevnet_jax import train_lib
   c = _config()
   m = models.build_model(c)

@@ -6,12 +6,12 @@ import os
 import shutil
 
 import cv2
+import fakes
 import jax
 import numpy as np
 import pytest
 from PIL import Image
 
-import fakes
 import predict
 import sbevnet_jax
 from sbevnet_jax import checkpoints, cli, eval_runs, geometry, models, viz

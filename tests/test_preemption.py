@@ -18,16 +18,22 @@ import subprocess
 import sys
 import time
 
+import fakes
 import jax
 import numpy as np
 import pytest
+from helpers import ROOT
 
-import fakes
-from sbevnet_jax import (checkpoints, config_diff, config_lib, errors, preemption, run_lock,
-                         train_lib)
+from sbevnet_jax import (
+  checkpoints,
+  config_diff,
+  config_lib,
+  errors,
+  preemption,
+  run_lock,
+  train_lib,
+)
 from sbevnet_jax.data import pipeline
-
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 
 
 def _saved_run(tmp_path, config=None, step=4):

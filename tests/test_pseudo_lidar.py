@@ -1,11 +1,10 @@
 """The Pseudo-LiDAR baselines: the lifting in closed form, both variants' outputs and training,
 and the refusal of data without front-view labels."""
+import fakes
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import fakes
 
 from configs import synthetic
 from sbevnet_jax import geometry, losses, models

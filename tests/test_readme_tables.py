@@ -3,11 +3,11 @@ import os
 import sys
 
 import pytest
+from helpers import ROOT
 
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 
-import readme_tables  # noqa: E402
+import readme_tables
 
 
 @pytest.mark.parametrize("path", list(readme_tables.FILES))
@@ -55,7 +55,8 @@ def test_rewrite_selects_columns_and_rows_and_drops_unreached_rows(tmp_path):
   lines = new.split("\n")
   i = lines.index("text before")
   assert lines[i + 2:i + 6] == ["| row | seeds | mIoU | c5 |", "|---|---|---|---|",
-                                "| full | 3 | 49.44 ± 5.01 | 5 |", "| full ensemble | 3 | 53.29 | e |"]
+                                "| full | 3 | 49.44 ± 5.01 | 5 |",
+                                "| full ensemble | 3 | 53.29 | e |"]
   assert lines[i + 6:i + 8] == ["", "text after"]          # no wall line; no other ensemble
   assert "| cmd" not in new and "| untouched | table |" in new
   again, changed = readme_tables.rewrite(new, str(tmp_path), SECTIONS)

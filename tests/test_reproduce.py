@@ -8,11 +8,11 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import ROOT
 
 from sbevnet_jax import checkpoints, config_lib, studies, train_lib
 from sbevnet_jax.studies import report, runner
 
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
 COND = {"common": {"geometry.tx": {"ours": 0.8, "paper": 0.2}}, "rows": {}}
 
@@ -97,8 +97,8 @@ def study(tmp_path_factory):
   # An interrupted run: stereo seed 1 was killed after its step-2 checkpoint.
   t = next(t for t in studies.tasks(plan) if t.row.name == "stereo" and t.seed == 1)
   train_lib.train_and_evaluate(t.config, t.run_dir, stop_after_steps=2)
-  assert dict((x.seed, s) for x, s, _ in studies.status(plan, {})
-              if x.row.name == "stereo")[1] == "partial"
+  assert {x.seed: s for x, s, _ in studies.status(plan, {})
+          if x.row.name == "stereo"}[1] == "partial"
   studies.execute(plan, max_runs=1, log=logs.append)         # stops after one new run
   first = studies.load_results(plan.out_dir)
   studies.execute(plan, log=logs.append)                    # the rest; resumes seed 1

@@ -9,18 +9,17 @@ import shutil
 import subprocess
 import sys
 
+import fakes
 import jax
 import numpy as np
 import pytest
-from PIL import Image
-
-import fakes
-import predict
 import test_shipped_model as shipped_checks
+from helpers import ROOT
+
+import predict
 from sbevnet_jax import checkpoints, cli, eval_runs
 from sbevnet_jax.predict import predictor, runner
 
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 TOOL = os.path.join(ROOT, "tools", "ship_checkpoint.py")
 
 
@@ -60,7 +59,7 @@ def run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_ships_the_variables_only_with_a_config_that_works_on_a_fresh_clone(run):
-  root, rep = run["root"], run["rep"]
+  rep = run["rep"]
   out = rep["checkpoint"]
   saved = json.load(open(os.path.join(out, "config.json")))
   assert saved["data"]["dataset_json"] == "data/dataset.json"     # relative to the root
@@ -86,7 +85,7 @@ def test_ships_the_variables_only_with_a_config_that_works_on_a_fresh_clone(run)
 
 @pytest.mark.slow
 def test_the_examples_are_the_dataset_pairs_and_the_reference_its_prediction(run):
-  root, rep = run["root"], run["rep"]
+  root = run["root"]
   examples = str(root / "examples")
   assert sorted(os.listdir(examples)) == ["README.md", "left", "reference.npz", "right"]
   assert sorted(os.listdir(os.path.join(examples, "left"))) == ["000000.png", "000001.png"]

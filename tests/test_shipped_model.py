@@ -7,7 +7,8 @@ sampling offset) changes the arg-max on the examples and fails here. Skipped, wi
 only while the repository ships no checkpoint.
 
 Other locations (a smoke run shipped into a temporary folder while developing):
-  SBEVNET_SHIPPED_CHECKPOINT=DIR SBEVNET_SHIPPED_EXAMPLES=DIR python -m pytest tests/test_shipped_model.py
+  SBEVNET_SHIPPED_CHECKPOINT=DIR SBEVNET_SHIPPED_EXAMPLES=DIR \
+      python -m pytest tests/test_shipped_model.py
 The helpers (`load_reference`, `agreement`, `assert_layout_written`) are also used by
 tests/test_ship_checkpoint.py on a tiny model the tool ships into a temporary folder, so they
 are exercised (passing, and failing on perturbed weights) before a checkpoint ships.
@@ -20,12 +21,12 @@ import sys
 import jax
 import numpy as np
 import pytest
+from helpers import ROOT
 from PIL import Image
 
 from sbevnet_jax import checkpoints, viz
 from sbevnet_jax.predict import predictor, runner
 
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 CHECKPOINT = os.environ.get("SBEVNET_SHIPPED_CHECKPOINT",
                             os.path.join(ROOT, "checkpoints", "synthetic"))
 EXAMPLES = os.environ.get("SBEVNET_SHIPPED_EXAMPLES", os.path.join(ROOT, "examples"))

@@ -350,7 +350,7 @@ def test_right_image_gets_gradient_in_the_training_forward():
     left = jnp.asarray(rng.standard_normal((2, 32, W, 3)).astype(np.float32))
     right = jnp.roll(left, -4, axis=2)
 
-    def loss(right):
+    def loss(right, model=model, variables=variables, left=left):
       (lp, _), _ = model.apply(variables, {"left": left, "right": right}, train=True,
                                mutable=["batch_stats"])
       return -lp[..., 1].mean()

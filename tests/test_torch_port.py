@@ -2,11 +2,10 @@
 import jax
 import numpy as np
 import pytest
-
-from sbevnet_jax import checkpoints, models
-from sbevnet_jax import convert_torch
-from sbevnet_jax.models import torch_port
 from test_models import tiny_config
+
+from sbevnet_jax import checkpoints, convert_torch, models
+from sbevnet_jax.models import torch_port
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +48,8 @@ def test_another_architecture_is_refused_with_offenders(tiny):
   msg = str(e.value)
   assert "1 missing: cost_vol_refine.dres1.0.0.weight" in msg
   assert "1 unexpected: extra.layer.weight" in msg
-  assert "bev_seg_head.classify_seg.weight: got (25, 27, 3, 3), the model needs (6, 27, 3, 3)" in msg
+  assert ("bev_seg_head.classify_seg.weight: got (25, 27, 3, 3), the model needs "
+          "(6, 27, 3, 3)") in msg
 
 
 def test_convert_cli_writes_a_run_dir_evaluate_can_load(tiny, tmp_path):

@@ -8,10 +8,9 @@ import socket
 import subprocess
 import sys
 
+import helpers
 import numpy as np
 import pytest
-
-import helpers
 
 WORKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_worker.py")
 

@@ -3,11 +3,11 @@ import json
 import os
 import shutil
 
+import fakes
 import jax
 import numpy as np
 import pytest
 
-import fakes
 from sbevnet_jax import checkpoints, metrics, sharding, train_lib
 from sbevnet_jax.data import pipeline
 
@@ -242,7 +242,8 @@ def test_train_fraction_trains_on_a_subset(tmp_path):
 def test_missing_authors_data_says_where_to_put_it(tmp_path):
   c = fakes.fake_config()
   c.data.dataset_json = str(tmp_path / "datasets/carla/dataset.json")
-  with pytest.raises(FileNotFoundError, match="huggingface.*dataset.json|dataset.json.*huggingface"):
+  with pytest.raises(FileNotFoundError,
+                     match="huggingface.*dataset.json|dataset.json.*huggingface"):
     pipeline.open_split(c, "train")
 
 

@@ -5,9 +5,7 @@ import numpy as np
 import pytest
 
 from configs import synthetic
-from sbevnet_jax import checkpoints
-from sbevnet_jax import eval_runs
-from sbevnet_jax import train_lib
+from sbevnet_jax import checkpoints, eval_runs, train_lib
 
 
 @pytest.mark.slow
@@ -31,8 +29,9 @@ def test_synthetic_smoke_trains_and_evaluate_can_load_it(tmp_path):
 @pytest.mark.slow
 def test_training_on_the_proxy_renders_computes_it_and_reads_no_ground_truth(tmp_path,
                                                                              monkeypatch):
-  import cv2
   import os
+
+  import cv2
 
   from sbevnet_jax.data import proxy_disparity
   c = synthetic.get_config("smoke")

@@ -9,10 +9,10 @@ import subprocess
 import sys
 
 import pytest
+from helpers import ROOT
 
 from sbevnet_jax import cli, config_lib
 
-from helpers import ROOT  # noqa: E402  (tests/helpers.py)
 SCRIPT = os.path.join(ROOT, "bench", "vs_reference.py")
 sys.path.insert(0, os.path.join(ROOT, "bench"))
 import reference_shims  # noqa: E402
@@ -309,6 +309,7 @@ def test_child_env_gives_the_reference_the_allocator_asked_for(monkeypatch):
   """Ours inherits this process's allocator (cli.run's, host_malloc); theirs gets the system
   malloc unless --reference_malloc=tcmalloc; both get the thread counts."""
   import vs_reference as vr
+
   from sbevnet_jax import host_malloc
   lib = "/lib/libtcmalloc_minimal.so.4"
   monkeypatch.setenv("LD_PRELOAD", lib)
@@ -330,6 +331,7 @@ def test_stages_call_times_each_stage_and_keeps_the_last_calls(monkeypatch):
   timed interval 4j + 1 s, so every stage of every call has its own duration. The child itself
   runs in the torch smoke run above."""
   import itertools
+
   import vs_reference_child as child
   ticks = (k * k for k in itertools.count())
   monkeypatch.setattr(child.time, "perf_counter", lambda: float(next(ticks)))

@@ -18,8 +18,8 @@ from sbevnet_jax import sharding, train_lib  # noqa: E402
 
 def main(out_dir, workdir):
   sharding.maybe_initialize_distributed()
-  import jax
   import fakes
+  import jax
   c = fakes.fake_config()
   c.optim.num_epochs = 1
   c.optim.lr = 1e-3

@@ -43,7 +43,7 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from absl import app, flags
@@ -82,8 +82,9 @@ flags.DEFINE_float("worker_delay", 0.02, "internal: seconds the fake worker's so
 def fake_worker(workdir: str, epochs: int = 6, delay: float = 0.02) -> None:
   """Trains tests/fakes.py's model (checkpoint every 2 steps, a loss record every step)."""
   sys.path.insert(0, os.path.join(ROOT, "tests"))
-  import fakes  # noqa: PLC0415
-  from sbevnet_jax import preemption, train_lib  # noqa: PLC0415
+  import fakes
+
+  from sbevnet_jax import preemption, train_lib
 
   class SlowSource(fakes.FakeSource):
     def __getitem__(self, i):
@@ -135,8 +136,8 @@ def step_losses(run_dir: str) -> dict[int, float]:
 
 def _item(run_dir: str, step: int, item: str):
   """One item of a step as host numpy arrays (any device topology)."""
-  import jax  # noqa: PLC0415
-  import orbax.checkpoint as ocp  # noqa: PLC0415
+  import jax
+  import orbax.checkpoint as ocp
   path = os.path.join(checkpoints.checkpoint_dir(run_dir), str(step), item)
   with checkpoints.quiet_orbax():
     if item == "meta":
@@ -151,7 +152,7 @@ def _item(run_dir: str, step: int, item: str):
 
 
 def _flat(tree) -> dict:
-  import jax  # noqa: PLC0415
+  import jax
   return {jax.tree_util.keystr(k): np.asarray(v)
           for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
@@ -363,7 +364,7 @@ def main(argv) -> int:
     every = next((int(o.split("=")[1]) for o in FLAGS.overrides
                   if o.startswith("--config.train.checkpoint_every=")), None)
     if every is None:
-      from sbevnet_jax import config_lib  # noqa: PLC0415
+      from sbevnet_jax import config_lib
       every = int(config_lib.load_config(FLAGS.config).train.checkpoint_every)
   report = run_kill_test(command, FLAGS.out, kills=FLAGS.kills, seed=FLAGS.seed,
                          save_kill=FLAGS.save_kill, checkpoint_every=every,

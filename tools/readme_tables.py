@@ -1,4 +1,5 @@
-"""Copies the committed study tables into the README and docs, so their result tables are the runner's.
+"""Copies the committed study tables into the README and docs, so their result tables are the
+runner's.
 
   python tools/readme_tables.py            # rewrite the result tables in place
   python tools/readme_tables.py --check    # exit 1 (naming the sections) if any differs

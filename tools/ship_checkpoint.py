@@ -26,7 +26,7 @@ import os
 import shlex
 import shutil
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import ml_collections

@@ -77,7 +77,8 @@ class StereoBEVReduce(nn.Module):
   """The reference's `StereoBEVFeats` up to (not including) the BEV resampling.
 
   [B, D, H, W, C] refined volume -> fold height into channels (the reference's permute+view,
-  channel c * H + row; computed as row * C + c with the kernel permuted to match) -> [B, W, D, C*H] over the (image column, disparity) plane ->
+  channel c * H + row; computed as row * C + c with the kernel permuted to match) ->
+  [B, W, D, C*H] over the (image column, disparity) plane ->
   dres4_2d_top (convbn-ReLU-convbn) -> x4 bilinear upsample (align_corners=True) ->
   dres4_2d_top_2 -> [B, 4W, 4D, channels].
 
@@ -155,7 +156,8 @@ class FoldedConvBN(nn.Module):
 
 
 def warp_to_bev(src, table, n: int):
-  """Resample [B, R, C, K] (or flat [B, S, K]) through a (idx, w) table of n*n cells -> [B, n, n, K] in [Y, X]."""
+  """Resample [B, R, C, K] (or flat [B, S, K]) through a (idx, w) table of n*n cells ->
+  [B, n, n, K] in [Y, X]."""
   idx, w = table
   out = sampling.apply_table(src, idx, w)                       # (B, n*n, K)
   return out.reshape(src.shape[0], n, n, src.shape[-1])

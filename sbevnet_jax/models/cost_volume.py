@@ -40,7 +40,8 @@ def build_cost_volume(feat_left, feat_right, n_levels: int):
 #
 # With K = [K_L | K_R] split along its input channels and l = d + kd - 1, v = u + kw - 1:
 #
-#   out(d, h, u) = sum_{kd, kw} [0 <= l < D] [l <= v < W] (P_L[kd, kw](h, v) + P_R[kd, kw](h, v - l))
+#   out(d, h, u) = sum_{kd, kw} [0 <= l < D] [l <= v < W]
+#                    (P_L[kd, kw](h, v) + P_R[kd, kw](h, v - l))
 #
 # where P_X[kd, kw] is the 3x1 (rows only, padding 1) convolution of F_X with K_X[kd, :, kw]:
 # one 2-D convolution per feature map with 9*O outputs, then masked, shifted sums (static

@@ -1,14 +1,14 @@
 """PSMNet "basic" feature extractor (the reference's `feature_extraction`), channels-last."""
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import jax.numpy as jnp
 from flax import linen as nn
 
 from sbevnet_jax import sampling
-from sbevnet_jax.models.layers import (ConvBN, avg_pool_floor, batch_norm, conv2d, materialize,
-                                       relu)
+from sbevnet_jax.models.layers import ConvBN, avg_pool_floor, batch_norm, conv2d, materialize, relu
 
 
 class BasicBlock(nn.Module):
@@ -72,9 +72,11 @@ class FeatureExtractor(nn.Module):
     for k, pool in enumerate(self.spp_pools):                     # branch1 = 64 ... branch4 = 8
       p = max(1, min(pool, h4, w4))
       y = avg_pool_floor(skip, p)
-      y = nn.relu(ConvBN(self.spp_channels, 1, dtype=self.dtype, name=f"branch{k + 1}.1")(y, train=train))
+      conv = ConvBN(self.spp_channels, 1, dtype=self.dtype, name=f"branch{k + 1}.1")
+      y = nn.relu(conv(y, train=train))
       branches[k + 1] = sampling.resize_bilinear(y, h4, w4, align_corners=False)
     x = jnp.concatenate([raw, skip] + [branches[k] for k in sorted(branches, reverse=True)], -1)
-    x = nn.relu(ConvBN(self.lastconv_channels, 3, dtype=self.dtype, name="lastconv.0")(x, train=train))
+    conv = ConvBN(self.lastconv_channels, 3, dtype=self.dtype, name="lastconv.0")
+    x = nn.relu(conv(x, train=train))
     return conv2d(self.out_channels, 1, dtype=self.dtype, name="lastconv.2")(x)
 

@@ -241,8 +241,8 @@ class Conv2D(nn.Module):
   def __call__(self, x):
     k, dt = self.kernel, self.dtype
     pad = self.dilation * (k // 2)
-    kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features),
-                        jnp.float32)
+    kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                        (k, k, x.shape[-1], self.features), jnp.float32)
 
     def conv(v, w):
       return jax.lax.conv_general_dilated(
@@ -344,7 +344,8 @@ class ConvBN3D(nn.Module):
 
 
 class ConvTranspose2x2(nn.Module):
-  """torch ConvTranspose2d(k=2, s=2) with bias: out[2i+a, 2j+b, o] = bias[o] + sum_c x[i,j,c] W[a,b,c,o]."""
+  """torch ConvTranspose2d(k=2, s=2) with bias:
+  out[2i+a, 2j+b, o] = bias[o] + sum_c x[i,j,c] W[a,b,c,o]."""
   features: int
   dtype: Any = jnp.float32
 
@@ -359,7 +360,8 @@ class ConvTranspose2x2(nn.Module):
 
 
 def avg_pool_floor(x, k: int):
-  """AvgPool2d(kernel=stride=k, no padding, floor): trailing rows/cols that do not fill are dropped."""
+  """AvgPool2d(kernel=stride=k, no padding, floor): trailing rows/cols that do not fill are
+  dropped."""
   b, h, w, c = x.shape
   oh, ow = h // k, w // k
   x = x[:, :oh * k, :ow * k].reshape(b, oh, k, ow, k, c)

@@ -42,7 +42,8 @@ jitted step (`jax.ops.segment_sum` over flat cell indices), not a host loop.
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp

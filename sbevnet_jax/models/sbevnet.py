@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -36,10 +37,10 @@ from flax import traverse_util
 
 from sbevnet_jax import geometry
 from sbevnet_jax.errors import ConfigError
+from sbevnet_jax.models import pseudo_lidar
 from sbevnet_jax.models.bev import StereoBEVReduce, make_tail_plan, warp_to_bev
 from sbevnet_jax.models.cost_volume import CostVolumeRefine, build_cost_volume
 from sbevnet_jax.models.disparity import DisparityHead
-from sbevnet_jax.models import pseudo_lidar
 from sbevnet_jax.models.features import FeatureExtractor
 from sbevnet_jax.models.unet import BEVSegHead
 
@@ -224,7 +225,8 @@ class SBEVNet(nn.Module):
           s.backbone_widths, s.backbone_blocks, s.spp_pools, s.spp_channels,
           s.lastconv_channels, s.feat_channels, dt)
     if s.uses_stereo:
-      self.cost_vol_refine = CostVolumeRefine(s.refine_channels, s.refine_blocks, s.max_disp // 4, dt)
+      self.cost_vol_refine = CostVolumeRefine(s.refine_channels, s.refine_blocks,
+                                              s.max_disp // 4, dt)
       self.ster_bev_feats = StereoBEVReduce(s.bev_channels, s.reduce_mode, dt)
     if s.disparity_head:
       self.disparity_head = DisparityHead(s.max_disp, s.refine_channels, dt)
@@ -325,7 +327,8 @@ def _check_batch_shapes(spec: ModelSpec, batch, ipm_branch: bool) -> None:
 
 def dummy_batch(config_or_spec, batch_size: int = 1) -> dict:
   """A zero batch with every key the model and the losses read."""
-  spec = config_or_spec if isinstance(config_or_spec, ModelSpec) else spec_from_config(config_or_spec)
+  spec = (config_or_spec if isinstance(config_or_spec, ModelSpec)
+          else spec_from_config(config_or_spec))
   out = {k: np.zeros(v, np.float32) for k, v in batch_shapes(spec, batch_size).items()}
   m = geometry.ground_homography(spec.camera, spec.grid, 1.5)
   out["ipm_m"][:] = geometry.ipm_m_vector(m, spec.image_h, spec.image_w)

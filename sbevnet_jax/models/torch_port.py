@@ -10,7 +10,7 @@ Kernel layouts: Conv2d (out, in, kh, kw) -> (kh, kw, in, out); Conv3d (out, in, 
 """
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 from flax import traverse_util

@@ -1,14 +1,22 @@
 """The reference's BEV U-Net and segmentation head, generalised to any n_hmap."""
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from sbevnet_jax.models.layers import (ConvTranspose2x2, ResBlock2D, batch_norm, conv2d,
-                                       max_pool_2x2, pad_replicate_to, relu)
+from sbevnet_jax.models.layers import (
+  ConvTranspose2x2,
+  ResBlock2D,
+  batch_norm,
+  conv2d,
+  max_pool_2x2,
+  pad_replicate_to,
+  relu,
+)
 
 
 class UNet(nn.Module):

@@ -29,7 +29,8 @@ import dataclasses
 import math
 import os
 import re
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -245,7 +246,7 @@ class Resize:
   out_h: int
 
   @classmethod
-  def plan(cls, in_w: int, in_h: int, out_w: int, out_h: int, mode: str = "crop") -> "Resize":
+  def plan(cls, in_w: int, in_h: int, out_w: int, out_h: int, mode: str = "crop") -> Resize:
     """mode 'crop': centre crop to the output aspect ratio, then resize (square pixels stay
     square); 'stretch': resize the whole image (fx and fy scale differently)."""
     if in_w < 1 or in_h < 1:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp

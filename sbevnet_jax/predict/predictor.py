@@ -140,8 +140,8 @@ def describe_setup(setup: Setup) -> str:
   stretched = setup.fy is not None and abs(setup.fy - c.f) > 1e-9
   return (f"camera ({s.source}): f={c.f:.3f} cx={c.cx:.3f} cy={c.cy:.3f} px"
           + (f" (fy={setup.fy:.3f}: images stretched)" if stretched else "")
-          + f", tx={c.tx:.4f} m, height {s.height:g} m, pitch {s.pitch_deg:g} deg at the network size "
-          f"{setup.resize.out_w}x{setup.resize.out_h}; images {setup.resize.describe()}; "
+          + f", tx={c.tx:.4f} m, height {s.height:g} m, pitch {s.pitch_deg:g} deg at the network "
+          f"size {setup.resize.out_w}x{setup.resize.out_h}; images {setup.resize.describe()}; "
           f"{100 * float(np.mean(setup.fov)):.0f}% of the BEV cells in view")
 
 

@@ -9,7 +9,8 @@ checkpoint (its variables must fit the config's model) and predicts every (left,
 pair with one `predictor.Predictor` (one compiled function for all frames of a camera) and
 writes per frame NAME_ids.png (the class ids as a paletted PNG in the top view of the layout,
 `viz.save_label_png`), NAME_layout.png (top view, field of view, metre scale, legend),
-NAME_panel.png and optionally NAME_probs.npy; for several pairs also sequence.gif. Files are read here: `load_rgb`, the folders (`pair_folders`) and an
+NAME_panel.png and optionally NAME_probs.npy; for several pairs also sequence.gif.
+Files are read here: `load_rgb`, the folders (`pair_folders`) and an
 IPM stored next to an image of the authors' layout (`precomputed_ipm`).
 """
 from __future__ import annotations
@@ -17,7 +18,7 @@ from __future__ import annotations
 import collections
 import os
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from PIL import Image
@@ -82,7 +83,8 @@ def precomputed_ipm(left_path: str):
   if os.path.basename(folder) != "rgb_left":
     return None
   root, stem = os.path.dirname(folder), os.path.splitext(name)[0]
-  ipm, m = os.path.join(root, "top_ipm", stem + ".png"), os.path.join(root, "top_ipm_m", stem + ".npy")
+  ipm = os.path.join(root, "top_ipm", stem + ".png")
+  m = os.path.join(root, "top_ipm_m", stem + ".npy")
   if not (os.path.exists(ipm) and os.path.exists(m)):
     return None
   return authors_format.decode_ipm(ipm), authors_format.decode_ipm_m(m)

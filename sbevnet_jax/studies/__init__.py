@@ -9,13 +9,49 @@
 The pictures are drawn by `sbevnet_jax.viz` (`plot_study_rows`, `plot_study_distance`,
 `plot_data_amount`). docs/studies.md describes the studies and how to run them.
 """
-from sbevnet_jax.studies.identity import (apply_overrides, config_hash, run_dir, uses_stereo,
-                                          with_seed)
-from sbevnet_jax.studies.report import (PLOTS, RESULTS_FILE, claims, claims_table,
-                                        markdown_table, results_page, training_condition,
-                                        write_outputs)
-from sbevnet_jax.studies.rows import (ABLATION_VARIANTS, DEFAULT_LEVERS, DEPTH_SIGNALS, PAPER,
-                                      PAPER_SETUP, STUDIES, Row, levers)
-from sbevnet_jax.studies.runner import (Plan, Task, describe, execute, finalize, load_results,
-                                        make_plan, status, tasks)
+from sbevnet_jax.studies.identity import (
+                                        apply_overrides,
+                                        config_hash,
+                                        run_dir,
+                                        uses_stereo,
+                                        with_seed,
+)
+from sbevnet_jax.studies.report import (
+                                        PLOTS,
+                                        RESULTS_FILE,
+                                        claims,
+                                        claims_table,
+                                        markdown_table,
+                                        results_page,
+                                        training_condition,
+                                        write_outputs,
+)
+from sbevnet_jax.studies.rows import (
+                                        ABLATION_VARIANTS,
+                                        DEFAULT_LEVERS,
+                                        DEPTH_SIGNALS,
+                                        PAPER,
+                                        PAPER_SETUP,
+                                        STUDIES,
+                                        Row,
+                                        levers,
+)
+from sbevnet_jax.studies.runner import (
+                                        Plan,
+                                        Task,
+                                        describe,
+                                        execute,
+                                        finalize,
+                                        load_results,
+                                        make_plan,
+                                        status,
+                                        tasks,
+)
 from sbevnet_jax.studies.stats import compare, summarise
+
+__all__ = ["ABLATION_VARIANTS", "DEFAULT_LEVERS", "DEPTH_SIGNALS", "PAPER", "PAPER_SETUP", "PLOTS",
+           "RESULTS_FILE", "STUDIES", "Plan", "Row", "Task", "apply_overrides", "claims",
+           "claims_table", "compare", "config_hash", "describe", "execute", "finalize", "levers",
+           "load_results", "make_plan", "markdown_table", "results_page", "run_dir", "status",
+           "summarise", "tasks", "training_condition", "uses_stereo", "with_seed",
+           "write_outputs"]

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -280,8 +281,8 @@ def _probe_table(results: Mapping) -> str:
   for r in results["rows"]:
     m, s = r.get("mean") or {}, r.get("std") or {}
     n = sum(1 for x in r.get("seeds", {}).values() if "bad3_pct" in x)
-    cell = lambda k: ("–" if k not in m else f"{m[k]:.2f}" if n < 2 else
-                      f"{m[k]:.2f} ± {s.get(k, 0):.2f}")
+    def cell(k, m=m, s=s, n=n):
+      return "–" if k not in m else f"{m[k]:.2f}" if n < 2 else f"{m[k]:.2f} ± {s.get(k, 0):.2f}"
     variant = r.get("overrides", {}).get("model.variant", r["name"])
     p = PAPER.get(variant, {}).get("probe_carla_bad3_pct")
     lines.append(f"| {r['name']} | {n} | {cell('epe')} | {cell('bad3_pct')} | {cell('d1_pct')} "

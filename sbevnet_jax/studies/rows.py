@@ -24,7 +24,9 @@ every results table states its own differences from (`report.training_condition`
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
+
 
 @dataclasses.dataclass(frozen=True)
 class Row:
@@ -58,9 +60,9 @@ def levers(variant: str = "stereo", **changes) -> dict:
   levels), the image `width` (CARLA's field of view, the camera scaled, height 112/192 of
   it), the schedule (`epochs`), `exact` geometry, the `disparity_weight` of the disparity
   loss and the `disparity_key` it reads (the ground truth, or the matcher's proxy), the
-  `photometric_weight` of the photometric loss, the `texture` amplitude of the rendered towns and the vehicle's `pitch_jitter`
-  (horizon shift, with 0.1 m of bounce). Each distinct rendering gets its own dataset folder;
-  the default's is data/synthetic."""
+  `photometric_weight` of the photometric loss, the `texture` amplitude of the rendered towns
+  and the vehicle's `pitch_jitter` (horizon shift, with 0.1 m of bounce). Each distinct
+  rendering gets its own dataset folder; the default's is data/synthetic."""
   unknown = set(changes) - set(DEFAULT_LEVERS)
   if unknown:
     raise KeyError(f"levers: unknown {sorted(unknown)}; known {sorted(DEFAULT_LEVERS)}")

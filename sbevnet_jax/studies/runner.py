@@ -27,17 +27,32 @@ import dataclasses
 import json
 import os
 import time
-from typing import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import ml_collections
 import numpy as np
 
-from sbevnet_jax import (checkpoints, errors, eval_lib, eval_runs, fileio, metrics, probe,
-                         provenance, train_lib, validate)
+from sbevnet_jax import (
+  checkpoints,
+  errors,
+  eval_lib,
+  eval_runs,
+  fileio,
+  metrics,
+  probe,
+  provenance,
+  train_lib,
+  validate,
+)
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.studies import report
-from sbevnet_jax.studies.identity import (apply_overrides, config_hash, run_dir, uses_stereo,
-                                          with_seed)
+from sbevnet_jax.studies.identity import (
+  apply_overrides,
+  config_hash,
+  run_dir,
+  uses_stereo,
+  with_seed,
+)
 from sbevnet_jax.studies.rows import DEFAULT_SEEDS, PAPER, SEEDS, STUDIES, Row
 from sbevnet_jax.studies.stats import summarise
 
@@ -47,7 +62,7 @@ RESULTS_FILE = report.RESULTS_FILE
 def _final_step(run_path: str) -> int | None:
   try:
     return checkpoints.latest_step(run_path)
-  except Exception:   # a damaged directory: train_lib decides what to do with it
+  except Exception:  # noqa: BLE001 (a damaged directory: train_lib decides what to do with it)
     return None
 
 

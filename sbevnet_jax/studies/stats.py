@@ -3,7 +3,7 @@ difference of two rows with its standard error and a verdict (`compare`)."""
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
