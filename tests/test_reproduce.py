@@ -487,4 +487,57 @@ def test_every_probe_claim_names_rows_the_probe_study_has():
   res = {"study": "probe", "condition": COND, "rows": [
       {"name": r.name, "seeds": {"0": {"bad3_pct": 10.0 + i}, "1": {"bad3_pct": 11.0 + i}}}
       for i, r in enumerate(studies.STUDIES["probe"])]}
-  assert len(report.claims(res)) == 5
+  assert len(report.claims(res)) == 9
+
+
+def _gain_seeds(*pairs):
+  """Seed records from (mIoU, stereo gain) pairs, percent."""
+  return {str(i): {"miou": m / 100, "iou": {c: m / 100 for c in CLASSES},
+                   "stereo_gain": {"miou": g / 100}} for i, (m, g) in enumerate(pairs)}
+
+
+def _signal_results(stereo_proxy, full_proxy, stereo_both=((30, 1), (31, 2), (32, 3))):
+  rows = {"stereo (disparity loss)": ((38, 14), (39, 15), (37, 13)),
+          "stereo (photometric loss)": ((36, 6), (36, 7), (37, 8)),
+          "stereo (proxy disparity loss)": stereo_proxy,
+          "stereo (proxy + photometric loss)": stereo_both,
+          "full (disparity loss)": ((49, 6), (50, 6), (51, 6)),
+          "full (photometric loss)": ((49, 1), (49, 1), (50, 1)),
+          "full (proxy disparity loss)": full_proxy,
+          "full (proxy + photometric loss)": full_proxy}
+  res = {"study": "self_supervised", "condition": COND,
+         "rows": [{"name": n, "seeds": _gain_seeds(*v)} for n, v in rows.items()]}
+  for r in res["rows"]:
+    gains = [s["stereo_gain"]["miou"] for s in r["seeds"].values()]
+    r["stereo_gain_mean"] = float(np.mean(gains))
+  return res
+
+
+def test_the_proxy_claims_and_the_rule_that_decides_the_default():
+  res = _signal_results(stereo_proxy=((38, 15), (39, 16), (37, 14)),
+                        full_proxy=((49, 5), (50, 6), (51, 7)))
+  found = {c["claim"]: c for c in report.claims(res)}
+  assert len(found) == 10                    # 4 gain claims per variant, 2 mIoU claims of full
+  gt = found["stereo: stereo gain with the proxy disparity loss above the ground-truth "
+             "disparity loss"]
+  assert gt["ours"]["diff"] == pytest.approx(0.01) and gt["verdict"] == "cannot resolve"
+  photo = found["stereo: stereo gain with the proxy disparity loss above the photometric loss"]
+  assert photo["ours"]["diff"] == pytest.approx(0.08) and photo["verdict"] == "supports"
+  rule = report.default_rule(res)
+  assert rule["signal"] == "proxy disparity loss" and rule["gain"] == pytest.approx(0.15)
+  assert rule["switch"] and "trains with no depth label" in rule["text"]
+  # below +10, or full's mIoU clearly lower with the proxy: the default keeps the label
+  low = _signal_results(stereo_proxy=((38, 9), (39, 9.5), (37, 8)),
+                        full_proxy=((49, 5), (50, 6), (51, 7)))
+  assert not report.default_rule(low)["switch"]
+  worse = _signal_results(stereo_proxy=((38, 15), (39, 16), (37, 14)),
+                          full_proxy=((44, 5), (45, 6), (44.5, 7)))
+  r = report.default_rule(worse)
+  assert r["full"]["verdict"] == "contradicts" and not r["switch"]
+  assert "keeps the ground-truth disparity" in r["text"]
+  # the better of the two proxy signals is the one the rule takes
+  both = _signal_results(stereo_proxy=((38, 9), (39, 9.5), (37, 8)),
+                         full_proxy=((49, 5), (50, 6), (51, 7)),
+                         stereo_both=((38, 12), (39, 11), (37, 13)))
+  assert report.default_rule(both)["signal"] == "proxy + photometric loss"
+  assert report.default_rule({"study": "self_supervised", "rows": []}) is None

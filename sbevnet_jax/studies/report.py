@@ -250,6 +250,14 @@ def depth_signal_summary(results: Mapping) -> list[str]:
       line += (f": the photometric loss, reading no label, reaches {100 * share:.0f}% of the "
                "disparity loss's gain" + (f" (car IoU {100 * car:.2f})" if car else ""))
     out.append(line + ".")
+    proxy, both = (row_entry(results, f"{v} ({k})") for k in PROXY_SIGNALS)
+    if proxy or both:
+      out.append(f"- `{v}` with no label read: stereo gain {_gain_text(proxy)} with the proxy "
+                 f"disparity loss ({_seed_gains(proxy)}), {_gain_text(both)} with proxy + "
+                 f"photometric ({_seed_gains(both)}).")
+  rule = default_rule(results)
+  if rule:
+    out.append("- " + rule["text"])
   none, photo = (row_entry(results, f"stereo ({k}, texture x2)")
                  for k in ("no depth loss", "photometric loss"))
   if none or photo:
@@ -257,6 +265,37 @@ def depth_signal_summary(results: Mapping) -> list[str]:
                f"({_seed_gains(none)}), {_gain_text(photo)} with the photometric loss "
                f"({_seed_gains(photo)}).")
   return out
+
+
+PROXY_SIGNALS = ("proxy disparity loss", "proxy + photometric loss")
+RULE_MIN_GAIN = 0.10      # the stereo gain (a fraction of mIoU) the proxy must reach for stereo
+
+
+def default_rule(results: Mapping) -> dict | None:
+  """The rule that decides the synthetic default's depth signal, stated before the proxy rows
+  were trained: if `stereo` with the proxy (alone or with the photometric loss, whichever has
+  the higher mean stereo gain) reaches a stereo gain of at least +10 and `full`'s mIoU with
+  that signal is not below its mIoU with the ground-truth loss by more than two Welch standard
+  errors (a 'contradicts' verdict), the default trains with no depth label. Returns
+  {'signal', 'gain', 'full', 'switch', 'text'}, or None while a row it needs has no seed."""
+  gains = {k: row_entry(results, f"stereo ({k})").get("stereo_gain_mean") for k in PROXY_SIGNALS}
+  if any(v is None for v in gains.values()):
+    return None
+  signal = max(PROXY_SIGNALS, key=lambda k: gains[k])
+  full = _pair_claim(results, "", "full (disparity loss)", f"full ({signal})")
+  if full is None:
+    return None
+  gain_ok = gains[signal] >= RULE_MIN_GAIN
+  full_ok = full["verdict"] != "contradicts"
+  c = full["ours"]
+  se = "no SE" if c["se"] is None else f"SE {100 * c['se']:.2f}"
+  switch = gain_ok and full_ok
+  text = (f"The default's rule: `stereo`'s better proxy signal ({signal}) gives a stereo gain "
+          f"of {100 * gains[signal]:+.2f} ({'at least' if gain_ok else 'below'} +10), and "
+          f"`full`'s mIoU with it differs from the ground-truth loss's by "
+          f"{100 * c['diff']:+.2f} ({se}, {full['verdict']}): the synthetic default "
+          + ("trains with no depth label." if switch else "keeps the ground-truth disparity."))
+  return {"signal": signal, "gain": gains[signal], "full": full, "switch": switch, "text": text}
 
 
 def _seed_gains(r: Mapping) -> str:
@@ -322,13 +361,13 @@ def _paper_delta(low: str, high: str) -> str:
 
 
 def _pair_claim(results, claim: str, low: str, high: str,
-                beyond: float | None = None) -> dict | None:
+                beyond: float | None = None, key: str = "miou") -> dict | None:
   """'`high` above `low`': ours (difference of seed means, SE, verdict) and the paper's;
-  `beyond=d`: on the cells beyond d metres only."""
+  `beyond=d`: on the cells beyond d metres only; `key`: 'miou' or 'stereo_gain'."""
   a, b = _row(results, low), _row(results, high)
   if a is None or b is None:
     return None
-  c = compare(a, b, beyond=beyond)
+  c = compare(a, b, beyond=beyond, key=key)
   if c["diff"] is None:
     return None
   paper = _paper_delta(low, high)
@@ -372,6 +411,24 @@ def _distance_claim(results, name: str = "full") -> dict | None:
   return {"claim": f"IoU falls with distance ({name}: cells beyond {d1:g} m vs within {d0:g} m)",
           "ours": {"diff": diff, "se": None if sd is None else float(sd), "n": [len(near)]},
           "paper": "falls for every method (Sec. 4.6.1)", "verdict": verdict}
+
+
+def _signal_claims(results) -> list[dict]:
+  """The self-supervised study's claims on the proxy disparity: its stereo gain against the
+  ground-truth loss's and the photometric loss's, alone and with the photometric loss, for
+  stereo and full, and full's mIoU against the ground-truth loss's."""
+  out = []
+  for v in ("stereo", "full"):
+    for proxy, name in zip(PROXY_SIGNALS, ("the proxy disparity loss", "proxy + photometric")):
+      for other, other_name in (("disparity loss", "the ground-truth disparity loss"),
+                                ("photometric loss", "the photometric loss")):
+        out.append(_pair_claim(results, f"{v}: stereo gain with {name} above {other_name}",
+                               f"{v} ({other})", f"{v} ({proxy})", key="stereo_gain"))
+    for proxy, name in zip(PROXY_SIGNALS, ("the proxy disparity loss", "proxy + photometric")):
+      if v == "full":
+        out.append(_pair_claim(results, f"full: mIoU with {name} above the ground-truth "
+                               "disparity loss", "full (disparity loss)", f"full ({proxy})"))
+  return [c for c in out if c]
 
 
 def _probe_claim(results, claim: str, base: str, other: str, paper: str) -> dict | None:
@@ -427,7 +484,17 @@ def claims(results: Mapping) -> list[dict]:
                      "not in the paper"),
         _probe_claim(results, "twice the texture gives the photometric loss's volume more depth",
                      "stereo, photometric loss", "stereo, photometric loss, texture x2",
-                     "not in the paper")) if c]
+                     "not in the paper"),
+        *(_probe_claim(results, f"the ground-truth disparity loss gives {v}'s volume more depth "
+                       "than the proxy disparity loss", f"{v}, proxy disparity loss",
+                       "stereo" if v == "stereo" else "full", "not in the paper")
+          for v in ("stereo", "full")),
+        *(_probe_claim(results, f"the proxy disparity loss gives {v}'s volume more depth than "
+                       "the photometric loss", f"{v}, photometric loss",
+                       f"{v}, proxy disparity loss", "not in the paper")
+          for v in ("stereo", "full"))) if c]
+  elif study == "self_supervised":
+    out += _signal_claims(results)
   elif study == "data_amount":
     c = _pair_claim(results, "100% of the data above 10%", "full, 10% of the data",
                     "full, 100% of the data")
@@ -499,7 +566,9 @@ TITLES = {
                  "CARLA and KITTI numbers beside ours."),
     "self_supervised": ("Depth without labels",
                         "The stereo branch's depth signal: none (the paper), the "
-                        "self-supervised photometric loss, the ground-truth disparity loss. "
+                        "self-supervised photometric loss, the ground-truth disparity loss, the "
+                        "disparity loss on a classical matcher's confident pixels (the proxy, "
+                        "no label read), proxy + photometric. "
                         "The stereo gain is mIoU with parallax minus mIoU with the right image "
                         "replaced by the left one."),
     "probe": ("The disparity probe",
