@@ -20,6 +20,7 @@ Result: 3 epochs (600 steps of batch 3); the README's results table has the seed
 import ml_collections
 
 from sbevnet_jax import config_lib as common
+from sbevnet_jax import geometry
 
 
 def small_model(c: ml_collections.ConfigDict) -> None:
@@ -50,7 +51,7 @@ def get_config(arg=None) -> ml_collections.ConfigDict:
   # Geometry: CARLA's camera and BEV range, images scaled by 192/512 (cy: 112/288).
   g = c.geometry
   g.image_w, g.image_h = 192, 112
-  g.f = 179.2531 * 192 / 512
+  g.f = geometry.CARLA_CAMERA.f * 192 / geometry.CARLA_IMAGE_SIZE[0]
   g.cx, g.cy = 96.0, 56.0
   g.max_disp = 32
   g.n_hmap = 48

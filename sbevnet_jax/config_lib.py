@@ -14,7 +14,7 @@ import os
 
 import ml_collections
 
-from sbevnet_jax import errors
+from sbevnet_jax import errors, geometry
 
 # The authors' CARLA label ids (sbevnet/evaluate.py) and KITTI ones; the paper's five classes.
 CARLA_CLASSES = {"road": 7, "sidewalk": 8, "car": 10, "building": 1, "vegetation": 9}
@@ -42,22 +42,24 @@ def base_config() -> ml_collections.ConfigDict:
                                    # that climb out of its folder ('..'); refused by default
 
   # Geometry (a camera is (f, cx, cy, tx) plus the BEV-grid offset of the left camera)
+  # (CARLA's rig by default: geometry.CARLA_*)
+  cam, grid = geometry.CARLA_CAMERA, geometry.CARLA_GRID
   c.geometry = ml_collections.ConfigDict()
-  c.geometry.image_w = 512
-  c.geometry.image_h = 288
+  c.geometry.image_w, c.geometry.image_h = geometry.CARLA_IMAGE_SIZE
   c.geometry.max_disp = 64         # full-resolution pixels; the volume has max_disp/4 levels
-  c.geometry.n_hmap = 100          # BEV cells per side
-  c.geometry.xmin = 1.0            # depth range (m), forward from the vehicle origin
-  c.geometry.xmax = 39.0
-  c.geometry.ymin = -19.0          # lateral range (m), positive to the right
-  c.geometry.ymax = 19.0
-  c.geometry.f = 179.2531
-  c.geometry.cx = 256.0
-  c.geometry.cy = 144.0
-  c.geometry.tx = 0.2              # stereo baseline (m); right camera is tx to the right
-  c.geometry.camera_ext_x = 0.9    # left camera position in the BEV frame (m)
-  c.geometry.camera_ext_y = -0.1
-  c.geometry.camera_height = 1.5   # metres above a flat ground (used when no ipm_m is given)
+  c.geometry.n_hmap = grid.n       # BEV cells per side
+  c.geometry.xmin = grid.xmin      # depth range (m), forward from the vehicle origin
+  c.geometry.xmax = grid.xmax
+  c.geometry.ymin = grid.ymin      # lateral range (m), positive to the right
+  c.geometry.ymax = grid.ymax
+  c.geometry.f = cam.f             # focal length and principal point (px)
+  c.geometry.cx = cam.cx
+  c.geometry.cy = cam.cy
+  c.geometry.tx = cam.tx           # stereo baseline (m); right camera is tx to the right
+  c.geometry.camera_ext_x = grid.ext_x   # left camera position in the BEV frame (m)
+  c.geometry.camera_ext_y = grid.ext_y
+  c.geometry.camera_height = geometry.CARLA_CAMERA_HEIGHT  # metres above a flat ground (used
+                                   # when no ipm_m is given)
   c.geometry.fixed_cam = True      # False: per-sample cameras from `confs`
 
   # Model

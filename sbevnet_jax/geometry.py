@@ -108,6 +108,15 @@ class BEVGrid:
             np.floor((np.asarray(x) - self.xmin) / self.dx).astype(np.int64))
 
 
+# CARLA's rig as the authors render it (their README's training command): the camera at
+# 512 x 288 px, the BEV grid and the left camera's place in it, its height above the ground.
+# The one place these numbers are written; configs, the renderer and the model read them here.
+CARLA_IMAGE_SIZE = (512, 288)
+CARLA_CAMERA = Camera(179.2531, 256.0, 144.0, 0.2)
+CARLA_GRID = BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
+CARLA_CAMERA_HEIGHT = 1.5
+
+
 def bev_cell_points(grid: BEVGrid):
   """Lower-edge metric points of every cell.
 
@@ -143,7 +152,7 @@ def project_points(cam: Camera, grid: BEVGrid, x, y, z=0.0, height: float = 1.5)
   depth = np.asarray(x, np.float64) - grid.ext_x
   u = cam.cx + cam.f * (np.asarray(y, np.float64) - grid.ext_y) / depth
   v = cam.cy + cam.f * (height - np.asarray(z, np.float64)) / depth
-  return u, v, cam.f * cam.tx / depth
+  return u, v, depth_to_disparity(depth, cam.f, cam.tx)
 
 
 # --------------------------------------------------------------------------- bilinear tables
@@ -273,7 +282,7 @@ def stereo_table(cam: Camera, grid: BEVGrid, image_w: int, max_disp: int, exact:
     return stereo_table_from_grid(stereo_grid(cam, grid, image_w, max_disp), image_w, max_disp)
   x, y = bev_cell_points(grid)
   z = x - grid.ext_x
-  d = cam.f * cam.tx / z
+  d = depth_to_disparity(z, cam.f, cam.tx)
   u = cam.cx + cam.f * (y - grid.ext_y) / z
   col, disp = exact_stereo_positions(d, u, image_w, max_disp)
   return bilinear_table(col.reshape(-1), disp.reshape(-1), image_w, max_disp)
@@ -307,7 +316,8 @@ def stereo_table_xnp(cams, grid: BEVGrid, image_w: int, max_disp: int, xnp, exac
   depth = xnp.asarray((x - grid.ext_x).astype(np.float32))[None]
   lat = xnp.asarray((y - grid.ext_y).astype(np.float32))[None]
   f, cx, tx = (cams[:, i, None, None] for i in (0, 1, 3))
-  col, disp = exact_stereo_positions(f * tx / depth, cx + f * lat / depth, image_w, max_disp)
+  col, disp = exact_stereo_positions(depth_to_disparity(depth, f, tx), cx + f * lat / depth,
+                                     image_w, max_disp)
   b = cams.shape[0]
   idx, w = bilinear_table(col.reshape(-1), disp.reshape(-1), image_w, max_disp, xnp)
   return idx.reshape(b, -1, 4), w.reshape(b, -1, 4)
@@ -464,7 +474,7 @@ def cell_disparities(cam: Camera, grid: BEVGrid, image_w: int):
   x, y = bev_cell_points(grid)
   depth = x - grid.ext_x
   with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-    d = cam.f * cam.tx / depth
+    d = depth_to_disparity(depth, cam.f, cam.tx)
     u = cam.cx + cam.f * (y - grid.ext_y) / depth
   return d, np.isfinite(u) & (u >= 0) & (u < image_w)
 
@@ -554,7 +564,7 @@ def reference_slips(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_
   d_true = s * disp_pos * (levels - 1) / (max_disp - 1)
   ok = (u >= 0) & (u < image_w) & (d <= max_disp) & (disp_pos > 0)   # any height: no v test
   with np.errstate(divide="ignore", invalid="ignore"):
-    z_true = np.where(ok, cam.f * cam.tx / d_true, np.nan)
+    z_true = np.where(ok, disparity_to_depth(d_true, cam.f, cam.tx), np.nan)
     y_true = grid.ext_y + (u_true - cam.cx) * z_true / cam.f
   nan = lambda a: np.where(ok, a, np.nan)
   stereo = {"dX": nan((z_true + grid.ext_x - grid.xmin) / grid.dx - xx),

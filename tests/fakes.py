@@ -13,7 +13,7 @@ import ml_collections
 import numpy as np
 
 from sbevnet_jax import config_lib as common
-from sbevnet_jax import train_lib
+from sbevnet_jax import geometry, train_lib
 from sbevnet_jax.data import authors_format as af
 from sbevnet_jax.data.synthetic import writer
 
@@ -101,7 +101,7 @@ def tiny_run_config():
   c.name = "tiny"
   g = c.geometry
   g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
+  g.f, g.cx, g.cy = geometry.CARLA_CAMERA.f / 8, 32.0, 16.0
   c.eval.distance_bins_m = (10.0, 20.0, 30.0)
   return c
 

@@ -41,7 +41,7 @@ def _sample(scene):
 def test_default_geometry_is_carla_scaled():
   g = writer.resolve_geometry()
   assert (g["image_w"], g["image_h"], g["n_hmap"], g["max_disp"]) == (192, 112, 48, 32)
-  assert g["f"] == pytest.approx(179.2531 * 192 / 512)
+  assert g["f"] == pytest.approx(geometry.CARLA_CAMERA.f * 192 / 512)
   assert (g["cx"], g["cy"], g["tx"]) == (96.0, 56.0, 0.2)
   assert (g["camera_ext_x"], g["camera_ext_y"], g["camera_height"]) == (0.9, -0.1, 1.5)
 

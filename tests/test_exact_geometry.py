@@ -20,7 +20,7 @@ from sbevnet_jax.data.synthetic import render
 from sbevnet_jax.models import bev
 from sbevnet_jax.models.features import FeatureExtractor
 
-CAM = G.Camera(179.2531, 256.0, 144.0, 0.2)                     # CARLA (configs/carla.py)
+CAM = G.CARLA_CAMERA                                               # configs/carla.py
 GRID = G.BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
 W, H, MAXD, HEIGHT = 512, 288, 64, 1.5
 W4, H4 = W // 4, H // 4
@@ -129,7 +129,7 @@ def test_feature_at_a_ground_points_image_position_lands_in_its_cell(cell):
 def test_exact_rgb_ipm_is_the_synthetic_top_ipm():
   """Stride 1: the exact table is how our data's `top_ipm` pictures are made (and the
   predictor's RGB IPM, which copies them), so the RGB IPM we compute has no slip."""
-  cam = G.Camera(179.2531 * 192 / 512, 96.0, 56.0, 0.2)          # configs/synthetic.py
+  cam = G.Camera(G.CARLA_CAMERA.f * 192 / 512, 96.0, 56.0, 0.2)          # configs/synthetic.py
   grid = G.BEVGrid(1.0, 39.0, -19.0, 19.0, 48, 0.9, -0.1)
   img = np.random.default_rng(0).integers(0, 256, (112, 192, 3)).astype(np.uint8)
   m = G.ground_homography(cam, grid, HEIGHT)
@@ -209,7 +209,7 @@ def _tiny(exact, fixed_cam=True):
   common.tiny_model(c)
   g = c.geometry
   g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
+  g.f, g.cx, g.cy = G.CARLA_CAMERA.f / 8, 32.0, 16.0
   g.fixed_cam = fixed_cam
   c.model.n_classes = 4
   c.model.exact_geometry = exact

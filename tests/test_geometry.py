@@ -7,7 +7,7 @@ import pytest
 from sbevnet_jax import geometry as G
 from sbevnet_jax.predict import cameras
 
-CAM = G.Camera(179.2531, 256.0, 144.0, 0.2)
+CAM = G.CARLA_CAMERA
 GRID = G.BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
 W, H, MAXD, HEIGHT = 512, 288, 64, 1.5
 FIXTURE = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "parity", "carla")

@@ -17,7 +17,7 @@ def tiny_config(variant="full", n=20, w=64, h=32, max_disp=16, fixed_cam=True):
   g = c.geometry
   s = w / 512
   g.image_w, g.image_h, g.max_disp, g.n_hmap = w, h, max_disp, n
-  g.f, g.cx, g.cy = 179.2531 * s, w / 2, h / 2
+  g.f, g.cx, g.cy = geometry.CARLA_CAMERA.f * s, w / 2, h / 2
   g.fixed_cam = fixed_cam
   c.model.variant = variant
   c.model.n_classes = 6

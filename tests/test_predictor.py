@@ -21,7 +21,7 @@ def tiny_config(variant="full"):
   c.model.variant = variant
   g = c.geometry
   g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = 179.2531 / 8, 32.0, 16.0
+  g.f, g.cx, g.cy = geometry.CARLA_CAMERA.f / 8, 32.0, 16.0
   return c
 
 

@@ -492,7 +492,7 @@ def test_every_probe_claim_names_rows_the_probe_study_has():
 
 def _gain_seeds(*pairs):
   """Seed records from (mIoU, stereo gain) pairs, percent."""
-  return {str(i): {"miou": m / 100, "iou": {c: m / 100 for c in CLASSES},
+  return {str(i): {"miou": m / 100, "iou": dict.fromkeys(CLASSES, m / 100),
                    "stereo_gain": {"miou": g / 100}} for i, (m, g) in enumerate(pairs)}
 
 

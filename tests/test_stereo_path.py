@@ -118,7 +118,7 @@ def test_volume_conv_equals_conv3d_on_the_built_volume_in_train_mode():
 
 W, MAXD, N = 64, 16, 32                     # quarter plane 16 x 4 -> map 64 x 16
 GRID = G.BEVGrid(1.0, 17.0, -8.0, 8.0, N, 0.0, 0.0)
-F = 179.2531 / 8
+F = G.CARLA_CAMERA.f / 8
 
 
 def _camera_for(cell, u, d):

@@ -11,7 +11,7 @@ import sys
 import pytest
 from helpers import ROOT
 
-from sbevnet_jax import cli, config_lib
+from sbevnet_jax import cli, config_lib, geometry
 
 SCRIPT = os.path.join(ROOT, "bench", "vs_reference.py")
 sys.path.insert(0, os.path.join(ROOT, "bench"))
@@ -130,7 +130,8 @@ def test_config_checks_name_the_field():
   reference_shims.check_config(c)                       # the reference's own config passes
   args = reference_shims.network_args(c)
   assert args == dict(image_w=512, image_h=288, xmin=1.0, xmax=39.0, ymin=-19.0, ymax=19.0,
-                      n_hmap=100, max_disp=64, cx=256.0, cy=144.0, f=179.2531, tx=0.2,
+                      n_hmap=100, max_disp=64, cx=256.0, cy=144.0,
+                      f=geometry.CARLA_CAMERA.f, tx=0.2,
                       camera_ext_x=0.9, camera_ext_y=-0.1, n_classes_seg=25, do_ipm_rgb=True,
                       do_ipm_feats=True, fixed_cam_confs=True, reduce_mode="concat")
   for field, value, match in (("model.bev_channels", 16, r"model.bev_channels=16"),

@@ -82,7 +82,7 @@ def back_project(disp: jax.Array, cam: jax.Array, grid: geometry.BEVGrid,
   u = jnp.arange(w, dtype=jnp.float32)[None, None, :] + 0.5
   v = jnp.arange(h, dtype=jnp.float32)[None, :, None] + 0.5
   disp = disp.astype(jnp.float32)
-  depth = f * tx / jnp.maximum(disp, MIN_DISP)                         # (B, H, W)
+  depth = geometry.disparity_to_depth(jnp.maximum(disp, MIN_DISP), f, tx)   # (B, H, W)
   x = grid.ext_x + depth
   y = grid.ext_y + (u - cx) * depth / f
   z = camera_height - (v - cy) * depth / f

@@ -59,8 +59,8 @@ class ModelSpec:
   image_h: int = 288
   image_w: int = 512
   max_disp: int = 64
-  camera: geometry.Camera = geometry.Camera(179.2531, 256.0, 144.0, 0.2)
-  grid: geometry.BEVGrid = geometry.BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
+  camera: geometry.Camera = geometry.CARLA_CAMERA
+  grid: geometry.BEVGrid = geometry.CARLA_GRID
   fixed_cam: bool = True
   backbone_widths: Sequence[int] = (32, 32, 64, 128, 128)
   backbone_blocks: Sequence[int] = (3, 16, 3, 3)

@@ -27,6 +27,8 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from sbevnet_jax import geometry
+
 
 @dataclasses.dataclass(frozen=True)
 class Row:
@@ -69,7 +71,7 @@ def levers(variant: str = "stereo", **changes) -> dict:
   v = dict(DEFAULT_LEVERS, **changes)
   width = int(v["width"])
   height = int(round(width * 112 / 192 / 4)) * 4
-  s = width / 512
+  s = width / geometry.CARLA_IMAGE_SIZE[0]
   render_keys = ("tx", "max_disp", "width", "texture", "pitch_jitter")
   data = "data/synthetic"
   if any(v[k] != DEFAULT_LEVERS[k] for k in render_keys):
@@ -77,7 +79,8 @@ def levers(variant: str = "stereo", **changes) -> dict:
             + (f"_pitch{v['pitch_jitter']:g}" if v["pitch_jitter"] else ""))
   return {"model.variant": variant, "geometry.tx": float(v["tx"]),
           "geometry.max_disp": int(v["max_disp"]), "geometry.image_w": width,
-          "geometry.image_h": height, "geometry.f": 179.2531 * s, "geometry.cx": width / 2,
+          "geometry.image_h": height, "geometry.f": geometry.CARLA_CAMERA.f * s,
+          "geometry.cx": width / 2,
           "geometry.cy": height / 2, "optim.num_epochs": int(v["epochs"]),
           "model.exact_geometry": bool(v["exact"]),
           "loss.disparity_weight": float(v["disparity_weight"]),

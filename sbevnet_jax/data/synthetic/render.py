@@ -145,7 +145,7 @@ def semantic_image(scene: sc.Scene, view: View, t: np.ndarray, prim: np.ndarray)
 def disparity_from_depth(t: np.ndarray, view: View) -> np.ndarray:
   """Exact disparity f tx / depth at pixel centres, 0 where the ray sees the sky."""
   with np.errstate(divide="ignore"):
-    return np.where(np.isfinite(t), view.cam.f * view.cam.tx / t, 0.0)
+    return np.where(np.isfinite(t), geometry.depth_to_disparity(t, view.cam.f, view.cam.tx), 0.0)
 
 
 def bev_labels(scene: sc.Scene, grid: geometry.BEVGrid):

@@ -39,10 +39,13 @@ KEYS = ("rgb_left", "rgb_right", "top_seg", "mask", "top_ipm", "top_ipm_m", "con
         "rgb_seg")
 _EXT = {"top_ipm_m": ".npy", "confs": ".npy"}
 
-# CARLA's camera and BEV (the authors' README command), at 512 x 288.
-CARLA_GEOMETRY = dict(image_w=512, image_h=288, max_disp=64, n_hmap=100, xmin=1.0, xmax=39.0,
-                      ymin=-19.0, ymax=19.0, f=179.2531, cx=256.0, cy=144.0, tx=0.2,
-                      camera_ext_x=0.9, camera_ext_y=-0.1, camera_height=1.5)
+# CARLA's camera and BEV (the authors' README command, `geometry.CARLA_*`), at 512 x 288.
+_CAM, _GRID = geometry.CARLA_CAMERA, geometry.CARLA_GRID
+CARLA_GEOMETRY = dict(image_w=geometry.CARLA_IMAGE_SIZE[0], image_h=geometry.CARLA_IMAGE_SIZE[1],
+                      max_disp=64, n_hmap=_GRID.n, xmin=_GRID.xmin, xmax=_GRID.xmax,
+                      ymin=_GRID.ymin, ymax=_GRID.ymax, f=_CAM.f, cx=_CAM.cx, cy=_CAM.cy,
+                      tx=_CAM.tx, camera_ext_x=_GRID.ext_x, camera_ext_y=_GRID.ext_y,
+                      camera_height=geometry.CARLA_CAMERA_HEIGHT)
 # The embedded default: CARLA's field of view and BEV range at 192 x 112, 48 x 48 cells.
 DEFAULT_SIZE = (192, 112)
 DEFAULT_N_HMAP = 48
