@@ -46,21 +46,11 @@ class ConfigChangedError(errors.ConfigError):
   """A resume whose config changes what is trained (the message names the fields)."""
 
 
-def _flat(tree: Mapping, prefix: str = "") -> dict[str, Any]:
-  out = {}
-  for key, value in tree.items():
-    if isinstance(value, Mapping) and value:
-      out.update(_flat(value, f"{prefix}{key}."))
-    else:
-      out[f"{prefix}{key}"] = value
-  return out
-
-
 def flat_fields(config: ml_collections.ConfigDict | Mapping) -> dict[str, Any]:
   """Dotted field paths -> JSON values (tuples as lists) of a config."""
   if isinstance(config, ml_collections.ConfigDict):
     config = json.loads(config.to_json())
-  return _flat(json.loads(json.dumps(config)))
+  return config_lib.flatten(json.loads(json.dumps(config)))
 
 
 def _matches(path: str, fields: Iterable[str]) -> bool:

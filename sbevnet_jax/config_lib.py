@@ -8,9 +8,12 @@ installed package can load any config file by path without `configs/` on `sys.pa
 """
 from __future__ import annotations
 
+import copy
 import importlib.util
 import json
 import os
+from collections.abc import Mapping
+from typing import Any
 
 import ml_collections
 
@@ -190,6 +193,51 @@ OPTIONAL_FEATURES = {"loss.photometric_weight": (0.0, ("loss.photometric_ssim",
                                                        "loss.photometric_automask",
                                                        "loss.smoothness_weight")),
                      "loss.disparity_key": ("disparity", ())}
+
+
+# ----------------------------------------------------------------------------- dotted paths
+
+
+def get_path(tree: Mapping, path: str, default: Any = None) -> Any:
+  """The value at dotted `path` ('loss.disparity_weight') of nested mappings, else `default`."""
+  for part in path.split("."):
+    if not isinstance(tree, Mapping) or part not in tree:
+      return default
+    tree = tree[part]
+  return tree
+
+
+def flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
+  """Nested mappings -> {dotted path: leaf value}; an empty mapping is a leaf."""
+  out = {}
+  for key, value in tree.items():
+    if isinstance(value, Mapping) and value:
+      out.update(flatten(value, f"{prefix}{key}."))
+    else:
+      out[f"{prefix}{key}"] = value
+  return out
+
+
+def apply_overrides(config: ml_collections.ConfigDict,
+                    overrides: Mapping[str, Any]) -> ml_collections.ConfigDict:
+  """A copy of `config` with dotted-path overrides (ml_collections'
+  `update_from_flattened_dict`); a path the config lacks is refused (KeyError naming it)."""
+  tree = config.to_dict()
+  for path in overrides:
+    parent, _, leaf = path.rpartition(".")
+    node = get_path(tree, parent) if parent else tree
+    if not isinstance(node, Mapping):
+      raise KeyError(f"override {path!r}: config has no section {parent!r}")
+    if leaf not in node:
+      raise KeyError(f"override {path!r}: config has no field {leaf!r}")
+  out = ml_collections.ConfigDict(copy.deepcopy(tree))
+  out.update_from_flattened_dict(dict(overrides))
+  return out
+
+
+def with_seed(config: ml_collections.ConfigDict, seed: int) -> ml_collections.ConfigDict:
+  """A copy of `config` with `seed`."""
+  return apply_overrides(config, {"seed": int(seed)})
 
 
 # ----------------------------------------------------------------------------- loading

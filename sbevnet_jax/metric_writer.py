@@ -16,26 +16,14 @@ from typing import Any
 import numpy as np
 from tensorboardX import SummaryWriter
 
-from sbevnet_jax import fileio
+from sbevnet_jax import config_lib, fileio
 
 
 def _flat_hparams(config: Any) -> dict:
   """Config -> {'optim.lr': 0.001, ...} of scalars and strings (tuples as text)."""
   raw = config.to_dict() if hasattr(config, "to_dict") else dict(config)
-  out = {}
-
-  def walk(prefix, d):
-    for k, v in d.items():
-      key = f"{prefix}{k}"
-      if isinstance(v, Mapping):
-        walk(key + ".", v)
-      elif isinstance(v, (bool, int, float, str)):
-        out[key] = v
-      else:
-        out[key] = str(v)
-
-  walk("", raw)
-  return out
+  return {k: v if isinstance(v, (bool, int, float, str)) else str(v)
+          for k, v in config_lib.flatten(raw).items()}
 
 
 class MetricWriter:

@@ -194,12 +194,15 @@ def is_collapsed(pred_hist: np.ndarray, threshold: float = 0.85) -> tuple[bool, 
   return frac > threshold, int(hist.argmax()), frac
 
 
-def seed_mean_std(values) -> tuple[np.ndarray, np.ndarray]:
+def seed_mean_std(values, ignore_nan: bool = False) -> tuple[np.ndarray, np.ndarray]:
   """Mean and standard deviation over seeds (axis 0) of per-seed metric rows [n_seeds, ...]:
-  the sample deviation (ddof 1), 0 with a single seed (one run has no spread to estimate).
-  The one seed statistic of the project: the evaluator's report and the studies use it."""
+  the sample deviation (ddof 1), 0 with a single seed (one run has no spread to estimate);
+  `ignore_nan`: NaN entries (a distance bin a seed has no cell in) are left out.
+  The one seed statistic of the project: the evaluator's report, the studies and their
+  pictures use it."""
   vals = np.asarray(values, np.float64)
   if vals.shape[0] == 0:
     raise ValueError("seed_mean_std: no seeds")
-  std = vals.std(0, ddof=1) if vals.shape[0] > 1 else np.zeros(vals.shape[1:])
-  return vals.mean(0), std
+  mean, std = (np.nanmean, np.nanstd) if ignore_nan else (np.mean, np.std)
+  spread = std(vals, 0, ddof=1) if vals.shape[0] > 1 else np.zeros(vals.shape[1:])
+  return mean(vals, 0), spread

@@ -52,6 +52,7 @@ from jax.experimental import multihost_utils
 from sbevnet_jax import (
   checkpoints,
   config_diff,
+  config_lib,
   eval_lib,
   fileio,
   geometry,
@@ -729,11 +730,5 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | None = 
         if not config.train.restart_on_collapse or attempt == restarts:
           raise
         logging.warning("%s; restarting from scratch with seed %d", e, config.seed + 1)
-    config = _with_seed(config, int(config.seed) + 1)
+    config = config_lib.with_seed(config, int(config.seed) + 1)
   raise TrainingCollapsed(f"{restarts + 1} seeds collapsed in a row")
-
-
-def _with_seed(config: ml_collections.ConfigDict, seed: int) -> ml_collections.ConfigDict:
-  new = ml_collections.ConfigDict(config.to_dict())
-  new.seed = seed
-  return new

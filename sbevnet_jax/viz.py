@@ -41,7 +41,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from PIL import Image, ImageDraw, ImageFont
 
-from sbevnet_jax import config_lib, geometry
+from sbevnet_jax import config_lib, geometry, metrics
 
 NAMED_COLOURS = {
     "road": (128, 128, 128),
@@ -656,8 +656,9 @@ def plot_study_rows(results: Mapping, path, paper: Mapping = {}, title: str | No
   ax = fig.subplots()
   x = np.arange(len(rows))
   vals = [_seed_values(r, metric) for r in rows]
-  ax.bar(x, [np.mean(v) for v in vals], capsize=4, color="#6a9fd4",
-         yerr=[np.std(v, ddof=1) if len(v) > 1 else 0 for v in vals], label="ours: seed mean ± std")
+  stat = [metrics.seed_mean_std(v) for v in vals]
+  ax.bar(x, [m for m, _ in stat], capsize=4, color="#6a9fd4", yerr=[s for _, s in stat],
+         label="ours: seed mean ± std")
   first_ensemble = True
   for i, (r, v) in enumerate(zip(rows, vals)):
     ax.scatter(np.full(len(v), i) + np.linspace(-0.15, 0.15, len(v)), v, s=12, color="#1b3b6f",
@@ -713,8 +714,8 @@ def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> bool:
   fig = Figure(figsize=(8, 0.45 * len(rows) + 1.6))
   ax = fig.subplots()
   y = np.arange(len(rows))[::-1]
-  ax.barh(y, [np.mean(v) for _, v in rows], color="#6a9fd4", capsize=4,
-          xerr=[np.std(v, ddof=1) if len(v) > 1 else 0 for _, v in rows],
+  stat = [metrics.seed_mean_std(v) for _, v in rows]
+  ax.barh(y, [m for m, _ in stat], color="#6a9fd4", capsize=4, xerr=[s for _, s in stat],
           label="ours: seed mean ± std")
   first = True
   for yi, (r, v) in zip(y, rows):
@@ -751,8 +752,7 @@ def plot_study_distance(results: Mapping, path, names: Sequence[str] = ("stereo"
     stat = []
     for side in ("within", "beyond"):
       vals = np.array([[np.nan if v is None else v for v in c[side]] for c in curves], float)
-      stat.append((np.nanmean(vals, 0), np.nanstd(vals, 0, ddof=1) if len(vals) > 1
-                   else np.zeros(vals.shape[1])))
+      stat.append(metrics.seed_mean_std(vals, ignore_nan=True))
     series.append((f"{name} ({len(curves)} seed{'s' if len(curves) > 1 else ''})",
                    curves[0]["d"], list(stat[0][0]), list(stat[1][0]),
                    (stat[0][1], stat[1][1]), False))

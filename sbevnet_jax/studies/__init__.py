@@ -9,13 +9,8 @@
 The pictures are drawn by `sbevnet_jax.viz` (`plot_study_rows`, `plot_study_distance`,
 `plot_data_amount`). docs/studies.md describes the studies and how to run them.
 """
-from sbevnet_jax.studies.identity import (
-                                        apply_overrides,
-                                        config_hash,
-                                        run_dir,
-                                        uses_stereo,
-                                        with_seed,
-)
+from sbevnet_jax.config_lib import apply_overrides, with_seed
+from sbevnet_jax.studies.identity import config_hash, run_dir
 from sbevnet_jax.studies.report import (
                                         PLOTS,
                                         RESULTS_FILE,
@@ -53,5 +48,5 @@ __all__ = ["ABLATION_VARIANTS", "DEFAULT_LEVERS", "DEPTH_SIGNALS", "PAPER", "PAP
            "RESULTS_FILE", "STUDIES", "Plan", "Row", "Task", "apply_overrides", "claims",
            "claims_table", "compare", "config_hash", "describe", "execute", "finalize", "levers",
            "load_results", "make_plan", "markdown_table", "results_page", "run_dir", "status",
-           "summarise", "tasks", "training_condition", "uses_stereo", "with_seed",
+           "summarise", "tasks", "training_condition", "with_seed",
            "write_outputs"]

@@ -7,12 +7,9 @@ change, including a `--config.X=...` override, gives new directories: runs never
 from __future__ import annotations
 
 import base64
-import copy
 import hashlib
 import json
 import os
-from collections.abc import Mapping
-from typing import Any
 
 import ml_collections
 
@@ -24,36 +21,11 @@ NEUTRAL = ("seed",) + config_lib.NEUTRAL_FIELDS
 OPTIONAL = config_lib.OPTIONAL_FEATURES
 
 
-def apply_overrides(config: ml_collections.ConfigDict,
-                    overrides: Mapping[str, Any]) -> ml_collections.ConfigDict:
-  """A copy of `config` with dotted-path overrides; an unknown path is an error."""
-  out = ml_collections.ConfigDict(copy.deepcopy(config.to_dict()))
-  for path, value in overrides.items():
-    *parents, leaf = path.split(".")
-    node = out
-    for p in parents:
-      if p not in node:
-        raise KeyError(f"study override {path!r}: config has no section {p!r}")
-      node = node[p]
-    if leaf not in node:
-      raise KeyError(f"study override {path!r}: config has no field {leaf!r}")
-    node[leaf] = value
-  return out
-
-
 def _drop(d: dict, path: str) -> None:
   *parents, leaf = path.split(".")
   for p in parents:
     d = d.get(p, {})
   d.pop(leaf, None)
-
-
-def _get_path(d: dict, path: str, default=None):
-  for p in path.split("."):
-    if not isinstance(d, dict) or p not in d:
-      return default
-    d = d[p]
-  return d
 
 
 def config_hash(config: ml_collections.ConfigDict) -> str:
@@ -64,7 +36,7 @@ def config_hash(config: ml_collections.ConfigDict) -> str:
   for path in NEUTRAL:
     _drop(d, path)
   for switch, (off, options) in OPTIONAL.items():
-    if _get_path(d, switch, off) == off:
+    if config_lib.get_path(d, switch, off) == off:
       for path in (switch,) + options:
         _drop(d, path)
   digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).digest()
@@ -74,12 +46,3 @@ def config_hash(config: ml_collections.ConfigDict) -> str:
 def run_dir(runs_root: str, config: ml_collections.ConfigDict, seed: int) -> str:
   slug = str(config.model.variant).replace("+", "_")
   return os.path.join(runs_root, f"{slug}-{config_hash(config)}", f"ckpt_{seed}")
-
-
-def with_seed(config: ml_collections.ConfigDict, seed: int) -> ml_collections.ConfigDict:
-  return apply_overrides(config, {"seed": int(seed)})
-
-
-def uses_stereo(config) -> bool:
-  return str(config.model.variant) not in ("ipm_unet",)
-

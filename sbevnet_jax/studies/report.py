@@ -2,7 +2,6 @@
 training condition every table is headed by, and the files they are written to."""
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -10,8 +9,15 @@ from typing import Any
 import numpy as np
 
 from sbevnet_jax import config_lib, fileio, metrics, provenance, viz
+from sbevnet_jax.studies import stats
 from sbevnet_jax.studies.rows import PAPER, PAPER_SETUP
 from sbevnet_jax.studies.stats import compare
+
+# A claim's verdict from `stats.verdict` of (ours - the baseline): where higher is better, and
+# where lower is (a probe's error, IoU with distance).
+VERDICT_WORDS = {"higher": "supports", "lower": "contradicts", "unresolved": "cannot resolve"}
+LOWER_VERDICT_WORDS = {"lower": "supports", "higher": "contradicts",
+                       "unresolved": "cannot resolve"}
 
 CLASSES = metrics.NAMED_ORDER
 RESULTS_FILE = "results.json"
@@ -52,12 +58,7 @@ _LABELS = {"data.dataset_json": "data", "geometry.tx": "stereo baseline (m)",
            "model.exact_geometry": "exact geometry", "train_fraction": "training data used"}
 
 
-def _at(d: Mapping, path: str, default: Any = None) -> Any:
-  for p in path.split("."):
-    if not isinstance(d, Mapping) or p not in d:
-      return default
-    d = d[p]
-  return d
+_at = config_lib.get_path
 
 
 def _data_text(c: Mapping) -> str:
@@ -371,7 +372,7 @@ def _pair_claim(results, claim: str, low: str, high: str,
   if c["diff"] is None:
     return None
   paper = _paper_delta(low, high)
-  verdict = {"higher": "supports", "lower": "contradicts"}.get(c["verdict"], "cannot resolve")
+  verdict = VERDICT_WORDS.get(c["verdict"], "cannot resolve")
   return {"claim": claim, "ours": c, "paper": paper, "verdict": verdict}
 
 
@@ -381,14 +382,21 @@ def _ensemble_claim(results) -> dict | None:
     return None
   seeds = [s["miou"] for s in r["seeds"].values() if "miou" in s]
   gain = r["ensemble"]["gain_over_mean"]
-  sd = float(np.std(seeds, ddof=1)) if len(seeds) > 1 else None
   # an ensemble gain is resolved when it exceeds the standard error of the seed mean twice
-  se = sd / math.sqrt(len(seeds)) if sd else None
-  verdict = ("cannot resolve" if se is None else "supports" if gain > 2 * se else
-             "contradicts" if gain < -2 * se else "cannot resolve")
+  se = stats.mean_se(seeds) or None
+  verdict = VERDICT_WORDS[stats.verdict(gain, se)]
   return {"claim": "an ensemble of seeds beats the seed mean (full)",
           "ours": {"diff": gain, "se": se, "n": [len(seeds)]},
-          "paper": "+3.56 (CARLA, 8 seeds), +2.49 (KITTI)", "verdict": verdict}
+          "paper": _paper_ensemble_gain(), "verdict": verdict}
+
+
+def _paper_ensemble_gain() -> str:
+  """The paper's ensemble gain over its model, from `PAPER['full']`: "+3.56 (CARLA, 8 seeds),
+  +2.49 (KITTI)"."""
+  p = PAPER["full"]
+  gain = lambda k: p[f"{k}_ensemble"]["miou"] - p[k]["miou"]
+  return (f"{gain('carla'):+.2f} (CARLA, {p['ensemble_seeds']} seeds), "
+          f"{gain('kitti'):+.2f} (KITTI)")
 
 
 def _distance_claim(results, name: str = "full") -> dict | None:
@@ -403,11 +411,8 @@ def _distance_claim(results, name: str = "full") -> dict | None:
   if not near or not far:
     return None
   d0, d1 = curves[0]["d"][0], curves[0]["d"][-1]
-  diff = float(np.mean(far) - np.mean(near))
-  sd = np.sqrt(np.var(near, ddof=1) / len(near) + np.var(far, ddof=1) / len(far)) if min(
-      len(near), len(far)) > 1 else None
-  verdict = ("cannot resolve" if sd is None else "supports" if diff < -2 * sd else
-             "contradicts" if diff > 2 * sd else "cannot resolve")
+  diff, sd = stats.welch(near, far)
+  verdict = LOWER_VERDICT_WORDS[stats.verdict(diff, sd)]
   return {"claim": f"IoU falls with distance ({name}: cells beyond {d1:g} m vs within {d0:g} m)",
           "ours": {"diff": diff, "se": None if sd is None else float(sd), "n": [len(near)]},
           "paper": "falls for every method (Sec. 4.6.1)", "verdict": verdict}
@@ -442,7 +447,7 @@ def _probe_claim(results, claim: str, base: str, other: str, paper: str) -> dict
     return None
   ours = {k: (None if c.get(k) is None else c[k] / 100) for k in ("diff", "se")}  # fractions
   ours["n"] = c["n"]
-  verdict = {"lower": "supports", "higher": "contradicts"}.get(c["verdict"], "cannot resolve")
+  verdict = LOWER_VERDICT_WORDS.get(c["verdict"], "cannot resolve")
   return {"claim": claim, "ours": ours, "paper": paper, "verdict": verdict}
 
 

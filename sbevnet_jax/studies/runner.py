@@ -39,20 +39,16 @@ from sbevnet_jax import (
   eval_runs,
   fileio,
   metrics,
+  models,
   probe,
   provenance,
   train_lib,
   validate,
 )
+from sbevnet_jax.config_lib import apply_overrides, with_seed
 from sbevnet_jax.data import pipeline
 from sbevnet_jax.studies import report
-from sbevnet_jax.studies.identity import (
-  apply_overrides,
-  config_hash,
-  run_dir,
-  uses_stereo,
-  with_seed,
-)
+from sbevnet_jax.studies.identity import config_hash, run_dir
 from sbevnet_jax.studies.rows import DEFAULT_SEEDS, PAPER, SEEDS, STUDIES, Row
 from sbevnet_jax.studies.stats import summarise
 
@@ -129,7 +125,8 @@ def evaluate_run(run_path: str, config) -> dict:
   """Scores one run on the test split (parallax control for stereo variants) into
   `<run>/eval/`; returns the report."""
   return eval_runs.evaluate_run_dirs([run_path], out_dir=os.path.join(run_path, "eval"),
-                                    parallax_control=uses_stereo(config), progress=False)
+                                    parallax_control=models.spec_from_config(config).uses_stereo,
+                                    progress=False)
 
 
 def train_run(config, run_path: str, code: tuple[str, bool | None] | None = None) -> float:
@@ -524,7 +521,7 @@ def _ensemble(plan: Plan, row: dict, log) -> None:
                          f"ensemble_{os.path.basename(os.path.dirname(dirs[0]))}")
   config = checkpoints.load_config(dirs[0])
   rep = eval_runs.evaluate_run_dirs(dirs, out_dir=out_dir, progress=False,
-                                   parallax_control=uses_stereo(config))
+                                   parallax_control=models.spec_from_config(config).uses_stereo)
   rec = _seed_record(rep, "ensemble", out_dir, ok[seeds[0]]["config_hash"], None)
   rec.pop("run_dir")
   rec["seeds"] = seeds

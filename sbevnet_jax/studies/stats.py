@@ -55,13 +55,31 @@ def compare(a: Mapping, b: Mapping, key: str = "miou", beyond: float | None = No
   va, vb = values(a), values(b)
   if len(va) == 0 or len(vb) == 0:
     return {"diff": None, "se": None, "verdict": "missing"}
-  diff = float(vb.mean() - va.mean())
-  var = (va.var(ddof=1) / len(va) if len(va) > 1 else 0.0) + (
-      vb.var(ddof=1) / len(vb) if len(vb) > 1 else 0.0)
-  if len(va) < 2 or len(vb) < 2:           # one run has no spread: no standard error
-    se, verdict = None, "unresolved"
-  else:
-    se = float(math.sqrt(var))
-    verdict = "higher" if diff > 2 * se else "lower" if diff < -2 * se else "unresolved"
-  return {"diff": diff, "se": se, "verdict": verdict, "n": [len(va), len(vb)]}
+  diff, se = welch(va, vb)
+  return {"diff": diff, "se": se, "verdict": verdict(diff, se), "n": [len(va), len(vb)]}
+
+
+def welch(a, b) -> tuple[float, float | None]:
+  """(mean(b) - mean(a), its Welch standard error sqrt(var_a / n_a + var_b / n_b), sample
+  variances), the one standard error of a difference of seed means; the error is None when
+  either side has a single value (one run has no spread)."""
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  diff = float(b.mean() - a.mean())
+  if len(a) < 2 or len(b) < 2:
+    return diff, None
+  return diff, float(math.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b)))
+
+
+def mean_se(values) -> float | None:
+  """The standard error of a seed mean, std (ddof 1) / sqrt(n); None for a single value."""
+  v = np.asarray(values, np.float64)
+  return float(np.std(v, ddof=1)) / math.sqrt(len(v)) if len(v) > 1 else None
+
+
+def verdict(diff: float, se: float | None) -> str:
+  """'higher' / 'lower' when |diff| exceeds two standard errors (about 95% with few seeds),
+  else 'unresolved' (also without a standard error): the one verdict of every claim."""
+  if se is None:
+    return "unresolved"
+  return "higher" if diff > 2 * se else "lower" if diff < -2 * se else "unresolved"
 
