@@ -248,9 +248,17 @@ def stereo_grid(cam: Camera, grid: BEVGrid, image_w: int, max_disp: int) -> np.n
   Returns: float32 [n, n, 2]; [..., 0] disparity coordinate, [..., 1] image-column coordinate.
   """
   x, y = bev_cell_points(grid)
-  d = cam.f / ((x - grid.ext_x) / cam.tx)
-  u = d * ((y - grid.ext_y) / cam.tx) + cam.cx
-  return np.stack([d / (max_disp / 2) - 1, u / (image_w / 2) - 1], -1).astype(np.float32)
+  return _normalised_grid(cam.f, cam.cx, cam.tx, x - grid.ext_x, y - grid.ext_y, image_w,
+                          max_disp, np).astype(np.float32)
+
+
+def _normalised_grid(f, cx, tx, depth, lat, image_w: int, max_disp: int, xnp):
+  """The stereo-BEV grid's maths, in the precision of its inputs (`stereo_grid`: float64
+  numpy, rounded after; `stereo_grid_xnp`: float32 in the graph): d = f / (depth / tx),
+  u = d (lat / tx) + cx, normalised to [-1, 1] by max_disp / 2 and image_w / 2."""
+  d = f / (depth / tx)
+  u = d * (lat / tx) + cx
+  return xnp.stack([d / (max_disp / 2) - 1, u / (image_w / 2) - 1], -1)
 
 
 def stereo_table_from_grid(g, image_w: int, max_disp: int, xnp=np):
@@ -299,9 +307,7 @@ def stereo_grid_xnp(cams, grid: BEVGrid, image_w: int, max_disp: int, xnp):
   depth = xnp.asarray((x - grid.ext_x).astype(np.float32))[None]
   lat = xnp.asarray((y - grid.ext_y).astype(np.float32))[None]
   f, cx, tx = (cams[:, i, None, None] for i in (0, 1, 3))
-  d = f / (depth / tx)
-  u = d * (lat / tx) + cx
-  return xnp.stack([d / (max_disp / 2) - 1, u / (image_w / 2) - 1], -1)
+  return _normalised_grid(f, cx, tx, depth, lat, image_w, max_disp, xnp)
 
 
 def stereo_table_xnp(cams, grid: BEVGrid, image_w: int, max_disp: int, xnp, exact: bool = False):
@@ -480,13 +486,15 @@ def cell_disparities(cam: Camera, grid: BEVGrid, image_w: int):
 
 
 def check_geometry(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
-                   exact: bool = False) -> None:
+                   exact: bool = False, in_view=None) -> None:
   """Raises ValueError naming the values when the stereo path cannot use the camera: no BEV
-  cell inside the image, every cell's disparity beyond `max_disp` (an empty stereo table),
-  or every cell's disparity below one disparity level (`FEATURE_STRIDE` px: the cost volume's
-  max_disp/4 levels are that far apart, so no depth is resolved); with `exact`, also when the
-  x4 align_corners upsample has fewer than 2 samples per axis. The message gives the
-  disparity range over the cells inside the image."""
+  cell inside the image, every cell's disparity beyond `max_disp` (an empty stereo table; the
+  one place that refusal is made), or every cell's disparity below one disparity level
+  (`FEATURE_STRIDE` px: the cost volume's max_disp/4 levels are that far apart, so no depth
+  is resolved); with `exact`, also when the x4 align_corners upsample has fewer than 2
+  samples per axis. `in_view` (bool [n, n], default every cell): the cells the camera sees
+  (a tilted or raised camera sees fewer); the table is empty when none of them is usable. The
+  message gives the disparity range over the cells inside the image."""
   if not (cam.f > 0 and cam.tx > 0):
     raise ValueError(f"camera: f={cam.f} and tx={cam.tx} must be positive")
   if exact:
@@ -497,16 +505,18 @@ def check_geometry(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_d
   where = f"BEV cell of x [{grid.xmin}, {grid.xmax}) y [{grid.ymin}, {grid.ymax})"
   cam_txt = f"camera f={cam.f}, cx={cam.cx}, tx={cam.tx}"
   d, in_cols = cell_disparities(cam, grid, image_w)
-  if not in_cols.any():
+  seen = in_cols if in_view is None else in_cols & np.asarray(in_view, bool)
+  if not seen.any():
     raise ValueError(f"{cam_txt}: no {where} falls inside the {image_w}-px-wide image; the "
                      "stereo table would be empty")
-  lo, hi = float(d[in_cols].min()), float(d[in_cols].max())
+  lo, hi = float(d[seen].min()), float(d[seen].max())
   _, w = stereo_table(cam, grid, image_w, max_disp, exact)
-  if not np.any(w.sum(-1) > 0):
+  if not np.any((w.sum(-1) > 0).reshape(d.shape) & seen):
     raise ValueError(
         f"{cam_txt}: no {where} falls inside the {image_w}-px-wide image with disparity "
-        f"<= max_disp={max_disp} (the cells inside the image have disparities {lo:.3g}..{hi:.3g} "
-        "px); the stereo table would be empty")
+        f"<= max_disp={max_disp} (the {int(seen.sum())} cells inside the image have "
+        f"disparities {lo:.3g}..{hi:.3g} px); the stereo table would be empty")
+  lo, hi = float(d[in_cols].min()), float(d[in_cols].max())
   if hi < FEATURE_STRIDE:
     raise ValueError(
         f"{cam_txt}: the cells of the BEV grid inside the image have disparities "
@@ -527,77 +537,3 @@ def homography_problem(m) -> str | None:
   if not np.isfinite(cond) or cond > 1e12:
     return f"is singular (condition number {cond:.3g}): the ground plane maps to a line"
   return None
-
-
-# --------------------------------------------------------------------------- the reference's slips
-
-
-def reference_slips(cam: Camera, grid: BEVGrid, image_w: int, image_h: int, max_disp: int,
-                    height: float = 1.5, feature_centre: float = 0.5) -> dict:
-  """Where the reference tables (exact=False) really sample, as BEV-cell offsets.
-
-  For each cell (Y, X) the reference table reads some position of its source; this maps that
-  position back to the scene point whose features sit there (the conventions of
-  `feature_index` and `exact_stereo_positions`) and returns that point's cell coordinates
-  minus (Y, X). `feature_centre` is the continuous image coordinate of feature 0's centre
-  (0.5: the backbone's sample, ours; 2.0: the centre of the 4x4 block, the parity README's
-  reading).
-
-  Returns {'stereo': {...}, 'ipm_feat': {...}}, each with float64 [n, n] arrays `dX` (depth,
-  cells; + = farther), `dY` (lateral, cells), `du` (image column, px) and `dd` (stereo:
-  disparity, px) or `dv` (IPM: image row, px), NaN where the branch does not see the cell
-  (stereo: column outside the image, disparity above max_disp or below 0.5 px, where the
-  reference reads before the zero-disparity sample; IPM: ground point outside the image).
-  """
-  s = FEATURE_STRIDE
-  x, y = bev_cell_points(grid)
-  u, v, d = project_points(cam, grid, x, y, 0.0, height)
-  yy, xx = np.meshgrid(np.arange(grid.n), np.arange(grid.n), indexing="ij")
-  seen = (u >= 0) & (u < image_w) & (v >= 0) & (v < image_h) & (d <= max_disp)
-
-  # stereo: reference index positions in the [W, max_disp] map (float32, as its grid)
-  g = stereo_grid(cam, grid, image_w, max_disp)
-  disp_pos = _grid_sample_pos(g[..., 0], max_disp).astype(np.float64)
-  col_pos = _grid_sample_pos(g[..., 1], image_w).astype(np.float64)
-  w4, levels = image_w // s, max_disp // s
-  u_true = s * col_pos * (w4 - 1) / (image_w - 1) + feature_centre
-  d_true = s * disp_pos * (levels - 1) / (max_disp - 1)
-  ok = (u >= 0) & (u < image_w) & (d <= max_disp) & (disp_pos > 0)   # any height: no v test
-  with np.errstate(divide="ignore", invalid="ignore"):
-    z_true = np.where(ok, disparity_to_depth(d_true, cam.f, cam.tx), np.nan)
-    y_true = grid.ext_y + (u_true - cam.cx) * z_true / cam.f
-  nan = lambda a: np.where(ok, a, np.nan)
-  stereo = {"dX": nan((z_true + grid.ext_x - grid.xmin) / grid.dx - xx),
-            "dY": nan((y_true - grid.ymin) / grid.dy - yy),
-            "du": nan(u_true - u), "dd": nan(d_true - d)}
-
-  # feature IPM: reference index positions in the [H/4, W/4] feature map
-  m = ground_homography(cam, grid, height)
-  h4 = image_h // s
-  pos_c = (u / s) * w4 / (w4 - 1) - 0.5
-  pos_r = (v / s) * h4 / (h4 - 1) - 0.5
-  pu, pv = s * pos_c + feature_centre, s * pos_r + feature_centre
-  q = np.einsum("ij,...j->...i", m, np.stack([pu, pv, np.ones_like(pu)], -1))
-  qx, qy = q[..., 0] / q[..., 2], q[..., 1] / q[..., 2]       # warp pixel (q, r) = (n-1-Y, X)
-  nan = lambda a: np.where(seen, a, np.nan)
-  ipm = {"dX": nan(qy - xx), "dY": nan((grid.n - 1 - qx) - yy), "du": nan(pu - u),
-         "dv": nan(pv - v)}
-  return {"stereo": stereo, "ipm_feat": ipm}
-
-
-def slip_summary(slips: dict, grid: BEVGrid, edges=(5.0, 10.0, 20.0, 30.0)) -> list:
-  """Per depth bin (x, m) and branch of `reference_slips`: (branch, 'a-b m', max |dX|,
-  max |dY|, median dX (cells), max |du|, max |dd| or |dv| (px))."""
-  x, _ = bev_cell_points(grid)
-  bounds = [grid.xmin, *[e for e in edges if grid.xmin < e < grid.xmax], grid.xmax]
-  rows = []
-  for branch, sl in slips.items():
-    other = sl["dd"] if "dd" in sl else sl["dv"]
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-      sel = (x >= lo) & (x < hi) & np.isfinite(sl["dX"])
-      if not sel.any():
-        continue
-      rows.append((branch, f"{lo:g}-{hi:g} m", float(np.abs(sl["dX"][sel]).max()),
-                   float(np.abs(sl["dY"][sel]).max()), float(np.median(sl["dX"][sel])),
-                   float(np.abs(sl["du"][sel]).max()), float(np.abs(other[sel]).max())))
-  return rows

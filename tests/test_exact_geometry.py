@@ -19,6 +19,7 @@ from sbevnet_jax import models
 from sbevnet_jax.data.synthetic import render
 from sbevnet_jax.models import bev
 from sbevnet_jax.models.features import FeatureExtractor
+from tools import geometry_slips
 
 CAM = G.CARLA_CAMERA                                               # configs/carla.py
 GRID = G.BEVGrid(1.0, 39.0, -19.0, 19.0, 100, 0.9, -0.1)
@@ -90,7 +91,7 @@ def test_exact_feature_ipm_reads_each_cells_ground_point():
   du, dv = ref[..., 0] - u, ref[..., 1] - v
   np.testing.assert_allclose(du[inside], (u / (W4 - 1) - 1.5)[inside], atol=0.02)
   np.testing.assert_allclose(dv[inside], (v / (H4 - 1) - 1.5)[inside], atol=0.02)
-  slip = G.reference_slips(CAM, GRID, W, H, MAXD, HEIGHT)["ipm_feat"]
+  slip = geometry_slips.reference_slips(CAM, GRID, W, H, MAXD, HEIGHT)["ipm_feat"]
   np.testing.assert_allclose(du[inside], slip["du"][inside], atol=0.02)
   np.testing.assert_allclose(dv[inside], slip["dv"][inside], atol=0.02)
   assert dv[inside].max() > 2.0                                  # rows: up to 2.5 px below
@@ -116,7 +117,7 @@ def test_feature_at_a_ground_points_image_position_lands_in_its_cell(cell):
   assert got[cell] == pytest.approx(1.0, abs=2e-3)
   ref = _ipm_bev(feat, vec, exact=False)[..., 0]
   hit = np.unravel_index(ref.argmax(), ref.shape)
-  slip = G.reference_slips(cam, GRID, W, H, MAXD, HEIGHT)["ipm_feat"]
+  slip = geometry_slips.reference_slips(cam, GRID, W, H, MAXD, HEIGHT)["ipm_feat"]
   yy, xx = np.meshgrid(np.arange(GRID.n), np.arange(GRID.n), indexing="ij")
   miss = np.hypot(yy + slip["dY"] - cell[0], xx + slip["dX"] - cell[1])   # cells reading it
   want = np.unravel_index(np.nanargmin(miss), miss.shape)
@@ -186,17 +187,18 @@ def test_exact_tables_differ_from_the_reference_by_the_documented_slips():
   """At CARLA's config: stereo disparity read 0.5 .. 2.5 px too small, columns 0 .. 3 px left;
   feature IPM up to 2.5 px right / below (the parity README's +4 px under the 4x4-block
   reading); the README's average IPM slip (+2.0, +2.3 px) under that reading."""
-  s = G.reference_slips(CAM, GRID, W, H, MAXD, HEIGHT)
+  s = geometry_slips.reference_slips(CAM, GRID, W, H, MAXD, HEIGHT)
   st, ip = s["stereo"], s["ipm_feat"]
   assert -2.5 < np.nanmin(st["dd"]) < -2.4 and -0.53 < np.nanmax(st["dd"]) < -0.5
   assert -3.01 < np.nanmin(st["du"]) < -2.99 and np.nanmax(st["du"]) < 0.01
   assert np.nanmin(ip["du"]) > -1.51 and 2.5 < np.nanmax(ip["du"]) < 2.55
-  area = G.reference_slips(CAM, GRID, W, H, MAXD, HEIGHT, feature_centre=2.0)["ipm_feat"]
+  area = geometry_slips.reference_slips(CAM, GRID, W, H, MAXD, HEIGHT,
+                                        feature_centre=2.0)["ipm_feat"]
   assert np.nanmean(area["du"]) == pytest.approx(2.0, abs=0.05)
   assert np.nanmean(area["dv"]) == pytest.approx(2.3, abs=0.1)
   assert 3.9 < max(np.nanmax(area["du"]), np.nanmax(area["dv"])) < 4.1
   # the IPM slip grows with depth (rows compress at range): cells nearer, by distance
-  rows = {(b, r): mx for b, r, mx, *_ in G.slip_summary(s, GRID)}
+  rows = {(b, r): mx for b, r, mx, *_ in geometry_slips.slip_summary(s, GRID)}
   feat = {r: v for (b, r), v in rows.items() if b == "ipm_feat"}
   assert feat["1-5 m"] < 0.5 < feat["10-20 m"] < 5 < feat["30-39 m"]
 

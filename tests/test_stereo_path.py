@@ -19,6 +19,7 @@ from sbevnet_jax import config_lib as common
 from sbevnet_jax import geometry as G
 from sbevnet_jax import models, sampling
 from sbevnet_jax.models import bev, cost_volume, layers
+from tools import geometry_slips
 
 HIGHEST = jax.default_matmul_precision("highest")
 
@@ -184,7 +185,7 @@ def test_stereo_table_reads_every_cells_column_and_disparity():
   np.testing.assert_allclose(z, (x - GRID.ext_x)[inside], rtol=2e-3)
   np.testing.assert_allclose((got[..., 0][inside] - cam.cx) * z / cam.f, y[inside], atol=5e-3)
   ref = _stereo_bev(ramps, cam, exact=False)
-  slip = G.reference_slips(cam, GRID, W, 32, MAXD)["stereo"]
+  slip = geometry_slips.reference_slips(cam, GRID, W, 32, MAXD)["stereo"]
   both = inside & np.isfinite(slip["dd"]) & (d > 1)
   np.testing.assert_allclose((ref[..., 0] - u)[both], slip["du"][both], atol=2e-3)
   np.testing.assert_allclose((ref[..., 1] - d)[both], slip["dd"][both], atol=2e-3)

@@ -381,16 +381,10 @@ def check_view(cam: geometry.Camera, grid: geometry.BEVGrid, spec: CameraSpec, i
   if not stereo:
     return in_view
   try:
-    geometry.check_geometry(cam, grid, image_w, image_h, max_disp)
+    geometry.check_geometry(cam, grid, image_w, image_h, max_disp, in_view=in_view)
   except ValueError as e:
-    raise CameraError(f"{e} ({spec.source})") from None
-  fov = in_view & (disp <= max_disp)
-  if not fov.any():
-    seen = disp[in_view]
-    raise CameraError(f"the stereo table would be empty: the {int(in_view.sum())} cells of {where} "
-                      f"in view have disparities {seen.min():.1f}..{seen.max():.1f} px, all beyond "
-                      f"max_disp={max_disp} (camera {cam_txt})")
-  return fov
+    raise CameraError(f"{e} (camera {cam_txt})") from None
+  return in_view & (disp <= max_disp)
 
 
 def _rel(name: str, got: float, want: float, unit: str, fmt: str = ".2f") -> str | None:
