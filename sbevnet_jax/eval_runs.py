@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from sbevnet_jax import (
+  charts,
   checkpoints,
   errors,
   eval_lib,
@@ -163,7 +164,7 @@ def write_outputs(rep: Mapping, out_dir: str) -> dict:
   fileio.atomic_write_json(paths["curves_json"], rep["distance_curves"], indent=2)
   curves = {n: c for n, c in rep["distance_curves"].items()
             if not n.endswith(eval_lib.NO_PARALLAX)}
-  viz.plot_distance_curves(curves, paths["curves_png"])
+  charts.plot_distance_curves(curves, paths["curves_png"])
   fileio.atomic_write_json(paths["metrics"],
                            {k: v for k, v in rep.items() if k != "distance_curves"}, indent=2)
   return paths

@@ -11,7 +11,7 @@ import pytest
 from helpers import ROOT
 
 from sbevnet_jax import checkpoints, config_lib, studies, train_lib
-from sbevnet_jax.studies import report, runner
+from sbevnet_jax.studies import page, report, runner
 
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
 COND = {"common": {"geometry.tx": {"ours": 0.8, "paper": 0.2}}, "rows": {}}
@@ -401,13 +401,13 @@ def test_the_results_page_counts_the_seeds_trained_on_other_vector_units():
                   {"name": "b", "seeds": {"0": rec("AMD EPYC, 2 CPUs, AVX-512 + BF16"),
                                           "1": rec("Intel Xeon, 8 CPUs, AVX-512 + BF16 + AMX"),
                                           "2": rec("AMD EPYC, 2 CPUs, AVX-512 + BF16")}}]}
-  line = report.machines_line([("x", res, "")])
+  line = page.machines_line([("x", res, "")])
   assert line.endswith(", except the 3 seed records whose `provenance.cpu` names other vector "
                        "units: 2 on `AMD EPYC, 2 CPUs, AVX-512 + BF16`; 1 on `Intel Xeon, 8 "
                        "CPUs, AVX-512 + BF16 + AMX`.")
   assert "AVX2 (no AVX-512" in line
   res["rows"].pop()                                   # AVX2 and unnamed only: no exception
-  assert report.machines_line([("x", res, "")]).endswith("(no AVX-512, no AMX).")
+  assert page.machines_line([("x", res, "")]).endswith("(no AVX-512, no AMX).")
 
 
 @pytest.mark.parametrize("study", ["ablation", "data_amount", "geometry", "parallax"])

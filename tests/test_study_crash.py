@@ -35,7 +35,7 @@ def test_the_evaluation_writes_its_done_marker_last_and_atomically(tmp_path, mon
                       lambda p, *a, **k: order.append(os.path.basename(p)) or real_json(p, *a, **k))
   monkeypatch.setattr(fileio, "atomic_write",
                       lambda p, *a, **k: order.append(os.path.basename(p)) or real_text(p, *a, **k))
-  monkeypatch.setattr(eval_runs.viz, "plot_distance_curves", lambda *a: order.append("png"))
+  monkeypatch.setattr(eval_runs.charts, "plot_distance_curves", lambda *a: order.append("png"))
   monkeypatch.setattr(eval_runs.eval_lib, "markdown_table", lambda rep: "table")
   eval_runs.write_outputs(dict(_report(), distance_curves={}), str(tmp_path))
   assert order[-1] == "metrics.json"

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 from PIL import Image, ImageDraw
 
+from sbevnet_jax import charts, geometry, viz
 from sbevnet_jax import config_lib as common
-from sbevnet_jax import geometry, viz
+from sbevnet_jax.studies import plots
 
 GRID = geometry.BEVGrid(1, 39, -19, 19, 8, 0.9, -0.1)
 
@@ -266,7 +267,7 @@ def test_gif_pads_frames_to_one_size(tmp_path):
 
 def test_distance_curves_png(tmp_path):
   curves = {"m0": {"d": [10, 20], "within": {"miou": [0.5, None]}, "beyond": {"miou": [0.3, 0.2]}}}
-  viz.plot_distance_curves(curves, tmp_path / "c.png", title="t")
+  charts.plot_distance_curves(curves, tmp_path / "c.png", title="t")
   assert Image.open(tmp_path / "c.png").size == (1000, 400)
 
 
@@ -283,10 +284,10 @@ def test_probe_picture_labels_each_row_by_variant_and_depth_signal(tmp_path):
            "seeds": seeds(11, 12, 10)},
           {"name": "full", "overrides": {"model.variant": "full"}, "seeds": {}}]
   results = {"study": "probe", "rows": rows, "condition": cond}
-  assert [viz._depth_signal(results, r["name"]) for r in rows[:3]] == [
+  assert [plots._depth_signal(results, r["name"]) for r in rows[:3]] == [
       "disparity loss", "no depth loss", "photometric loss"]
   path = tmp_path / "probe.png"
-  assert viz.plot_probe_rows(results, path, {"cmd": {"probe_carla_bad3_pct": 6.84}})
+  assert plots.plot_probe_rows(results, path, {"cmd": {"probe_carla_bad3_pct": 6.84}})
   assert Image.open(path).size[1] > 150                  # three rows drawn, `full` has none
-  assert not viz.plot_probe_rows({"study": "probe", "rows": rows[3:]}, tmp_path / "none.png")
+  assert not plots.plot_probe_rows({"study": "probe", "rows": rows[3:]}, tmp_path / "none.png")
   assert not (tmp_path / "none.png").exists()

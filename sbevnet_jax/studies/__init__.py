@@ -6,18 +6,19 @@
             dry run (`describe`)
   stats     seed statistics and the comparison of two rows (difference, SE, verdict)
   report    the tables, the claims, the training condition, and the files they go to
-The pictures are drawn by `sbevnet_jax.viz` (`plot_study_rows`, `plot_study_distance`,
-`plot_data_amount`). docs/studies.md describes the studies and how to run them.
+  plots     the studies' pictures
+  page      the results page (docs/results.md)
+docs/studies.md describes the studies and how to run them.
 """
 from sbevnet_jax.config_lib import apply_overrides, with_seed
 from sbevnet_jax.studies.identity import config_hash, run_dir
+from sbevnet_jax.studies.page import results_page
 from sbevnet_jax.studies.report import (
                                         PLOTS,
                                         RESULTS_FILE,
                                         claims,
                                         claims_table,
                                         markdown_table,
-                                        results_page,
                                         training_condition,
                                         write_outputs,
 )
