@@ -23,7 +23,7 @@ if __name__ == "__main__":           # run, not imported (tests import the modul
 
 from absl import app, flags, logging
 
-from sbevnet_jax import cli, preemption, sharding, train_lib
+from sbevnet_jax import cli, preemption, sharding, training
 
 FLAGS = flags.FlagValues()
 _CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "training config: a config file "
@@ -48,7 +48,7 @@ def main(argv):
   logging.get_absl_handler().addFilter(
       lambda r: r.levelno >= logging.converter.STANDARD_WARNING or "orbax" not in r.pathname)
   try:
-    result = train_lib.train_and_evaluate(_CONFIG.value, _WORKDIR.value,
+    result = training.train_and_evaluate(_CONFIG.value, _WORKDIR.value,
                                           accept_changes=_ACCEPT.value)
   except preemption.Preempted as e:    # the step is saved; the log line says how to resume
     return e.code

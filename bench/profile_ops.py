@@ -117,7 +117,7 @@ def profile(fn, runs: int, trace_dir: str):
 
 def build(config, what: str, batch_size: int):
   """(callable running one step, compiled executable): bench/speed.py's forward (the jitted
-  `make_predict_fn`) or train step (`train_lib.compile_train_step`) on a random batch."""
+  `make_predict_fn`) or train step (`training.compile_train_step`) on a random batch."""
   if what == "forward":
     call, compiled, _ = speed.compile_forward(config, batch_size)
     return call, compiled

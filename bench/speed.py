@@ -8,7 +8,7 @@
       --parity=FIXTURE_DIR --json=OUT.json                     # what bench/gpu.sh runs
 
 `forward` times `sbevnet_jax.predict.inference.make_predict_fn` (what predict.py runs), `train` the
-jitted `train_lib.compile_train_step` that train.py runs (loss, gradients, Adam update,
+jitted `training.compile_train_step` that train.py runs (loss, gradients, Adam update,
 BatchNorm statistics), both on a random batch; `pipeline` the grain input pipeline alone
 (`data.pipeline.train_dataset` over the authors'-layout reader; with no dataset at the
 config's path it renders a small synthetic one in the config's geometry), with and without
@@ -45,7 +45,7 @@ import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
 import sbevnet_jax  # noqa: E402,F401  (applies the CPU XLA flags before jax is imported)
-from sbevnet_jax import cli, config_lib, models, parity, sharding, train_lib  # noqa: E402
+from sbevnet_jax import cli, config_lib, models, parity, sharding, training  # noqa: E402
 from sbevnet_jax.data import authors_format as af  # noqa: E402
 from sbevnet_jax.data import pipeline as pl  # noqa: E402
 from sbevnet_jax.data import synthetic  # noqa: E402
@@ -125,19 +125,19 @@ def bench_forward(config, batch_size: int, *, warmup: int, runs: int) -> dict:
 
 
 def compile_train(config, batch_size: int):
-  """`train_lib.compile_train_step` (exactly train.py's step) on a random batch:
+  """`training.compile_train_step` (exactly train.py's step) on a random batch:
   (call() -> metrics, advancing the state; compiled; compile seconds)."""
   config = copy.deepcopy(config)
   with config.unlocked():
     config.optim.batch_size = batch_size
   model = models.build_model(config)
   mesh = sharding.make_mesh()
-  tx = train_lib.make_optimizer(config)
+  tx = training.make_optimizer(config)
   variables = models.init_variables(model, 0, config)
   state = sharding.put_replicated(
-      train_lib.create_train_state(variables, tx, jax.random.key_data(jax.random.key(0))), mesh)
+      training.create_train_state(variables, tx, jax.random.key_data(jax.random.key(0))), mesh)
   batch = sharding.shard_batch(bc.random_batch(model.spec, batch_size), mesh)  # inputs, labels
-  compiled, compile_s = bc.compile_timed(train_lib.compile_train_step(model, config, mesh),
+  compiled, compile_s = bc.compile_timed(training.compile_train_step(model, config, mesh),
                                          state, batch)
   holder = {"state": state}
 

@@ -17,7 +17,7 @@ to the machine's float32 matmul rate (measured in the same run unless --nomatmul
 With --train each stage runs as training runs it (batch statistics, the dense stereo-BEV
 tail) and is differentiated with respect to its parameters and to the inputs that carry a
 gradient in the network (not the images), one VJP with a cotangent of ones; the whole row is
-`train_lib.compile_train_step`, the step train.py runs (loss, gradients, Adam, statistics).
+`training.compile_train_step`, the step train.py runs (loss, gradients, Adam, statistics).
 Results: docs/benchmarks.md.
 """
 from __future__ import annotations

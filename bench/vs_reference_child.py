@@ -16,7 +16,7 @@ on `done` (or end of input) it writes its record, all the calls it made in it, a
 What one call is:
   ours   forward: the jit-compiled `inference.make_predict_fn(config)` (eval mode; compiled
                   before timing) on a device-resident random batch, blocked until ready.
-         train:   the jit-compiled `train_lib.compile_train_step` (what train.py runs):
+         train:   the jit-compiled `training.compile_train_step` (what train.py runs):
                   forward in train mode, masked cross-entropy, gradients, Adam update,
                   BatchNorm statistics; state donated; blocked until ready.
   theirs forward: `net(data)` in eval mode under `torch.no_grad()`.
@@ -118,7 +118,7 @@ def setup_ours(job: dict):
   import jax
 
   import sbevnet_jax  # noqa: F401  (the CPU XLA flags, before jax is imported)
-  from sbevnet_jax import config_lib, models, train_lib
+  from sbevnet_jax import config_lib, models, training
   from sbevnet_jax.predict import inference
   config = config_lib.load_config(job["config_json"])
   with config.unlocked():
@@ -146,16 +146,16 @@ def setup_ours(job: dict):
     call, extra = timed_stages({k: (lambda c=c: jax.block_until_ready(c(variables, x)))
                                 for k, c in calls.items()})
     return call, None, compile_s, extra
-  try:                                   # the mesh helpers moved from train_lib to sharding
+  try:                                   # the mesh helpers moved from training to sharding
     from sbevnet_jax import sharding as sh
   except ImportError:
-    sh = train_lib
+    sh = training
   mesh = sh.make_mesh()
-  tx = train_lib.make_optimizer(config)
+  tx = training.make_optimizer(config)
   rng = jax.random.key_data(jax.random.key(0))
-  state = sh.put_replicated(train_lib.create_train_state(variables, tx, rng), mesh)
+  state = sh.put_replicated(training.create_train_state(variables, tx, rng), mesh)
   batch = sh.shard_batch(inputs, mesh)
-  jitted = train_lib.compile_train_step(model, config, mesh)
+  jitted = training.compile_train_step(model, config, mesh)
   if hasattr(sh, "aot_compile"):          # train.py's compile (frees the compiler's heap)
     compiled = sh.aot_compile(jitted, state, batch)
   else:

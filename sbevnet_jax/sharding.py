@@ -4,7 +4,7 @@ One 1-axis `('data',)` mesh over every device of every process. Batches are shar
 their first axis (`NamedSharding(mesh, P('data'))`); states and variables are replicated
 (`P()`). Each process holds its own rows of a global batch (`shard_batch`); XLA then computes
 batch statistics and gradients over the global batch, so 1 device, N devices and N processes
-give the same step. Used by training (`train_lib`) and evaluation (`eval_lib`) alike.
+give the same step. Used by training (`training`) and evaluation (`eval_lib`) alike.
 
 Multi-host: `maybe_initialize_distributed()` calls `jax.distributed.initialize` from
 JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, or lets JAX detect a cluster

@@ -1,7 +1,7 @@
 """Up-front config validation: every field a run reads, checked before anything is built or
 compiled, each refusal naming the field, the value and what would work.
 
-`check_config(config, training=...)` is called by training (`train_lib.setup_run`, so also by
+`check_config(config, training=...)` is called by training (`training.setup_run`, so also by
 the study runner for every row), evaluation (`eval_runs.load_members`), prediction
 (`predict.predictor.make_setup` through the checkpoint's config) and `data.check --config`. It
 raises one `errors.ConfigError` listing every problem found (one line each), or an

@@ -13,7 +13,7 @@ import ml_collections
 import numpy as np
 
 from sbevnet_jax import config_lib as common
-from sbevnet_jax import geometry, train_lib
+from sbevnet_jax import geometry, training
 from sbevnet_jax.data import authors_format as af
 from sbevnet_jax.data.synthetic import writer
 
@@ -149,13 +149,13 @@ def rendered_batch(c, n=2):
 
 
 def train_steps(model, config, variables, batch, steps: int, lr: float) -> list[dict]:
-  """`steps` of the real train step (`train_lib.train_step`, Adam at `lr`) on one batch;
+  """`steps` of the real train step (`training.train_step`, Adam at `lr`) on one batch;
   returns each step's metrics as floats (loss parts, loss, grad norm, ...)."""
   config = ml_collections.ConfigDict(config.to_dict())
   config.optim.lr = lr
-  tx = train_lib.make_optimizer(config)
-  state = train_lib.create_train_state(variables, tx, jax.random.key(0))
-  step = jax.jit(functools.partial(train_lib.train_step, model=model, config=config))
+  tx = training.make_optimizer(config)
+  state = training.create_train_state(variables, tx, jax.random.key(0))
+  step = jax.jit(functools.partial(training.train_step, model=model, config=config))
   hist = []
   for _ in range(steps):
     state, metrics = step(state, batch)

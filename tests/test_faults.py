@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from helpers import ROOT
 
-from sbevnet_jax import checkpoints, errors, train_lib
+from sbevnet_jax import checkpoints, errors, training
 from sbevnet_jax.data import authors_format
 
 
@@ -33,7 +33,7 @@ def _config():
 
 def _run(workdir, source=None, **kw):
   sources = (source or fakes.FakeSource(16), fakes.FakeSource(4, seed=1))
-  return train_lib.train_and_evaluate(_config(), str(workdir), model=fakes.FakeSBEVNet(),
+  return training.train_and_evaluate(_config(), str(workdir), model=fakes.FakeSBEVNet(),
                                       sources=sources, **kw)
 
 

@@ -148,15 +148,15 @@ def test_the_train_step_traces_without_disparity_in_the_batch():
   compiled, on a batch without `disparity`: nothing in it reads the label."""
   import functools
 
-  from sbevnet_jax import train_lib
+  from sbevnet_jax import training
   c = _config()
   m = models.build_model(c)
   v = models.variable_shapes(m)
   batch = fakes.rendered_batch(c, 2)
   del batch["disparity"]
-  tx = train_lib.make_optimizer(c)
-  state = jax.eval_shape(lambda v: train_lib.create_train_state(v, tx, jax.random.key(0)), v)
-  _, metrics = jax.eval_shape(functools.partial(train_lib.train_step, model=m, config=c),
+  tx = training.make_optimizer(c)
+  state = jax.eval_shape(lambda v: training.create_train_state(v, tx, jax.random.key(0)), v)
+  _, metrics = jax.eval_shape(functools.partial(training.train_step, model=m, config=c),
                               state, batch)
   assert {"photo", "photo_smooth", "photo_frac"} <= set(metrics) and "disp_l1" not in metrics
 

@@ -31,7 +31,7 @@ from sbevnet_jax import (
   errors,
   preemption,
   run_lock,
-  train_lib,
+  training,
 )
 from sbevnet_jax.data import pipeline
 
@@ -59,7 +59,7 @@ def test_a_changed_seed_and_learning_rate_are_refused_naming_both(tmp_path):
   c = fakes.fake_config()
   c.seed, c.optim.lr = 1, 0.5
   with pytest.raises(config_diff.ConfigChangedError) as e:       # through the real entry
-    train_lib.train_and_evaluate(c, run_dir, model=fakes.FakeSBEVNet(), sources=_sources())
+    training.train_and_evaluate(c, run_dir, model=fakes.FakeSBEVNet(), sources=_sources())
   msg = str(e.value)
   assert isinstance(e.value, errors.UserInputError)              # train.py: error: ..., exit 2
   assert "optim.lr 0.01 -> 0.5" in msg and "seed 0 -> 1" in msg
@@ -164,7 +164,7 @@ def test_a_second_start_into_a_busy_workdir_is_refused_naming_the_holder(tmp_pat
   with run_lock.RunLock(run_dir) as held:
     assert json.load(open(held.path))["pid"] == os.getpid()
     with pytest.raises(run_lock.WorkdirBusyError) as e:
-      train_lib.train_and_evaluate(fakes.fake_config(), run_dir, model=fakes.FakeSBEVNet(),
+      training.train_and_evaluate(fakes.fake_config(), run_dir, model=fakes.FakeSBEVNet(),
                                    sources=_sources())
     msg = str(e.value)
     assert isinstance(e.value, errors.UserInputError)
@@ -274,7 +274,7 @@ def _config(**train):
 
 def _run(config, workdir, source=None, test_source=None, **kw):
   sources = (source or fakes.FakeSource(16), test_source or fakes.FakeSource(4, seed=1))
-  return train_lib.train_and_evaluate(config, str(workdir), model=fakes.FakeSBEVNet(),
+  return training.train_and_evaluate(config, str(workdir), model=fakes.FakeSBEVNet(),
                                       sources=sources, **kw)
 
 
@@ -356,11 +356,11 @@ def test_sigterm_during_an_evaluation_saves_and_the_resume_runs_it_first(straigh
     _run(c, tmp_path / "run", test_source=_Signalling(4, index=1, seed=1))
   assert e.value.step == 4                                 # the end of epoch 1
   run_dir = str(tmp_path / "run")
-  assert json.load(open(os.path.join(run_dir, train_lib.PENDING_FILE))) == {"step": 4}
+  assert json.load(open(os.path.join(run_dir, training.PENDING_FILE))) == {"step": 4}
   assert not [r for r in _records(run_dir) if "eval/miou" in r]    # the evaluation was cut
   resumed = _run(c, tmp_path / "run")
   assert resumed["how"] == "resumed from step 4"
-  assert not os.path.exists(os.path.join(run_dir, train_lib.PENDING_FILE))
+  assert not os.path.exists(os.path.join(run_dir, training.PENDING_FILE))
   _assert_same_state(resumed["state"], straight["state"])
   evals = [r["step"] for r in _records(run_dir) if "eval/miou" in r]
   assert evals == [4, 8]
@@ -388,11 +388,11 @@ def test_more_epochs_extend_a_finished_run_bitwise(straight, tmp_path, caplog):
 @pytest.mark.slow
 def test_a_signal_while_the_finished_run_closes_changes_nothing(straight, tmp_path, monkeypatch,
                                                                  caplog):
-  close = train_lib.MetricWriter.close
+  close = training.MetricWriter.close
   def close_after_a_signal(self):               # the last thing the run closes
     os.kill(os.getpid(), signal.SIGTERM)
     close(self)
-  monkeypatch.setattr(train_lib.MetricWriter, "close", close_after_a_signal)
+  monkeypatch.setattr(training.MetricWriter, "close", close_after_a_signal)
   before = signal.getsignal(signal.SIGTERM)
   with caplog.at_level("WARNING"):
     done = _run(_config(), tmp_path / "run")   # returns: the signal found the run's handlers

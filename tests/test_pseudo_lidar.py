@@ -147,15 +147,15 @@ def test_bad_height_edges_are_refused():
 
 @pytest.mark.slow
 def test_seg_variant_end_to_end_and_probe_of_its_volume(tmp_path):
-  """configs/synthetic.py:smoke through train_lib (rgb_seg reaches the loss through the
+  """configs/synthetic.py:smoke through training (rgb_seg reaches the loss through the
   pipeline), then the disparity probe on the run it wrote."""
-  from sbevnet_jax import probe, train_lib
+  from sbevnet_jax import probe, training
   c = smoke_config("pseudo_lidar_seg")
   c.data.dataset_json = str(tmp_path / "data" / "dataset.json")
   c.data.synthetic.num_train, c.data.synthetic.num_test = 6, 2
   c.data.synthetic.workers = 0
   c.workdir_root = str(tmp_path / "runs")
-  out = train_lib.train_and_evaluate(c)
+  out = training.train_and_evaluate(c)
   assert out["step"] == 2 and np.isfinite(out["miou"])
   res = probe.run_probe(out["run_dir"], steps=2, bn_batches=1, log_every=1)
   assert res["variant"] == "pseudo_lidar_seg" and np.isfinite(res["epe"])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import ROOT
 
-from sbevnet_jax import checkpoints, config_lib, studies, train_lib
+from sbevnet_jax import checkpoints, config_lib, studies, training
 from sbevnet_jax.studies import page, report, runner
 
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
@@ -96,7 +96,7 @@ def study(tmp_path_factory):
   # (no fakes.fast_compile: XLA without optimisations gives NaN U-Net gradients)
   # An interrupted run: stereo seed 1 was killed after its step-2 checkpoint.
   t = next(t for t in studies.tasks(plan) if t.row.name == "stereo" and t.seed == 1)
-  train_lib.train_and_evaluate(t.config, t.run_dir, stop_after_steps=2)
+  training.train_and_evaluate(t.config, t.run_dir, stop_after_steps=2)
   assert {x.seed: s for x, s, _ in studies.status(plan, {})
           if x.row.name == "stereo"}[1] == "partial"
   studies.execute(plan, max_runs=1, log=logs.append)         # stops after one new run

@@ -8,14 +8,14 @@ import jax
 import numpy as np
 import pytest
 
-from sbevnet_jax import checkpoints, metrics, sharding, train_lib
+from sbevnet_jax import checkpoints, metrics, sharding, training
 from sbevnet_jax.data import pipeline
 
 
 def _run(config, workdir, model=None, n_train=16, n_test=4, nan_index=None, **kw):
   sources = (fakes.FakeSource(16 if n_train is None else n_train, nan_index=nan_index),
              fakes.FakeSource(n_test, seed=1))
-  return train_lib.train_and_evaluate(config, str(workdir), model=model or fakes.FakeSBEVNet(),
+  return training.train_and_evaluate(config, str(workdir), model=model or fakes.FakeSBEVNet(),
                                       sources=sources, **kw)
 
 
@@ -85,8 +85,8 @@ def test_train_step_compiles_once_without_implicit_transfers():
   model = fakes.FakeSBEVNet()
   mesh = sharding.make_mesh()
   src = fakes.FakeSource(8)
-  state = train_lib.init_state(model, c, src[0], mesh, train_lib.make_optimizer(c))
-  step_fn = train_lib.compile_train_step(model, c, mesh)
+  state = training.init_state(model, c, src[0], mesh, training.make_optimizer(c))
+  step_fn = training.compile_train_step(model, c, mesh)
   batches = pipeline.train_dataset(src, global_batch=4, seed=0, num_steps=6)
   for local in batches:
     batch = sharding.shard_batch(local, mesh)
@@ -102,10 +102,10 @@ def test_nonfinite_step_keeps_the_previous_state():
   model = fakes.FakeSBEVNet()
   mesh = sharding.make_mesh()
   src = fakes.FakeSource(4, nan_index=2)
-  state = train_lib.init_state(model, c, src[0], mesh, train_lib.make_optimizer(c))
+  state = training.init_state(model, c, src[0], mesh, training.make_optimizer(c))
   before = jax.device_get(state.params)
   batch = sharding.shard_batch(pipeline.stack_samples([src[i] for i in range(4)]), mesh)
-  state, metrics = train_lib.compile_train_step(model, c, mesh)(state, batch)
+  state, metrics = training.compile_train_step(model, c, mesh)(state, batch)
   assert float(jax.device_get(metrics["finite"])) == 0.0
   _assert_trees_equal(state.params, before)
 
@@ -159,7 +159,7 @@ def test_nonfinite_loss_stops_with_step_and_keeps_last_checkpoint(tmp_path):
   c = fakes.fake_config()
   order = _local_indices(fakes.FakeSource(16), 8, global_batch=4, seed=0)
   bad_step = next(s for s in range(8) if 9 in order[s] and s >= 2)
-  with pytest.raises(train_lib.NonFiniteError, match=f"at step {bad_step}") as err:
+  with pytest.raises(training.NonFiniteError, match=f"at step {bad_step}") as err:
     _run(c, tmp_path / "run", nan_index=9)
   good = (bad_step // 2) * 2
   assert f"last good checkpoint: step {good}" in str(err.value)
@@ -170,12 +170,12 @@ def test_nonfinite_loss_stops_with_step_and_keeps_last_checkpoint(tmp_path):
 def test_collapse_is_reported_and_restarts_with_next_seed(tmp_path):
   c = fakes.fake_config(check_degenerate=True)
   c.optim.num_epochs = 1
-  with pytest.raises(train_lib.TrainingCollapsed, match="class 0 takes 100.0%"):
+  with pytest.raises(training.TrainingCollapsed, match="class 0 takes 100.0%"):
     _run(c, tmp_path / "run", model=fakes.FakeSBEVNet(collapse=True))
   assert json.load(open(tmp_path / "run" / "COLLAPSED.json"))["seed"] == 0
   c.train.restart_on_collapse = True
   c.train.max_collapse_restarts = 2
-  with pytest.raises(train_lib.TrainingCollapsed):
+  with pytest.raises(training.TrainingCollapsed):
     _run(c, tmp_path / "run", model=fakes.FakeSBEVNet(collapse=True))
   # seed 0 was known to have collapsed; seeds 1 and 2 were tried from scratch.
   assert (tmp_path / "run_seed1" / "COLLAPSED.json").exists()
@@ -187,7 +187,7 @@ def test_restart_on_collapse_continues_with_a_healthy_seed(tmp_path, monkeypatch
   c = fakes.fake_config(check_degenerate=True, restart_on_collapse=True)
   c.optim.num_epochs = 1
   calls = []
-  real = train_lib.train_once
+  real = training.train_once
 
   def flaky(config, run_dir, **kw):   # seed 0 collapses, seed 1 trains normally
     calls.append(int(config.seed))
@@ -195,7 +195,7 @@ def test_restart_on_collapse_continues_with_a_healthy_seed(tmp_path, monkeypatch
       kw["model"] = fakes.FakeSBEVNet(collapse=True)
     return real(config, run_dir, **kw)
 
-  monkeypatch.setattr(train_lib, "train_once", flaky)
+  monkeypatch.setattr(training.control, "train_once", flaky)
   out = _run(c, tmp_path / "run")
   assert calls == [0, 1] and out["run_dir"] == str(tmp_path / "run_seed1")
   assert checkpoints.load_config(out["run_dir"]).seed == 1

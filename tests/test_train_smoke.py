@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from configs import synthetic
-from sbevnet_jax import checkpoints, eval_runs, train_lib
+from sbevnet_jax import checkpoints, eval_runs, training
 
 
 @pytest.mark.slow
@@ -15,7 +15,7 @@ def test_synthetic_smoke_trains_and_evaluate_can_load_it(tmp_path):
   c.data.synthetic.num_train, c.data.synthetic.num_test = 6, 2
   c.data.synthetic.workers = 0
   c.workdir_root = str(tmp_path / "runs")
-  out = train_lib.train_and_evaluate(c)
+  out = training.train_and_evaluate(c)
   run_dir = checkpoints.default_run_dir(c)
   assert out["run_dir"] == run_dir and out["step"] == 2
   assert np.isfinite(out["miou"])
@@ -43,7 +43,7 @@ def test_training_on_the_proxy_renders_computes_it_and_reads_no_ground_truth(tmp
   opened = []
   real = cv2.imread
   monkeypatch.setattr(cv2, "imread", lambda p, *a: opened.append(str(p)) or real(p, *a))
-  out = train_lib.train_and_evaluate(c)
+  out = training.train_and_evaluate(c)
   assert np.isfinite(out["miou"]) and proxy_disparity.has_proxy(c.data.dataset_json)
   assert any(f"{os.sep}{proxy_disparity.FOLDER}{os.sep}" in p for p in opened)
   assert not [p for p in opened if f"{os.sep}disparity{os.sep}" in p]

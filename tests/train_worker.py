@@ -13,7 +13,7 @@ sys.path[:0] = [os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
 
 import numpy as np  # noqa: E402
 
-from sbevnet_jax import sharding, train_lib  # noqa: E402
+from sbevnet_jax import sharding, training  # noqa: E402
 
 
 def main(out_dir, workdir):
@@ -24,14 +24,14 @@ def main(out_dir, workdir):
   c.optim.num_epochs = 1
   c.optim.lr = 1e-3
   sources = (fakes.FakeSource(16), fakes.FakeSource(4, seed=1))
-  res = train_lib.train_and_evaluate(c, workdir, model=fakes.FakeSBEVNet(), sources=sources)
+  res = training.train_and_evaluate(c, workdir, model=fakes.FakeSBEVNet(), sources=sources)
   state = res["state"]
   flat = {jax.tree_util.keystr(k): np.asarray(jax.device_get(v)) for k, v in
           jax.tree_util.tree_flatten_with_path({"params": state.params,
                                                 "batch_stats": state.batch_stats})[0]}
   mesh = sharding.make_mesh()
-  init = train_lib.init_state(fakes.FakeSBEVNet(), c, sources[0][0], mesh,
-                              train_lib.make_optimizer(c))
+  init = training.init_state(fakes.FakeSBEVNet(), c, sources[0][0], mesh,
+                              training.make_optimizer(c))
   flat["__moved"] = np.float64(max(
       float(np.abs(np.asarray(jax.device_get(a)) - np.asarray(jax.device_get(b))).max())
       for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(init.params))))

@@ -84,7 +84,7 @@ def fake_worker(workdir: str, epochs: int = 6, delay: float = 0.02) -> None:
   sys.path.insert(0, os.path.join(ROOT, "tests"))
   import fakes
 
-  from sbevnet_jax import preemption, train_lib
+  from sbevnet_jax import preemption, training
 
   class SlowSource(fakes.FakeSource):
     def __getitem__(self, i):
@@ -97,7 +97,7 @@ def fake_worker(workdir: str, epochs: int = 6, delay: float = 0.02) -> None:
   c.train.checkpoint_every = 2
   c.train.keep_checkpoints = 3
   try:
-    train_lib.train_and_evaluate(c, workdir, model=fakes.FakeSBEVNet(),
+    training.train_and_evaluate(c, workdir, model=fakes.FakeSBEVNet(),
                                  sources=(SlowSource(16), fakes.FakeSource(4, seed=1)))
   finally:
     preemption.ignore_from_now()       # as train.py: a signal while it exits changes nothing

@@ -42,7 +42,7 @@ from sbevnet_jax import (
   models,
   probe,
   provenance,
-  train_lib,
+  training,
   validate,
 )
 from sbevnet_jax.config_lib import apply_overrides, with_seed
@@ -58,7 +58,7 @@ RESULTS_FILE = report.RESULTS_FILE
 def _final_step(run_path: str) -> int | None:
   try:
     return checkpoints.latest_step(run_path)
-  except Exception:  # noqa: BLE001 (a damaged directory: train_lib decides what to do with it)
+  except Exception:  # noqa: BLE001 (a damaged directory: training decides what to do with it)
     return None
 
 
@@ -138,7 +138,7 @@ def train_run(config, run_path: str, code: tuple[str, bool | None] | None = None
   part = os.path.join(run_path, PARTS_DIR,
                       f"part_{time.strftime('%Y%m%dT%H%M%S', time.gmtime(t0))}_{os.getpid()}.json")
   fileio.atomic_write_json(part, {"provenance": prov, "wall_s": None}, indent=1)
-  train_lib.train_and_evaluate(config, run_path)
+  training.train_and_evaluate(config, run_path)
   wall = time.time() - t0
   fileio.atomic_write_json(part, {"provenance": prov, "wall_s": wall}, indent=1)
   return wall
@@ -367,7 +367,7 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
         try:
           train_run(task.config, task.run_dir, code)
           evaluate_run(task.run_dir, task.config)
-        except (train_lib.TrainingCollapsed, train_lib.NonFiniteError) as e:
+        except (training.TrainingCollapsed, training.NonFiniteError) as e:
           entry.setdefault("seeds", {})[str(task.seed)] = {
               "failed": f"{type(e).__name__}: {e}", "config_hash": task.chash,
               "run_dir": task.run_dir}
