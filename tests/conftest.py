@@ -43,3 +43,11 @@ def _keep_log_levels():
   yield
   for lg, level in zip(loggers, levels):
     lg.setLevel(level)
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+  """An uninterrupted run of the fake model (`fakes.fake_train_config`), the reference the
+  fault and preemption tests compare interrupted runs with."""
+  import fakes
+  return fakes.train_fake(fakes.fake_train_config(), tmp_path_factory.mktemp("straight") / "run")

@@ -5,6 +5,8 @@ and batch_stats and trains in a few steps; FakeSource makes samples whose label 
 `ipm_rgb` (learnable) with a random visibility mask.
 """
 import functools
+import json
+import os
 
 import flax.linen as nn
 import jax
@@ -94,16 +96,45 @@ def fake_config(**train):
 # --- a tiny real model saved as run dirs, and a tiny synthetic test split (entry-point tests)
 
 
-def tiny_run_config():
-  """The real architecture at tiny widths, 64x32 images, a 16x16 BEV grid."""
+def tiny_config(variant: str = "full", *, n_hmap: int = 16, image_w: int = 64,
+                image_h: int = 32, max_disp: int = 16, n_classes: int = 25,
+                fixed_cam: bool = True):
+  """The real architecture at tiny widths (`config_lib.tiny_model`): 64x32 images with CARLA's
+  field of view (the camera scaled), max_disp 16, a 16x16 BEV grid, by default; the one tiny
+  config of the tests."""
   c = common.base_config()
   common.tiny_model(c)
-  c.name = "tiny"
   g = c.geometry
-  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = geometry.CARLA_CAMERA.f / 8, 32.0, 16.0
+  s = image_w / geometry.CARLA_IMAGE_SIZE[0]
+  g.image_w, g.image_h, g.max_disp, g.n_hmap = image_w, image_h, max_disp, n_hmap
+  g.f, g.cx, g.cy = geometry.CARLA_CAMERA.f * s, image_w / 2, image_h / 2
+  g.fixed_cam = fixed_cam
+  c.model.variant, c.model.n_classes = variant, n_classes
+  return c
+
+
+def tiny_model_config(variant: str = "full", **kw):
+  """`tiny_config` with a 20 x 20 BEV grid (not a multiple of 16) and 6 classes: the model
+  tests' config."""
+  return tiny_config(variant, **{"n_hmap": 20, "n_classes": 6, **kw})
+
+
+def tiny_run_config():
+  """`tiny_config` as a run: named "tiny", distance bins within its 38 m."""
+  c = tiny_config()
+  c.name = "tiny"
   c.eval.distance_bins_m = (10.0, 20.0, 30.0)
   return c
+
+
+def random_batch(config, b=2, seed=0):
+  """`models.dummy_batch` with random images and IPM picture."""
+  from sbevnet_jax import models
+  batch = models.dummy_batch(config, b)
+  rng = np.random.default_rng(seed)
+  for k in ("left", "right", "ipm_rgb"):
+    batch[k] = rng.standard_normal(batch[k].shape).astype(np.float32)
+  return batch
 
 
 def tiny_runs(root, c, seeds=(0,)):
@@ -161,3 +192,39 @@ def train_steps(model, config, variables, batch, steps: int, lr: float) -> list[
     state, metrics = step(state, batch)
     hist.append({k: float(v) for k, v in jax.device_get(metrics).items()})
   return hist
+
+
+# ----------------------------------------------------------------------------- training runs
+
+
+def fake_train_config(**train):
+  """`fake_config` (16 samples, batch 4: 4 steps per epoch, 2 epochs) keeping 3 checkpoints
+  (one every 2 steps): the fault, preemption and training tests' run."""
+  c = fake_config(**train)
+  c.train.keep_checkpoints = 3
+  return c
+
+
+def train_fake(config, workdir, *, model=None, source=None, test_source=None, n_train=16,
+               n_test=4, nan_index=None, **kw):
+  """`training.train_and_evaluate` of the fake model on fake sources (`n_train` training
+  samples, sample `nan_index` non-finite, unless `source` is given; `n_test` test samples
+  unless `test_source`)."""
+  sources = (source or FakeSource(n_train, nan_index=nan_index),
+             test_source or FakeSource(n_test, seed=1))
+  return training.train_and_evaluate(config, str(workdir), model=model or FakeSBEVNet(),
+                                                sources=sources, **kw)
+
+
+def assert_same_state(a, b):
+  """Two training states are bitwise equal: parameters, BatchNorm statistics, optimizer state
+  and step."""
+  for x, y in zip(jax.tree.leaves((a.params, a.batch_stats, a.opt_state, a.step)),
+                  jax.tree.leaves((b.params, b.batch_stats, b.opt_state, b.step)), strict=True):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def records(run_dir):
+  """The run's metrics.jsonl records."""
+  with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+    return [json.loads(line) for line in f]

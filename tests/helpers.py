@@ -1,6 +1,7 @@
 """Helpers shared by the tests: the repository root, the environment of a test subprocess,
-and breaking files on purpose."""
+running a tool's main in-process, a free port, and breaking files on purpose."""
 import os
+import socket
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -25,3 +26,21 @@ def truncate_files(folder: str) -> None:
       p = os.path.join(dirpath, n)
       with open(p, "r+b") as f:
         f.truncate(os.path.getsize(p) // 2)
+
+
+def run_tool(module, *args, guard: bool = True):
+  """A tool's `main` in-process with its own flags parsed (reset after). `guard`: as `cli.run`,
+  a refused input is exit status 2; without, its exception propagates."""
+  from sbevnet_jax import cli
+  rest = cli.parse_flags(module.FLAGS, [module.__name__, *args], module.__doc__)
+  try:
+    return (cli.guard(module.main) if guard else module.main)(rest)
+  finally:
+    module.FLAGS.unparse_flags()
+
+
+def free_port() -> int:
+  """A TCP port on 127.0.0.1 that nothing listens on now."""
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]

@@ -8,6 +8,7 @@ pipeline, stage_times, profile_ops, bf16_forms) run in-process on tiny sizes. Th
 nothing but execute the code paths the full-size runs use.
 """
 import datetime
+import functools
 import importlib.util
 import json
 import os
@@ -335,15 +336,7 @@ def test_benchmarks_doc_cites_only_files_in_the_repository_and_every_record():
 # ----------------------------------------------------------------------------- in-process tools
 
 
-def run_tool(module, *args):
-  """A bench script's main, in-process, with its own flags parsed (and reset after)."""
-  rest = cli.parse_flags(module.FLAGS, [module.__name__, *args], module.__doc__)
-  try:
-    return module.main(rest)
-  finally:
-    module.FLAGS.unparse_flags()
-
-
+run_tool = functools.partial(helpers.run_tool, guard=False)
 @pytest.fixture(scope="module")
 def smoke_config():
   return config_lib.load_config(os.path.join(ROOT, "configs", "carla.py") + ":smoke")

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import fakes
+import helpers
 import numpy as np
 import pytest
 from absl import flags
@@ -29,18 +30,7 @@ def bench_module(name):
   return mod
 
 
-def run_tool(module, *args):
-  """A tool's main in-process with its own flags parsed (reset after); its exit status."""
-  rest = cli.parse_flags(module.FLAGS, ["tool", *args], module.__doc__)
-  try:
-    return cli.guard(module.main)(rest)          # as cli.run: a refused input is exit 2
-  finally:
-    module.FLAGS.unparse_flags()
-
-
-# ----------------------------------------------------------------------------- argv
-
-
+run_tool = helpers.run_tool
 def _flags():
   fv = flags.FlagValues()
   flags.DEFINE_list("ensemble", [], "run dirs", flag_values=fv)

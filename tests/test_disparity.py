@@ -5,8 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sbevnet_jax import config_lib as common
-from sbevnet_jax import geometry, losses, models
+from sbevnet_jax import losses, models
 from sbevnet_jax.models import disparity
 
 
@@ -51,12 +50,7 @@ def test_upsampling_is_bilinear_over_the_image():
 
 
 def tiny_config(weight=1.0, variant="full"):
-  c = common.base_config()
-  common.tiny_model(c)
-  g = c.geometry
-  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = geometry.CARLA_CAMERA.f / 8, 32.0, 16.0
-  c.model.variant, c.model.n_classes = variant, 11
+  c = fakes.tiny_config(variant, n_classes=11)
   c.loss.disparity_weight = weight
   return c
 

@@ -16,41 +16,18 @@ import os
 
 import fakes
 import helpers
-import jax
-import numpy as np
 import pytest
 from helpers import ROOT
 
-from sbevnet_jax import checkpoints, errors, training
+from sbevnet_jax import checkpoints, errors
 from sbevnet_jax.data import authors_format
 
-
-def _config():
-  c = fakes.fake_config()          # 16 samples, batch 4: 4 steps per epoch, 2 epochs
-  c.train.keep_checkpoints = 3     # checkpoints every 2 steps
-  return c
-
-
-def _run(workdir, source=None, **kw):
-  sources = (source or fakes.FakeSource(16), fakes.FakeSource(4, seed=1))
-  return training.train_and_evaluate(_config(), str(workdir), model=fakes.FakeSBEVNet(),
-                                      sources=sources, **kw)
-
-
-def _assert_same_state(a, b):
-  for x, y in zip(jax.tree.leaves((a.params, a.batch_stats, a.opt_state)),
-                  jax.tree.leaves((b.params, b.batch_stats, b.opt_state)), strict=True):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+_c = fakes.fake_train_config   # each call a fresh config
 
 
 def _logged_steps(run_dir):
   with open(os.path.join(run_dir, "metrics.jsonl")) as f:
     return [json.loads(l)["step"] for l in f if "train/loss" in l]
-
-
-@pytest.fixture(scope="module")
-def straight(tmp_path_factory):
-  return _run(tmp_path_factory.mktemp("straight") / "run")
 
 
 @pytest.mark.slow
@@ -73,30 +50,30 @@ def test_sigkill_at_random_moments_and_inside_a_save_ends_bitwise_equal(tmp_path
 
 @pytest.mark.slow
 def test_truncated_newest_checkpoint_falls_back_to_the_previous_step(straight, tmp_path, caplog):
-  part = _run(tmp_path / "run", stop_after_steps=6)
+  part = fakes.train_fake(_c(), tmp_path / "run", stop_after_steps=6)
   run_dir = part["run_dir"]
   assert checkpoints.latest_step(run_dir) == 6
   helpers.truncate_files(checkpoints.step_dir(run_dir, 6))
   caplog.clear()
   with caplog.at_level("WARNING"):
-    resumed = _run(tmp_path / "run")
+    resumed = fakes.train_fake(_c(), tmp_path / "run")
   assert resumed["how"] == "resumed from step 4"
   (w,) = [r.getMessage() for r in caplog.records if "cannot be read" in r.getMessage()]
   assert not [r for r in caplog.records if "orbax" in r.pathname]   # its noise is dropped
   assert checkpoints.step_dir(run_dir, 6) in w and "falling back to step 4" in w
   assert os.path.isdir(os.path.join(run_dir, "corrupt_checkpoints", "6"))
-  _assert_same_state(resumed["state"], straight["state"])
+  fakes.assert_same_state(resumed["state"], straight["state"])
   assert _logged_steps(run_dir) == list(range(1, 9))     # the records of 5, 6 replaced once
 
 
 @pytest.mark.slow
 def test_no_readable_checkpoint_is_an_error_never_a_fresh_start(tmp_path):
-  run_dir = _run(tmp_path / "run", stop_after_steps=2)["run_dir"]
+  run_dir = fakes.train_fake(_c(), tmp_path / "run", stop_after_steps=2)["run_dir"]
   helpers.truncate_files(checkpoints.step_dir(run_dir, 2))
   with pytest.raises(errors.CheckpointError, match=r"no checkpoint of .* can be read"):
-    _run(tmp_path / "run")
+    fakes.train_fake(_c(), tmp_path / "run")
   with pytest.raises(errors.CheckpointError, match="corrupt_checkpoints.*remove"):
-    _run(tmp_path / "run")                       # the bad step was moved aside: still refused
+    fakes.train_fake(_c(), tmp_path / "run")       # the bad step was moved aside: still refused
   assert checkpoints.latest_step(run_dir) is None
 
 
@@ -108,16 +85,16 @@ def test_disk_full_during_a_save_keeps_the_previous_checkpoint(straight, tmp_pat
 
   monkeypatch.setattr(checkpoints, "save_hook", full)
   with pytest.raises(errors.CheckpointSaveError) as e:
-    _run(tmp_path / "run")
+    fakes.train_fake(_c(), tmp_path / "run")
   msg = str(e.value)
   assert "saving step 4" in msg and "No space left on device" in msg
   assert "the previous checkpoint, step 2, is intact" in msg and "free some disk space" in msg
   run_dir = str(tmp_path / "run")
   assert checkpoints.latest_step(run_dir) == 2
   monkeypatch.setattr(checkpoints, "save_hook", None)        # space freed: the same command
-  resumed = _run(tmp_path / "run")
+  resumed = fakes.train_fake(_c(), tmp_path / "run")
   assert resumed["how"] == "resumed from step 2"
-  _assert_same_state(resumed["state"], straight["state"])
+  fakes.assert_same_state(resumed["state"], straight["state"])
 
 
 class _GoesBad(fakes.FakeSource):
@@ -140,7 +117,7 @@ def test_bad_file_mid_epoch_stops_naming_it_and_keeps_the_last_checkpoint(straig
   marker = tmp_path / "bad"
   marker.write_text("x")
   with pytest.raises(authors_format.DatasetError) as e:
-    _run(tmp_path / "run", source=_GoesBad(str(marker)))
+    fakes.train_fake(_c(), tmp_path / "run", source=_GoesBad(str(marker)))
   err = e.value
   assert isinstance(err, errors.UserInputError)          # the CLI prints it, exit 2
   assert (err.split, err.index, err.key, err.path) == ("train", 13, "rgb_left",
@@ -155,9 +132,9 @@ def test_bad_file_mid_epoch_stops_naming_it_and_keeps_the_last_checkpoint(straig
   assert latest == (stopped - 1) // 2 * 2 and f"the latest checkpoint is step {latest}" in msg
   assert stopped == 4 and latest == 2
   marker.unlink()                                        # the file fixed: the same command
-  resumed = _run(tmp_path / "run", source=_GoesBad(str(marker)))
+  resumed = fakes.train_fake(_c(), tmp_path / "run", source=_GoesBad(str(marker)))
   assert resumed["how"] == f"resumed from step {latest}"
-  _assert_same_state(resumed["state"], straight["state"])
+  fakes.assert_same_state(resumed["state"], straight["state"])
 
 
 class _FailingManager:

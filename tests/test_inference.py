@@ -1,11 +1,17 @@
 """make_predict_fn: one compile, the model's output, clear errors, no IPM for cmd."""
+import fakes
 import jax
 import numpy as np
 import pytest
-from test_models import random_batch, tiny_config
 
 import sbevnet_jax
 from sbevnet_jax import models
+
+random_batch = fakes.random_batch
+
+
+tiny_config = fakes.tiny_model_config
+
 
 
 @pytest.mark.slow

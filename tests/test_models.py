@@ -1,35 +1,19 @@
 """Model blocks and variants on a tiny configuration (same architecture, fewer channels)."""
+import fakes
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import linen as nn
 
-from sbevnet_jax import config_lib as common
 from sbevnet_jax import geometry, models
 from sbevnet_jax.models import bev, cost_volume, layers
 from sbevnet_jax.models import sbevnet as sbevnet_module
 
-
-def tiny_config(variant="full", n=20, w=64, h=32, max_disp=16, fixed_cam=True):
-  c = common.base_config()
-  common.tiny_model(c)
-  g = c.geometry
-  s = w / 512
-  g.image_w, g.image_h, g.max_disp, g.n_hmap = w, h, max_disp, n
-  g.f, g.cx, g.cy = geometry.CARLA_CAMERA.f * s, w / 2, h / 2
-  g.fixed_cam = fixed_cam
-  c.model.variant = variant
-  c.model.n_classes = 6
-  return c
+tiny_config = fakes.tiny_model_config
 
 
-def random_batch(config, b=2, seed=0):
-  batch = models.dummy_batch(config, b)
-  rng = np.random.default_rng(seed)
-  for k in ("left", "right", "ipm_rgb"):
-    batch[k] = rng.standard_normal(batch[k].shape).astype(np.float32)
-  return batch
+random_batch = fakes.random_batch
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +27,7 @@ def full_model():
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", sbevnet_module.SBEVNET_VARIANTS)
 def test_every_variant_outputs_normalised_bev_log_probs(variant):
-  c = tiny_config(variant, n=20)                       # 20: not divisible by 16
+  c = tiny_config(variant, n_hmap=20)                       # 20: not divisible by 16
   m = models.build_model(c)
   v = models.init_variables(m, jax.random.key(1), c)
   lp, aux = jax.jit(lambda v, b: m.apply(v, b, train=False))(v, random_batch(c))
@@ -67,7 +51,7 @@ def _assert_inference_outputs(variant, lp, aux):
 def test_every_variant_has_the_output_shapes_and_aux_of_its_branches(variant):
   """The forward traced, not compiled (jax.eval_shape): shapes, the branches each variant
   runs and the head's input width, for the fast tier."""
-  c = tiny_config(variant, n=20)
+  c = tiny_config(variant, n_hmap=20)
   m = models.build_model(c)
   v = models.variable_shapes(m)
   lp, aux = jax.eval_shape(lambda v, b: m.apply(v, b, train=False), v, random_batch(c))

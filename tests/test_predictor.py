@@ -7,22 +7,15 @@ import dataclasses
 import math
 import os
 
+import fakes
 import numpy as np
 import pytest
 
-from sbevnet_jax import config_lib, geometry
+from sbevnet_jax import geometry
 from sbevnet_jax.data import authors_format, synthetic
 from sbevnet_jax.predict import cameras, predictor, runner
 
-
-def tiny_config(variant="full"):
-  c = config_lib.base_config()
-  config_lib.tiny_model(c)
-  c.model.variant = variant
-  g = c.geometry
-  g.image_w, g.image_h, g.max_disp, g.n_hmap = 64, 32, 16, 16
-  g.f, g.cx, g.cy = geometry.CARLA_CAMERA.f / 8, 32.0, 16.0
-  return c
+tiny_config = fakes.tiny_config
 
 
 # ----------------------------------------------------------------------------- resizing

@@ -19,7 +19,7 @@ import sys
 import time
 
 import fakes
-import jax
+import helpers
 import numpy as np
 import pytest
 from helpers import ROOT
@@ -266,34 +266,6 @@ def test_after_the_run_a_signal_is_ignored_and_the_process_goes_on():
 # ----------------------------------------------------------------------------- slow: training
 
 
-def _config(**train):
-  c = fakes.fake_config(**train)     # 16 samples, batch 4: 4 steps per epoch, 2 epochs
-  c.train.keep_checkpoints = 3
-  return c
-
-
-def _run(config, workdir, source=None, test_source=None, **kw):
-  sources = (source or fakes.FakeSource(16), test_source or fakes.FakeSource(4, seed=1))
-  return training.train_and_evaluate(config, str(workdir), model=fakes.FakeSBEVNet(),
-                                      sources=sources, **kw)
-
-
-def _assert_same_state(a, b):
-  for x, y in zip(jax.tree.leaves((a.params, a.batch_stats, a.opt_state, a.step)),
-                  jax.tree.leaves((b.params, b.batch_stats, b.opt_state, b.step)), strict=True):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-
-
-def _records(run_dir):
-  with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-    return [json.loads(l) for l in f]
-
-
-@pytest.fixture(scope="module")
-def straight(tmp_path_factory):
-  return _run(_config(), tmp_path_factory.mktemp("straight") / "run")
-
-
 class _Signalling(fakes.FakeSource):
   """Sends SIGTERM to this process the first time sample `index` is read after `armed`
   reads of it (the start-up reads sample 0 before the loop's handlers exist)."""
@@ -313,7 +285,7 @@ class _Signalling(fakes.FakeSource):
 @pytest.mark.slow
 def test_sigterm_at_a_random_step_saves_it_and_the_resume_is_bitwise_equal(
     straight, tmp_path, monkeypatch, caplog):
-  c = _config()
+  c = fakes.fake_train_config()
   c.train.checkpoint_every = 100          # no periodic save: the stop's save is the only one
   rng = random.Random(20240611)
   k = rng.randrange(3, 8)                 # a step of either epoch, read inside the loop
@@ -326,7 +298,7 @@ def test_sigterm_at_a_random_step_saves_it_and_the_resume_is_bitwise_equal(
   monkeypatch.setattr(checkpoints, "save_hook",            # a second SIGTERM inside the save
                       lambda step: second.append(step) or os.kill(os.getpid(), signal.SIGTERM))
   with caplog.at_level("WARNING"), pytest.raises(preemption.Preempted) as e:
-    _run(c, tmp_path / "run", source=_Signalling(16, index, armed=armed))
+    fakes.train_fake(c, tmp_path / "run", source=_Signalling(16, index, armed=armed))
   stopped = e.value.step                  # the signal comes while batch k is read ahead
   assert e.value.code == 143 and k - 2 <= stopped <= k + 1 and second == [stopped]
   run_dir = str(tmp_path / "run")
@@ -340,49 +312,50 @@ def test_sigterm_at_a_random_step_saves_it_and_the_resume_is_bitwise_equal(
   assert "exit status 143" in line and f"resume from step {stopped}" in line
   assert not os.path.exists(os.path.join(run_dir, run_lock.LOCK_FILE))
   monkeypatch.setattr(checkpoints, "save_hook", None)
-  resumed = _run(c, tmp_path / "run")                       # the same command again
+  resumed = fakes.train_fake(c, tmp_path / "run")                       # the same command again
   assert resumed["how"] == f"resumed from step {stopped}"
-  _assert_same_state(resumed["state"], straight["state"])
-  train = [r for r in _records(run_dir) if "train/loss" in r]
+  fakes.assert_same_state(resumed["state"], straight["state"])
+  train = [r for r in fakes.records(run_dir) if "train/loss" in r]
   assert [r["step"] for r in train] == list(range(1, 9))
-  ref = {r["step"]: r["train/loss"] for r in _records(straight["run_dir"]) if "train/loss" in r}
+  ref = {r["step"]: r["train/loss"] for r in fakes.records(straight["run_dir"])
+         if "train/loss" in r}
   assert {r["step"]: r["train/loss"] for r in train} == ref
 
 
 @pytest.mark.slow
 def test_sigterm_during_an_evaluation_saves_and_the_resume_runs_it_first(straight, tmp_path):
-  c = _config()
+  c = fakes.fake_train_config()
   with pytest.raises(preemption.Preempted) as e:      # the test split is read by evaluations
-    _run(c, tmp_path / "run", test_source=_Signalling(4, index=1, seed=1))
+    fakes.train_fake(c, tmp_path / "run", test_source=_Signalling(4, index=1, seed=1))
   assert e.value.step == 4                                 # the end of epoch 1
   run_dir = str(tmp_path / "run")
   assert json.load(open(os.path.join(run_dir, training.PENDING_FILE))) == {"step": 4}
-  assert not [r for r in _records(run_dir) if "eval/miou" in r]    # the evaluation was cut
-  resumed = _run(c, tmp_path / "run")
+  assert not [r for r in fakes.records(run_dir) if "eval/miou" in r]    # the evaluation was cut
+  resumed = fakes.train_fake(c, tmp_path / "run")
   assert resumed["how"] == "resumed from step 4"
   assert not os.path.exists(os.path.join(run_dir, training.PENDING_FILE))
-  _assert_same_state(resumed["state"], straight["state"])
-  evals = [r["step"] for r in _records(run_dir) if "eval/miou" in r]
+  fakes.assert_same_state(resumed["state"], straight["state"])
+  evals = [r["step"] for r in fakes.records(run_dir) if "eval/miou" in r]
   assert evals == [4, 8]
   assert resumed["miou"] == straight["miou"]
 
 
 @pytest.mark.slow
 def test_more_epochs_extend_a_finished_run_bitwise(straight, tmp_path, caplog):
-  c = _config()
+  c = fakes.fake_train_config()
   c.optim.num_epochs = 1
-  short = _run(c, tmp_path / "run")
+  short = fakes.train_fake(c, tmp_path / "run")
   assert short["step"] == 4
   c.optim.num_epochs = 2
   with caplog.at_level("INFO"):
-    longer = _run(c, tmp_path / "run")
+    longer = fakes.train_fake(c, tmp_path / "run")
   assert longer["how"] == "resumed from step 4" and longer["step"] == 8
   assert any("the schedule is extended: optim.num_epochs 1 -> 2; resuming from step 4"
              in r.getMessage() for r in caplog.records)
-  _assert_same_state(longer["state"], straight["state"])
+  fakes.assert_same_state(longer["state"], straight["state"])
   c.seed, c.optim.lr = 1, 0.5                       # the finished run, another seed and lr
   with pytest.raises(config_diff.ConfigChangedError, match="optim.lr 0.01 -> 0.5, seed 0 -> 1"):
-    _run(c, tmp_path / "run")
+    fakes.train_fake(c, tmp_path / "run")
 
 
 @pytest.mark.slow
@@ -395,7 +368,8 @@ def test_a_signal_while_the_finished_run_closes_changes_nothing(straight, tmp_pa
   monkeypatch.setattr(training.MetricWriter, "close", close_after_a_signal)
   before = signal.getsignal(signal.SIGTERM)
   with caplog.at_level("WARNING"):
-    done = _run(_config(), tmp_path / "run")   # returns: the signal found the run's handlers
+    # returns: the signal found the run's handlers
+    done = fakes.train_fake(fakes.fake_train_config(), tmp_path / "run")
   assert done["step"] == 8 and done["miou"] == straight["miou"]
   assert any("SIGTERM arrived after the last step of this run (step 8, saved)" in r.getMessage()
              for r in caplog.records)
@@ -424,12 +398,6 @@ def test_sigterm_to_a_training_process_exits_143_with_its_step_saved(tmp_path):
   assert rep["final_step"] == 12 and "bitwise equal to the uninterrupted run" in lines[-1]
 
 
-def _free_port():
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    return s.getsockname()[1]
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("service", [True, False], ids=["jax_preemption_service", "all_gather"])
 def test_two_processes_stop_at_the_same_step_when_one_gets_a_signal(tmp_path, service):
@@ -447,7 +415,7 @@ def test_two_processes_stop_at_the_same_step_when_one_gets_a_signal(tmp_path, se
     return subprocess.Popen(kill_test.fake_command(epochs=6, delay=0.05)(run_dir), cwd=ROOT,
                             env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
 
-  logs, port = [str(tmp_path / f"p{i}.log") for i in range(2)], _free_port()
+  logs, port = [str(tmp_path / f"p{i}.log") for i in range(2)], helpers.free_port()
   procs = [launch(i, logs[i], port) for i in range(2)]
   deadline = time.time() + 240
   while max(kill_test.step_losses(run_dir), default=0) < 3 and time.time() < deadline:
@@ -467,7 +435,7 @@ def test_two_processes_stop_at_the_same_step_when_one_gets_a_signal(tmp_path, se
     return
   # JAX's C++ handler took it and the service told the other host; the same command resumes
   assert "SIGTERM caught" in out[1] and "Reached preemption sync point" in out[0]
-  logs, port = [str(tmp_path / f"p{i}_again.log") for i in range(2)], _free_port()
+  logs, port = [str(tmp_path / f"p{i}_again.log") for i in range(2)], helpers.free_port()
   procs = [launch(i, logs[i], port) for i in range(2)]   # the same command on both hosts
   assert [p.wait(timeout=240) for p in procs] == [0, 0], open(logs[0]).read()[-3000:]
   assert f"resumed from step {saved[0]}" in open(logs[0]).read()

@@ -13,7 +13,7 @@ import fakes
 import jax
 import numpy as np
 import pytest
-import test_shipped_model as shipped_checks
+import shipped as shipped_checks
 from helpers import ROOT
 
 import predict

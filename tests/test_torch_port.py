@@ -1,11 +1,14 @@
 """The reference state_dict <-> Flax variables mapping, and the convert_torch CLI."""
+import fakes
 import jax
 import numpy as np
 import pytest
-from test_models import tiny_config
 
 from sbevnet_jax import checkpoints, convert_torch, models
 from sbevnet_jax.models import torch_port
+
+tiny_config = fakes.tiny_model_config
+
 
 
 @pytest.fixture(scope="module")

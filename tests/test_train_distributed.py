@@ -4,7 +4,6 @@ loopback) end with the same parameters as 1 device on the same global batches.
 Each configuration runs in fresh subprocesses (the device count is fixed when jax starts).
 """
 import os
-import socket
 import subprocess
 import sys
 
@@ -27,12 +26,6 @@ def _wait(procs, timeout=240):
     assert p.returncode == 0, out[-3000:]
 
 
-def _free_port():
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    return s.getsockname()[1]
-
-
 def _load(path):
   with np.load(path) as z:
     return {k: z[k] for k in z.files}
@@ -52,7 +45,7 @@ def test_two_devices_and_two_processes_match_one_device(tmp_path):
   double = _launch(tmp_path / "double", tmp_path / "w_double",
                    helpers.child_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
   _wait([single, double])
-  port = _free_port()
+  port = helpers.free_port()
   procs = [_launch(tmp_path / "procs", tmp_path / "w_procs",
                    helpers.child_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
                                      JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i)))

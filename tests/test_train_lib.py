@@ -12,18 +12,6 @@ from sbevnet_jax import checkpoints, metrics, sharding, training
 from sbevnet_jax.data import pipeline
 
 
-def _run(config, workdir, model=None, n_train=16, n_test=4, nan_index=None, **kw):
-  sources = (fakes.FakeSource(16 if n_train is None else n_train, nan_index=nan_index),
-             fakes.FakeSource(n_test, seed=1))
-  return training.train_and_evaluate(config, str(workdir), model=model or fakes.FakeSBEVNet(),
-                                      sources=sources, **kw)
-
-
-def _records(run_dir):
-  with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-    return [json.loads(l) for l in f]
-
-
 def _assert_trees_equal(a, b):
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -117,13 +105,13 @@ def test_nonfinite_step_keeps_the_previous_state():
 def test_loop_lowers_loss_and_writes_everything(tmp_path):
   c = fakes.fake_config()
   c.optim.num_epochs = 4
-  out = _run(c, tmp_path / "run")
+  out = fakes.train_fake(c, tmp_path / "run")
   run_dir = out["run_dir"]
-  train = [r for r in _records(run_dir) if "train/loss" in r]
+  train = [r for r in fakes.records(run_dir) if "train/loss" in r]
   assert len(train) == 16
   first, last = train[0]["train/loss"], np.mean([r["train/loss"] for r in train[-3:]])
   assert last < 0.8 * first
-  evals = [r for r in _records(run_dir) if "eval/miou" in r]
+  evals = [r for r in fakes.records(run_dir) if "eval/miou" in r]
   assert len(evals) == 4 and evals[-1]["eval/miou"] > evals[0]["eval/miou"]
   assert {"train/grad_norm", "train/lr", "train/steps_per_second"} <= set(train[-1])
   assert out["miou"] == evals[-1]["eval/miou"]
@@ -139,18 +127,18 @@ def test_loop_lowers_loss_and_writes_everything(tmp_path):
 def test_resume_after_interruption_ends_bitwise_equal(tmp_path):
   c = fakes.fake_config()  # 4 steps per epoch, 2 epochs, checkpoints every 2 steps
   c.data.num_workers = 1   # the grain state restored through a worker process (mp_prefetch)
-  straight = _run(c, tmp_path / "a")
-  part = _run(c, tmp_path / "b", stop_after_steps=3)
+  straight = fakes.train_fake(c, tmp_path / "a")
+  part = fakes.train_fake(c, tmp_path / "b", stop_after_steps=3)
   assert part["step"] == 3
   # Simulate a kill after step 3 but before its save: only the step-2 checkpoint survives.
   shutil.rmtree(os.path.join(checkpoints.checkpoint_dir(part["run_dir"]), "3"))
-  resumed = _run(c, tmp_path / "b")
+  resumed = fakes.train_fake(c, tmp_path / "b")
   assert resumed["how"] == "resumed from step 2"
   # Same batches, same order of float operations on the same CPU: bitwise equal.
   _assert_trees_equal(resumed["state"].params, straight["state"].params)
   _assert_trees_equal(resumed["state"].opt_state, straight["state"].opt_state)
   _assert_trees_equal(resumed["state"].batch_stats, straight["state"].batch_stats)
-  steps = [r["step"] for r in _records(resumed["run_dir"]) if "train/loss" in r]
+  steps = [r["step"] for r in fakes.records(resumed["run_dir"]) if "train/loss" in r]
   assert steps == list(range(1, 9))  # records past the resumed step were dropped, none doubled
 
 
@@ -160,7 +148,7 @@ def test_nonfinite_loss_stops_with_step_and_keeps_last_checkpoint(tmp_path):
   order = _local_indices(fakes.FakeSource(16), 8, global_batch=4, seed=0)
   bad_step = next(s for s in range(8) if 9 in order[s] and s >= 2)
   with pytest.raises(training.NonFiniteError, match=f"at step {bad_step}") as err:
-    _run(c, tmp_path / "run", nan_index=9)
+    fakes.train_fake(c, tmp_path / "run", nan_index=9)
   good = (bad_step // 2) * 2
   assert f"last good checkpoint: step {good}" in str(err.value)
   assert checkpoints.latest_step(str(tmp_path / "run")) == good
@@ -171,12 +159,12 @@ def test_collapse_is_reported_and_restarts_with_next_seed(tmp_path):
   c = fakes.fake_config(check_degenerate=True)
   c.optim.num_epochs = 1
   with pytest.raises(training.TrainingCollapsed, match="class 0 takes 100.0%"):
-    _run(c, tmp_path / "run", model=fakes.FakeSBEVNet(collapse=True))
+    fakes.train_fake(c, tmp_path / "run", model=fakes.FakeSBEVNet(collapse=True))
   assert json.load(open(tmp_path / "run" / "COLLAPSED.json"))["seed"] == 0
   c.train.restart_on_collapse = True
   c.train.max_collapse_restarts = 2
   with pytest.raises(training.TrainingCollapsed):
-    _run(c, tmp_path / "run", model=fakes.FakeSBEVNet(collapse=True))
+    fakes.train_fake(c, tmp_path / "run", model=fakes.FakeSBEVNet(collapse=True))
   # seed 0 was known to have collapsed; seeds 1 and 2 were tried from scratch.
   assert (tmp_path / "run_seed1" / "COLLAPSED.json").exists()
   assert json.load(open(tmp_path / "run_seed2" / "COLLAPSED.json"))["seed"] == 2
@@ -196,7 +184,7 @@ def test_restart_on_collapse_continues_with_a_healthy_seed(tmp_path, monkeypatch
     return real(config, run_dir, **kw)
 
   monkeypatch.setattr(training.control, "train_once", flaky)
-  out = _run(c, tmp_path / "run")
+  out = fakes.train_fake(c, tmp_path / "run")
   assert calls == [0, 1] and out["run_dir"] == str(tmp_path / "run_seed1")
   assert checkpoints.load_config(out["run_dir"]).seed == 1
 
@@ -205,18 +193,18 @@ def test_restart_on_collapse_continues_with_a_healthy_seed(tmp_path, monkeypatch
 def test_init_from_another_run(tmp_path):
   c = fakes.fake_config()
   c.optim.num_epochs = 1
-  src = _run(c, tmp_path / "src")
+  src = fakes.train_fake(c, tmp_path / "src")
   c2 = fakes.fake_config()
   c2.seed = 5
   c2.init_from = src["run_dir"]
-  out = _run(c2, tmp_path / "dst", stop_after_steps=0)
+  out = fakes.train_fake(c2, tmp_path / "dst", stop_after_steps=0)
   assert out["how"].startswith("initialised from") and out["step"] == 0
   _assert_trees_equal(out["state"].params, src["state"].params)
   _assert_trees_equal(out["state"].batch_stats, src["state"].batch_stats)
   c3 = fakes.fake_config()
   c3.init_from = src["run_dir"]
   with pytest.raises(ValueError, match="do not fit this model"):
-    _run(c3, tmp_path / "bad", model=fakes.FakeSBEVNet(width=6), stop_after_steps=0)
+    fakes.train_fake(c3, tmp_path / "bad", model=fakes.FakeSBEVNet(width=6), stop_after_steps=0)
 
 
 @pytest.mark.slow
@@ -224,8 +212,8 @@ def test_cmd_variant_logs_its_parts(tmp_path):
   c = fakes.fake_config()
   c.model.variant, c.model.cmd_k = "cmd", 2
   c.optim.num_epochs = 1
-  out = _run(c, tmp_path / "run", model=fakes.FakeSBEVNet(variant="cmd"))
-  last = [r for r in _records(out["run_dir"]) if "train/loss" in r][-1]
+  out = fakes.train_fake(c, tmp_path / "run", model=fakes.FakeSBEVNet(variant="cmd"))
+  last = [r for r in fakes.records(out["run_dir"]) if "train/loss" in r][-1]
   np.testing.assert_allclose(last["train/loss"], last["train/ce"] + last["train/ce_ipm"]
                              + last["train/cmd_l1"], rtol=1e-5)
 
@@ -235,7 +223,7 @@ def test_train_fraction_trains_on_a_subset(tmp_path):
   c = fakes.fake_config()
   c.train_fraction = 0.5
   c.optim.num_epochs = 1
-  out = _run(c, tmp_path / "run")
+  out = fakes.train_fake(c, tmp_path / "run")
   assert out["step"] == 2  # 8 of 16 samples, batch 4
 
 
