@@ -45,7 +45,7 @@ flags.DEFINE_boolean("dry_run", False, "list what is done and what remains, with
                      "estimate, and exit", **_F)
 flags.DEFINE_integer("max_runs", None, "stop after this many new training runs (default: no "
                      "limit)", **_F)
-flags.DEFINE_integer("probe_steps", 600, "training steps of each disparity probe (the committed "
+flags.DEFINE_integer("steps", 600, "training steps of each disparity probe (the committed "
                      "probe rows used 600)", **_F)
 REPORT_ORDER = ("ablation", "self_supervised", "probe", "parallax", "data_amount", "geometry")
 RESULTS_PAGE = "docs/results.md"
@@ -65,7 +65,7 @@ def main(argv):
   if FLAGS.dry_run:
     print(studies.describe(plan, studies.load_results(plan.out_dir)))
     return
-  studies.execute(plan, max_runs=FLAGS.max_runs, probe_steps=FLAGS.probe_steps)
+  studies.execute(plan, max_runs=FLAGS.max_runs, probe_steps=FLAGS.steps)
   with open(f"{plan.out_dir}/table.md") as f:
     print(f.read())
   print(studies.describe(plan, studies.load_results(plan.out_dir)))

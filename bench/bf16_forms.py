@@ -1,7 +1,7 @@
 """Which formulation of the model's 3x3 convolutions runs fastest in bf16 on this CPU.
 
   python bench/bf16_forms.py [--flag_sets=project,default,onednn] [--shapes=carla] [--runs 5] \
-      [--json out/bf16_forms.json]
+      [--out out/bf16_forms.json]
 
 XLA's CPU backend reaches a CPU's bf16 matrix units (AMX) only for some formulations: a large
 bf16 x bf16 -> float32 `dot` does, its bf16 convolutions may not. This is the measurement to
@@ -69,7 +69,7 @@ _RUNS = flags.DEFINE_integer("runs", 5, "timed calls per form (after one untimed
                              flag_values=FLAGS)
 _MATMUL = flags.DEFINE_integer("matmul", 4096, "size of the yardstick matmul (0 = none)",
                                flag_values=FLAGS)
-_JSON = flags.DEFINE_string("json", os.path.join("out", "bf16_forms.json"),
+_JSON = flags.DEFINE_string("out", os.path.join("out", "bf16_forms.json"),
                             "write the results here ('' = do not write)", flag_values=FLAGS)
 _CHILD = flags.DEFINE_string("child", None, "(internal) measure in this process, write JSON here",
                              flag_values=FLAGS)

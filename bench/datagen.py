@@ -1,12 +1,12 @@
 """Times the rendering of the synthetic dataset (default: the embedded default, 600 + 100).
 
 usage:
-  python bench/datagen.py [--out DIR] [--num_train 600 --num_test 100 --size 192x112
-                           --n_hmap 48 --workers N] [--json OUT.json]
+  python bench/datagen.py [--dataset_dir DIR] [--num_train 600 --num_test 100 --size 192x112
+                           --n_hmap 48 --workers N] [--out OUT.json]
 
 Prints one JSON line (wall seconds, samples per second, CPU seconds of the process and its
 workers, the wall time that CPU work takes on an otherwise idle machine, sizes, workers, load
-average, and the commit, CPU and date of `bench/common.py`'s provenance); --json also writes
+average, and the commit, CPU and date of `bench/common.py`'s provenance); --out also writes
 it to a file. On a shared machine the wall time includes other jobs' load; the CPU seconds do
 not. Results: docs/data.md.
 """
@@ -29,13 +29,14 @@ from sbevnet_jax.data.synthetic import writer  # noqa: E402
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
-flags.DEFINE_string("out", None, "output folder (default: a temporary one, removed)", **_F)
+flags.DEFINE_string("dataset_dir", None, "where the dataset is rendered (default: a temporary "
+                    "folder, removed)", **_F)
 flags.DEFINE_integer("num_train", 600, "training samples", **_F)
 flags.DEFINE_integer("num_test", 100, "test samples", **_F)
 flags.DEFINE_string("size", "192x112", "image WxH", **_F)
 flags.DEFINE_integer("n_hmap", 48, "BEV cells per side", **_F)
 flags.DEFINE_integer("workers", None, "render processes (default: all cores)", **_F)
-flags.DEFINE_string("json", None, "also write the record here (default: not written)", **_F)
+flags.DEFINE_string("out", None, "also write the record here (default: not written)", **_F)
 
 
 def render(out: str, num_train: int, num_test: int, size: str, n_hmap: int,
@@ -65,11 +66,11 @@ def main(argv) -> int:
   if len(argv) > 1:
     print(f"unexpected arguments {argv[1:]} (see --help)", file=sys.stderr)
     return 2
-  out = FLAGS.out or tempfile.mkdtemp(prefix="datagen_")
+  out = FLAGS.dataset_dir or tempfile.mkdtemp(prefix="datagen_")
   rec = render(out, FLAGS.num_train, FLAGS.num_test, FLAGS.size, FLAGS.n_hmap, FLAGS.workers)
-  if FLAGS.out is None:
+  if FLAGS.dataset_dir is None:
     shutil.rmtree(out)
-  rec = (bc.write_record(FLAGS.json, rec, on_device=False) if FLAGS.json
+  rec = (bc.write_record(FLAGS.out, rec, on_device=False) if FLAGS.out
          else bc.with_provenance(rec, on_device=False))
   print(json.dumps(rec))
   return 0

@@ -8,7 +8,7 @@
 #   bash bench/gpu.sh [OUT.json]                  (default out/gpu_bench.json)
 #
 # Environment (all optional):
-#   PYTHON                    interpreter (default: python3, or /work/venv/bin/python if present)
+#   PYTHON                    interpreter (default: python3 on the PATH, e.g. an activated venv)
 #   SBEVNET_BENCH_CONFIG      config (default configs/carla.py)
 #   SBEVNET_BENCH_PLAN        what:batch list (default forward:1,forward:8,train:3,train:12)
 #   SBEVNET_BENCH_DTYPES      model.dtype list (default float32,bfloat16)
@@ -22,13 +22,7 @@ cd "$(dirname "$0")/.."
 
 OUT="${1:-out/gpu_bench.json}"
 mkdir -p "$(dirname "$OUT")"
-if [[ -z "${PYTHON:-}" ]]; then
-  if [[ -x /work/venv/bin/python ]] && [[ "${SBEVNET_BENCH_ALLOW_CPU:-0}" == 1 ]]; then
-    PYTHON=/work/venv/bin/python
-  else
-    PYTHON=python3
-  fi
-fi
+PYTHON="${PYTHON:-python3}"
 
 echo "== bench/gpu.sh: $(date -u +%Y-%m-%dT%H:%M:%SZ) on $(hostname)"
 if command -v nvidia-smi >/dev/null 2>&1; then
@@ -57,5 +51,5 @@ timeout "${SBEVNET_BENCH_TIMEOUT:-460}" "$PYTHON" bench/speed.py \
   --config="${SBEVNET_BENCH_CONFIG:-configs/carla.py}" \
   --plan="${SBEVNET_BENCH_PLAN:-forward:1,forward:8,train:3,train:12}" \
   --dtypes="${SBEVNET_BENCH_DTYPES:-float32,bfloat16}" \
-  --parity="$PARITY" --json="$OUT" ${SBEVNET_BENCH_EXTRA:-}
+  --parity="$PARITY" --out="$OUT" ${SBEVNET_BENCH_EXTRA:-}
 echo "== wrote $OUT"

@@ -2,12 +2,12 @@
 
 usage:
   python bench/pipeline.py --dataset_json=PATH [--batch_size 4 --batches 60 --workers 0 2]
-                           [--size WxH] [--json OUT.json]
+                           [--size WxH] [--out OUT.json]
 
 Reads the training split with the data package's reader and grain pipeline
 (`data.pipeline.train_dataset`). The first batch (worker start-up) is excluded from the timing
 and reported separately; in-process (0 workers) the CPU seconds per sample are reported too.
-Prints one JSON line, with the commit, CPU and date of `bench/common.py`'s provenance; --json
+Prints one JSON line, with the commit, CPU and date of `bench/common.py`'s provenance; --out
 also writes it to a file. `bench/speed.py --what=pipeline` runs the same loop on a config's
 data. Results: docs/data.md.
 """
@@ -34,7 +34,7 @@ flags.DEFINE_integer("batch_size", 4, "samples per batch", **_F)
 flags.DEFINE_integer("batches", 60, "timed batches per worker count", **_F)
 flags.DEFINE_list("workers", ["0", "2"], "grain worker counts to time", **_F)
 flags.DEFINE_string("size", None, "decoded WxH (default: the files' size)", **_F)
-flags.DEFINE_string("json", None, "also write the record here (default: not written)", **_F)
+flags.DEFINE_string("out", None, "also write the record here (default: not written)", **_F)
 
 
 def main(argv) -> int:
@@ -53,7 +53,7 @@ def main(argv) -> int:
   rec = dict(bench="pipeline", dataset=dataset_json, image=f"{spec.image_w}x{spec.image_h}",
              n_hmap=spec.n_hmap, batch_size=FLAGS.batch_size, batches=FLAGS.batches, runs=rows,
              cpus=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2))
-  rec = (bc.write_record(FLAGS.json, rec, on_device=False) if FLAGS.json
+  rec = (bc.write_record(FLAGS.out, rec, on_device=False) if FLAGS.out
          else bc.with_provenance(rec, on_device=False))
   print(json.dumps(rec))
   return 0

@@ -1,9 +1,9 @@
 """Profiles the forward or the train step per HLO instruction and sums the time by stage.
 
 usage:
-  python bench/profile_ops.py --config=configs/carla.py --what=forward --batch=1
-  python bench/profile_ops.py --config=configs/carla.py --what=train --batch=3 \
-      --json=out/profile_train.json
+  python bench/profile_ops.py --config=configs/carla.py --what=forward --batch_size=1
+  python bench/profile_ops.py --config=configs/carla.py --what=train --batch_size=3 \
+      --out=out/profile_train.json
 
 Runs the same compiled function as bench/speed.py under `jax.profiler.trace`, reads the
 XSpace back with `jax.profiler.ProfileData`, and sums the wall time of each executed HLO
@@ -11,7 +11,7 @@ instruction (XLA's CPU runtime records one event per thunk). Each instruction is
 to the model stage in its `op_name` metadata (the Flax module path: feature_extraction,
 cost_vol_refine, ster_bev_feats, bev_seg_head/unet, ...; `transpose(jvp(...))` marks the
 backward pass) and to an op class (convolution, fusion, reduce, ...). Per-instruction FLOPs
-come from the HLO text for convolutions (2 * output elements * kernel window * C_in). --json
+come from the HLO text for convolutions (2 * output elements * kernel window * C_in). --out
 writes the sums, the top 100 instructions, the device and the commit, CPU or device and date
 (`bench/common.py`). XLA's CPU convolutions run asynchronously on its thread pool, so on the
 CPU their events cover dispatch only: the profile measures the non-convolution work exactly,
@@ -43,10 +43,10 @@ _F = dict(flag_values=FLAGS)
 _CONFIG = cli.DEFINE_config("config", os.path.join(ROOT, "configs", "carla.py"),
                             "config (configs/x.py[:arg] or a run directory)", **_F)
 _WHAT = flags.DEFINE_enum("what", "forward", ["forward", "train"], "what to profile", **_F)
-_BATCH = flags.DEFINE_integer("batch", 1, "batch size", **_F)
+_BATCH = flags.DEFINE_integer("batch_size", 1, "batch size", **_F)
 _RUNS = flags.DEFINE_integer("runs", 2, "profiled calls (after one warm-up)", **_F)
 _TOP = flags.DEFINE_integer("top", 25, "instructions to list", **_F)
-_JSON = flags.DEFINE_string("json", "", "write the profile here (default: not written)", **_F)
+_JSON = flags.DEFINE_string("out", "", "write the profile here (default: not written)", **_F)
 
 STAGES = ("feature_extraction", "cost_vol_refine", "ster_bev_feats", "bev_seg_head/unet",
           "bev_seg_head/dres", "bev_seg_head/classify", "bev_seg_head", "ipm_seg_head")

@@ -1,11 +1,11 @@
 """Times the inference forward, one full train step, or the input pipeline, into one JSON record.
 
-  python bench/speed.py --config=configs/carla.py --what=forward --batch=1 [--json=OUT.json]
-  python bench/speed.py --config=configs/carla.py --what=train --batch=3
-  python bench/speed.py --config=configs/carla.py --what=pipeline --batch=3 --workers=0,2
+  python bench/speed.py --config=configs/carla.py --what=forward --batch_size=1 [--out=OUT.json]
+  python bench/speed.py --config=configs/carla.py --what=train --batch_size=3
+  python bench/speed.py --config=configs/carla.py --what=pipeline --batch_size=3 --workers=0,2
   python bench/speed.py --config=configs/carla.py \
       --plan=forward:1,forward:8,train:3,train:12 --dtypes=float32,bfloat16 \
-      --parity=FIXTURE_DIR --json=OUT.json                     # what bench/gpu.sh runs
+      --parity=FIXTURE_DIR --out=OUT.json                     # what bench/gpu.sh runs
 
 `forward` times `sbevnet_jax.predict.inference.make_predict_fn` (what predict.py runs), `train` the
 jitted `training.compile_train_step` that train.py runs (loss, gradients, Adam update,
@@ -59,10 +59,10 @@ _CONFIG = cli.DEFINE_config("config", os.path.join(ROOT, "configs", "carla.py"),
                             "overridable as --config.model.dtype=bfloat16", **_F)
 _WHAT = flags.DEFINE_string("what", "forward", "forward | train | pipeline (comma list allowed)",
                             **_F)
-_BATCH = flags.DEFINE_integer("batch", 0, "batch size (0: 1 for forward, optim.batch_size "
+_BATCH = flags.DEFINE_integer("batch_size", 0, "batch size (0: 1 for forward, optim.batch_size "
                               "otherwise)", **_F)
 _PLAN = flags.DEFINE_string("plan", "", "comma list of what:batch items (overrides --what and "
-                            "--batch), e.g. forward:1,train:3", **_F)
+                            "--batch_size), e.g. forward:1,train:3", **_F)
 _DTYPES = flags.DEFINE_string("dtypes", "", "comma list of model.dtype values to run each "
                               "forward/train item in (default: the config's)", **_F)
 _WARMUP = flags.DEFINE_integer("warmup", 1, "untimed calls after compiling", **_F)
@@ -73,7 +73,7 @@ _PRECISION = flags.DEFINE_enum("precision", "default", ["default", "high", "high
 _PARITY = flags.DEFINE_string("parity", "", "fixture dir: run the parity check first "
                               "(highest matmul precision) and its bf16 forward error "
                               "(default: none)", **_F)
-_JSON = flags.DEFINE_string("json", "", "write the results here (default: not written)", **_F)
+_JSON = flags.DEFINE_string("out", "", "write the results here (default: not written)", **_F)
 _DATASET = flags.DEFINE_string("dataset_json", "", "pipeline: dataset to read (default: the "
                                "config's; if missing, a synthetic one in the config's geometry "
                                "is rendered under --cache_dir)", **_F)
@@ -261,7 +261,7 @@ def parse_plan(config) -> list[tuple[str, int]]:
     if what not in ("forward", "train", "pipeline"):
       raise app.UsageError(f"--what/--plan: {what!r} is not forward, train or pipeline")
     if b <= 0:
-      raise app.UsageError(f"--batch/--plan: batch {b} for {what} must be positive")
+      raise app.UsageError(f"--batch_size/--plan: batch {b} for {what} must be positive")
   return items
 
 

@@ -5,8 +5,8 @@ beside the whole train step. The record also has the stages' XLA FLOPs and CPU s
 device, and the commit, CPU or device and date (`bench/common.py`).
 
 usage:
-  python bench/stage_times.py [--config=configs/carla.py] [--runs 3] [--json OUT.json]
-  python bench/stage_times.py --train [--batch 3] ...    # forward + backward, train-mode BN
+  python bench/stage_times.py [--config=configs/carla.py] [--runs 3] [--out OUT.json]
+  python bench/stage_times.py --train [--batch_size 3] ...    # forward + backward, train-mode BN
 
 XLA's CPU convolutions run asynchronously on the Eigen thread pool, so a profiler trace
 (bench/profile_ops.py) sees their dispatch, not their work; this times each stage as its own
@@ -51,9 +51,9 @@ flags.DEFINE_boolean("matmul", True, "time a float32 2048^3 matmul in the same r
                      flag_values=FLAGS)
 flags.DEFINE_boolean("train", False, "forward + backward of each stage and the whole train step",
                      flag_values=FLAGS)
-flags.DEFINE_integer("batch", None, "batch size (default: 1, or 3 with --train)",
+flags.DEFINE_integer("batch_size", None, "batch size (default: 1, or 3 with --train)",
                      flag_values=FLAGS)
-flags.DEFINE_string("json", None, "write the results here (default: not written)",
+flags.DEFINE_string("out", None, "write the results here (default: not written)",
                     flag_values=FLAGS)
 
 WHOLE = "whole forward"
@@ -173,14 +173,14 @@ def main(argv) -> int:
   if len(argv) > 1:
     print(f"unexpected arguments {argv[1:]} (see --help)", file=sys.stderr)
     return 2
-  rows = time_stages(_CONFIG.value, FLAGS.runs, train=FLAGS.train, batch=FLAGS.batch)
+  rows = time_stages(_CONFIG.value, FLAGS.runs, train=FLAGS.train, batch=FLAGS.batch_size)
   mm = bc.matmul_gflops() if FLAGS.matmul else None
   parts = sum(r["median_s"] for k, r in rows.items() if k not in (WHOLE, WHOLE_TRAIN))
   print(f"sum of stages {parts:.3f} s; matmul {mm['gflops'] if mm else '-'} GFLOP/s; "
         f"load {bc.load_avg()}")
-  if FLAGS.json:
-    bc.write_record(FLAGS.json, {"stages": rows, "mode": "train" if FLAGS.train else "forward",
-                                 "batch": FLAGS.batch or default_batch(FLAGS.train),
+  if FLAGS.out:
+    bc.write_record(FLAGS.out, {"stages": rows, "mode": "train" if FLAGS.train else "forward",
+                                 "batch": FLAGS.batch_size or default_batch(FLAGS.train),
                                  "matmul_f32_2048": mm, "load_avg": bc.load_avg()}
                     | bc.device_info())
   return 0

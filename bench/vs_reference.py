@@ -2,7 +2,7 @@
 
   python bench/vs_reference.py --reference_repo PATH [--config=configs/carla.py] \
       [--rounds 3] [--items forward_f32,forward_bf16,train_f32,train_bf16] [--threads 2] \
-      [--json out/vs_reference.json]
+      [--out out/vs_reference.json]
   python bench/vs_reference.py --reference_repo PATH --smoke      # small images, 1 round
   python bench/vs_reference.py --reference_repo PATH --items train_f32 --rounds 1 --pairs 6
 
@@ -91,7 +91,7 @@ _ITEMS = flags.DEFINE_list("items", DEFAULT_ITEMS, f"items to measure, from {','
                            "train batch, timed alone; the 'Stages' table)", **_F)
 _THREADS = flags.DEFINE_integer("threads", 0, "CPUs (= threads) each side runs on; 0 = all "
                                 "CPUs this process may use", **_F)
-_JSON = flags.DEFINE_string("json", os.path.join("out", "vs_reference.json"), "write all "
+_JSON = flags.DEFINE_string("out", os.path.join("out", "vs_reference.json"), "write all "
                             "records, the summary and the table here ('' = do not write)", **_F)
 _SMOKE = flags.DEFINE_bool("smoke", False, "quick check: 256x256 images (the reference's "
                            "smallest), max_disp 16, n_hmap 16, 1 round, 1 timed call, no "

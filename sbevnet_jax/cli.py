@@ -144,6 +144,24 @@ def _print_help(text: str) -> None:
   sys.exit(0)
 
 
+# Flags that were renamed so that every tool spells a thing one way: old name -> new name. A
+# tool that has the new flag (and not the old) refuses the old one, naming the new.
+RENAMED = {"batch": "batch_size", "json": "out", "probe_steps": "steps"}
+
+
+def renamed_flag(argv: Sequence[str], flag_values: flags.FlagValues) -> str | None:
+  """The refusal of the first old flag name in `argv` (`RENAMED`) that `flag_values` knows
+  under its new name, or None."""
+  for arg in argv[1:]:
+    if arg == "--":
+      break
+    name = arg[2:].partition("=")[0] if arg.startswith("--") else ""
+    new = RENAMED.get(name)
+    if new and name not in flag_values and new in flag_values:
+      return f"--{name} is now --{new} (every tool spells it --{new})"
+  return None
+
+
 def parse_flags(flag_values: flags.FlagValues, argv: Sequence[str], doc: str) -> list[str]:
   """--help / -h: prints `help_text` and exits 0. Else parses the tool's flags (any order),
   then absl's global flags on the rest; returns the positional arguments with argv[0] first.
@@ -153,6 +171,10 @@ def parse_flags(flag_values: flags.FlagValues, argv: Sequence[str], doc: str) ->
   argv = normalise_argv(list(argv), flag_values)
   if any(a in HELP_ARGS for a in argv[1:]):
     _print_help(help_text(flag_values, doc))
+  old = renamed_flag(argv, flag_values)
+  if old:
+    print(f"{_prog(argv)}: error: {old}\nPass --help to see the flags.", file=sys.stderr)
+    sys.exit(2)
   try:
     rest = flag_values(argv, known_only=True)
     rest = flags.FLAGS(rest)

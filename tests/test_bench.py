@@ -69,7 +69,7 @@ FAST = ["--runs=1", "--warmup=0", "--nomatmul"]
 
 def _speed(tmp_path, *args, timeout=600):
   out = tmp_path / "speed.json"
-  cmd = [sys.executable, "bench/speed.py", "--config=configs/carla.py:smoke", f"--json={out}",
+  cmd = [sys.executable, "bench/speed.py", "--config=configs/carla.py:smoke", f"--out={out}",
          *args]
   r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
                      env=_bench_env())
@@ -345,16 +345,16 @@ def smoke_config():
 def test_datagen_and_pipeline_benchmarks_write_their_records(tmp_path, capsys):
   out = tmp_path / "data"
   rec_path = tmp_path / "datagen.json"
-  assert run_tool(datagen, "--out", str(out), "--num_train", "4", "--num_test", "1", "--size",
-                  "32x24", "--n_hmap", "8", "--workers", "1", "--json", str(rec_path)) == 0
+  assert run_tool(datagen, "--dataset_dir", str(out), "--num_train", "4", "--num_test", "1",
+                  "--size", "32x24", "--n_hmap", "8", "--workers", "1", "--out", str(rec_path)) == 0
   rec = json.loads(rec_path.read_text())
   assert rec["samples"] == 5 and rec["seconds"] > 0 and rec["cpu_seconds"] > 0
   assert list(rec)[:len(KEYS)] == KEYS and rec["accelerator"] is None
   assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == rec
-  assert (out / "dataset.json").exists()                 # --out kept
+  assert (out / "dataset.json").exists()                 # --dataset_dir kept
   pipe_path = tmp_path / "pipeline.json"
   assert run_tool(bench_pipeline, "--dataset_json", str(out / "dataset.json"), "--batch_size",
-                  "2", "--batches", "1", "--workers", "0", "--json", str(pipe_path)) == 0
+                  "2", "--batches", "1", "--workers", "0", "--out", str(pipe_path)) == 0
   pipe = json.loads(pipe_path.read_text())
   assert pipe["image"] == "32x24" and pipe["n_hmap"] == 8 and DATE.match(pipe["date"])
   assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == pipe
@@ -386,7 +386,7 @@ def test_stage_times_times_every_stage_and_the_whole_forward(smoke_config, tmp_p
   out = tmp_path / "stages.json"
   with fakes.fast_compile():
     assert run_tool(stage_times, f"--config={ROOT}/configs/carla.py:smoke", "--runs=1",
-                    "--nomatmul", f"--json={out}") == 0
+                    "--nomatmul", f"--out={out}") == 0
   rec = json.loads(out.read_text())
   assert rec["mode"] == "forward" and rec["batch"] == 1 and rec["commit"] and rec["cpu"]
   rows = rec["stages"]
@@ -435,7 +435,7 @@ def test_profile_ops_attributes_instructions_to_stages(smoke_config, tmp_path):
   out = tmp_path / "profile.json"                        # the command writes the same sums
   with fakes.fast_compile():
     assert run_tool(profile_ops, f"--config={ROOT}/configs/carla.py:smoke", "--runs=1",
-                    "--top=3", f"--json={out}") == 0
+                    "--top=3", f"--out={out}") == 0
   rec = json.loads(out.read_text())
   assert rec["what"] == "forward" and rec["hlo_total_s"] > 0 and rec["top"]
   assert any(k.startswith("forward:feature_extraction") for k in rec["by_stage_s"])
@@ -449,7 +449,7 @@ def test_bf16_forms_times_every_form_and_their_errors(tmp_path, capsys):
   exact), the matmul yardstick is measured, the table has a row per form."""
   out = tmp_path / "forms.json"
   assert run_tool(bf16_forms, "--flag_sets=inprocess", "--shapes=tiny", "--runs=1",
-                  "--matmul=64", "--json", str(out)) == 0
+                  "--matmul=64", "--out", str(out)) == 0
   rec = json.loads(out.read_text())
   rows = rec["results"]["inprocess"]["rows"]
   assert [r["form"] for r in rows] == list(bf16_forms.FORMS)

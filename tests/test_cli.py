@@ -193,3 +193,21 @@ def test_synthetic_generator_cli(tmp_path, capsys):
   assert run_tool(synthetic_cli) == 2                     # --out is required
   assert run_tool(synthetic_cli, "--out", str(out), "--size", "32") == 2
   assert "--size='32': expected WxH" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("module, old, new", [("sbevnet_jax.predict.export", "batch", "batch_size"),
+                                              ("reproduce", "probe_steps", "steps"),
+                                              ("bench.speed", "json", "out")])
+def test_an_old_flag_name_is_refused_naming_the_new_one(module, old, new, capsys):
+  import importlib
+  import sys
+  sys.path.insert(0, os.path.join(ROOT, "bench"))
+  try:
+    tool = importlib.import_module(module)
+  finally:
+    sys.path.remove(os.path.join(ROOT, "bench"))
+  with pytest.raises(SystemExit) as e:
+    cli.parse_flags(tool.FLAGS, ["tool", f"--{old}=2"], tool.__doc__)
+  assert e.value.code == 2
+  assert f"--{old} is now --{new}" in capsys.readouterr().err
+  assert old not in tool.FLAGS and new in tool.FLAGS

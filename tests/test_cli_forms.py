@@ -233,8 +233,8 @@ def test_argparse_tools_refuse_in_the_same_form(name, capsys, monkeypatch):
 def test_refusals_of_real_processes():
   """Two refusals as `python -m` and as a script really print them (a child process each)."""
   env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
-  for cmd, head in (([sys.executable, "-m", "sbevnet_jax.predict.export", "--batch=-1",
-                      "--checkpoint=x"], "sbevnet_jax.predict.export: error: --batch=-1"),
+  for cmd, head in (([sys.executable, "-m", "sbevnet_jax.predict.export", "--batch_size=-1",
+                      "--checkpoint=x"], "sbevnet_jax.predict.export: error: --batch_size=-1"),
                     ([sys.executable, "evaluate.py", "stray"],
                      "evaluate.py: error: unexpected arguments ['stray']")):
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)

@@ -198,7 +198,8 @@ def _cli(*args, timeout=600):
 @pytest.mark.slow
 def test_cli_fixed_batch(carla_run, tmp_path):
   out = str(tmp_path / "b2.jax")
-  proc = _cli("--checkpoint", carla_run.run, "--out", out, "--batch", "2", "--platforms", "cpu")
+  proc = _cli("--checkpoint", carla_run.run, "--out", out, "--batch_size", "2",
+              "--platforms", "cpu")
   assert proc.returncode == 0, proc.stderr[-3000:]
   assert "b2.json" in proc.stdout
   exported, meta = export.load(out)
@@ -236,7 +237,7 @@ def test_cli_help_and_errors(tmp_path):
   with pytest.raises(export.ExportError, match="--platforms"):
     export.parse_platforms("cpu,cpu")
   assert export.parse_platforms(" CPU, cuda ") == ("cpu", "cuda")
-  with pytest.raises(export.ExportError, match="--batch=-1"):
+  with pytest.raises(export.ExportError, match="--batch_size=-1"):
     export.input_specs(_config("carla"), -1)
   assert export.sidecar_path("a/m.jax") == "a/m.json"
   assert export.sidecar_path("a/m.bin") == "a/m.bin.json"

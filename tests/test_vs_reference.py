@@ -102,7 +102,7 @@ def test_help_describes_the_tool_and_every_flag(capsys):
   assert out.splitlines()[0] == ("Times our network and the authors' PyTorch network "
                                  "side by side, in alternating processes.")
   entries = out.split("\n  --")[1:]
-  for flag in ("reference_repo", "config", "rounds", "items", "threads", "json", "smoke",
+  for flag in ("reference_repo", "config", "rounds", "items", "threads", "out", "smoke",
                "forward_batch", "train_batch", "warmup", "forward_runs", "train_runs", "timeout",
                "pairs", "reference_malloc"):
     (line,) = [e for e in entries if e.startswith((flag + ":", "[no]" + flag + ":"))]
@@ -215,7 +215,7 @@ print('ok', float(loss))
 def test_smoke_run_measures_both_sides(checkout, tmp_path):
   out = tmp_path / "vs.json"
   proc = _run(["--reference_repo", checkout, "--smoke",
-               "--items=forward_bf16,train_f32,stages_f32", "--threads=1", f"--json={out}"],
+               "--items=forward_bf16,train_f32,stages_f32", "--threads=1", f"--out={out}"],
               timeout=3000)
   assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
   result = json.loads(out.read_text())

@@ -1,7 +1,7 @@
 """Exports a checkpoint's inference function as one jax.export file plus a JSON sidecar.
 
   python -m sbevnet_jax.predict.export --checkpoint runs/synthetic/ckpt_0 [--out out/model.jax]
-      [--batch N] [--platforms cpu,cuda]
+      [--batch_size N] [--platforms cpu,cuda]
 
 The file (default out/model.jax: `out/` is ignored by git) holds `make_predict_fn(config)` with
 the checkpoint's variables baked in as constants, serialized with jax.export (StableHLO),
@@ -15,7 +15,7 @@ All five inputs are float32 and always passed (those the variant does not read a
 left, right [B, H, W, 3] and ipm_rgb [B, N, N, 3] ImageNet-normalised, ipm_m [B, 11], cam
 [B, 4]. model.json (the sidecar) lists them with shapes ("B" = a symbolic batch) and dtypes,
 and holds the class ids, the BEV grid, the normalisation and the checkpoint camera's cam and
-ipm_m. --batch 0 (default) exports a symbolic batch dimension; --batch N fixes it.
+ipm_m. --batch_size 0 (default) exports a symbolic batch dimension; --batch_size N fixes it.
 Variables are constants, not a second input, so that the consumer's call is one line with no
 parameter file to load; see docs/predict.md, 'Exported function'.
 """
@@ -71,7 +71,7 @@ def parse_platforms(text: str | Sequence[str]) -> tuple[str, ...]:
 def input_specs(config, batch: int | None) -> list[jax.ShapeDtypeStruct]:
   """ShapeDtypeStructs of the five inputs; batch None = a symbolic dimension `B`."""
   if batch is not None and batch < 1:
-    raise ExportError(f"--batch={batch}: must be >= 1 (or 0 for a "
+    raise ExportError(f"--batch_size={batch}: must be >= 1 (or 0 for a "
                       "symbolic batch dimension)")
   spec = models.spec_from_config(config)
   shapes = models.batch_shapes(spec, 1)
@@ -220,7 +220,7 @@ flags.DEFINE_string("checkpoint", None, "run directory to export (train.py's, or
                     "by checkpoints.save_for_inference); required", **_F)
 flags.DEFINE_string("out", "out/model.jax", "output file; the JSON sidecar goes next to it "
                     "(model.jax -> model.json)", **_F)
-flags.DEFINE_integer("batch", 0, "batch size baked into the function; 0 = a symbolic batch "
+flags.DEFINE_integer("batch_size", 0, "batch size baked into the function; 0 = a symbolic batch "
                      "dimension (any batch size, one compile per size in the consumer)", **_F)
 flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)", **_F)
 flags.DEFINE_list("platforms", list(DEFAULT_PLATFORMS), "platforms to lower for, from "
@@ -234,10 +234,10 @@ def main(argv) -> int:
   if not f.checkpoint:
     raise app.UsageError("--checkpoint DIR is required (a run directory)")
   platforms = parse_platforms(",".join(f.platforms))
-  if f.batch < 0:
-    raise ExportError(f"--batch={f.batch}: must be >= 0 (0 = symbolic)")
+  if f.batch_size < 0:
+    raise ExportError(f"--batch_size={f.batch_size}: must be >= 0 (0 = symbolic)")
   # A bad checkpoint raises an errors.UserInputError: cli.run prints it as `PROG: error: ...`.
-  out, json_path, meta = export_checkpoint(f.checkpoint, f.out, batch=f.batch or None,
+  out, json_path, meta = export_checkpoint(f.checkpoint, f.out, batch=f.batch_size or None,
                                            step=f.step, platforms=platforms)
   ins = ", ".join(f"{i['name']} {i['shape']}" for i in meta["inputs"])
   size = os.path.getsize(out) / 1e6
