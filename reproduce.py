@@ -3,6 +3,7 @@
   python reproduce.py --config=configs/synthetic.py --study=ablation [--seeds=0,1,2]
                       [--variants=stereo,full] [--out=DIR] [--runs_root=DIR] [--dry_run]
                       [--max_runs=N] [--config.optim.num_epochs=6 ...]
+  python reproduce.py --study=ablation --verify=full:0 [--scratch=DIR]   # retrain one record
   python reproduce.py --report      # every study's tables from its results; docs/results.md
 
 Studies: ablation, self_supervised, probe, parallax, data_amount, geometry (see
@@ -17,6 +18,7 @@ if __name__ == "__main__":           # run, not imported (tests import the modul
   host_malloc.reexec_with_tcmalloc()   # before jax is imported: see host_malloc
 
 import os
+import tempfile
 
 from absl import app, flags
 
@@ -47,6 +49,11 @@ flags.DEFINE_integer("max_runs", None, "stop after this many new training runs (
                      "limit)", **_F)
 flags.DEFINE_integer("steps", 600, "training steps of each disparity probe (the committed "
                      "probe rows used 600)", **_F)
+flags.DEFINE_string("verify", None, "ROW:SEED: retrain this recorded seed into --scratch and "
+                    "report whether its record is bitwise the same (else the fields and the "
+                    "provenance that differ); exit 1 when it differs", **_F)
+flags.DEFINE_string("scratch", None, "--verify's folder for the retrained run (default: a new "
+                    "temporary folder)", **_F)
 REPORT_ORDER = ("ablation", "self_supervised", "probe", "parallax", "data_amount", "geometry")
 RESULTS_PAGE = "docs/results.md"
 
@@ -62,6 +69,8 @@ def main(argv):
   seeds = [int(s) for s in FLAGS.seeds] or None
   plan = studies.make_plan(_CONFIG.value, FLAGS.study, seeds=seeds,
                            variants=FLAGS.variants, runs_root=FLAGS.runs_root, out_dir=FLAGS.out)
+  if FLAGS.verify:
+    return verify(plan)
   if FLAGS.dry_run:
     print(studies.describe(plan, studies.load_results(plan.out_dir)))
     return
@@ -69,6 +78,17 @@ def main(argv):
   with open(f"{plan.out_dir}/table.md") as f:
     print(f.read())
   print(studies.describe(plan, studies.load_results(plan.out_dir)))
+
+
+def verify(plan) -> int:
+  """--verify=ROW:SEED (`runner.verify`): 0 when the retrained record is bitwise the same."""
+  row, sep, seed = FLAGS.verify.rpartition(":")
+  if not sep or not row or not seed.isdigit():
+    raise app.UsageError(f"--verify={FLAGS.verify!r}: expected ROW:SEED, e.g. full:0")
+  scratch = FLAGS.scratch or tempfile.mkdtemp(prefix="sbevnet_verify_")
+  out = runner.verify(plan, row, int(seed), scratch)
+  print(runner.verify_text(row, int(seed), out))
+  return 0 if out["same"] else 1
 
 
 def write_report() -> None:

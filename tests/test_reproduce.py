@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import ROOT
 
-from sbevnet_jax import checkpoints, config_lib, studies, training
+from sbevnet_jax import checkpoints, config_lib, errors, studies, training
 from sbevnet_jax.studies import page, report, runner
 
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
@@ -541,3 +541,25 @@ def test_the_proxy_claims_and_the_rule_that_decides_the_default():
                          stereo_both=((38, 12), (39, 11), (37, 13)))
   assert report.default_rule(both)["signal"] == "proxy + photometric loss"
   assert report.default_rule({"study": "self_supervised", "rows": []}) is None
+
+
+@pytest.mark.slow
+@ON_THE_STUDY
+def test_verify_retrains_a_recorded_seed_and_finds_it_bitwise_the_same(study, tmp_path):
+  plan = study[0]
+  out = runner.verify(plan, "stereo", 0, str(tmp_path), log=lambda m: None)
+  assert out["same"], out["differences"]
+  assert out["provenance"] == {}                 # the same checkout, CPU and jax
+  assert out["record"]["miou"] == out["recorded"]["miou"]
+  assert "bitwise the same record" in runner.verify_text("stereo", 0, out)
+  with pytest.raises(errors.UserInputError, match="exists; give an empty scratch folder"):
+    runner.verify(plan, "stereo", 0, str(tmp_path), log=lambda m: None)
+
+
+def test_verify_says_which_fields_and_which_provenance_differ():
+  out = {"same": False, "differences": {"miou": (0.4, 0.41)},
+         "provenance": {"cpu": ("AMD EPYC, 2 CPUs, AVX2", "AMD EPYC, 2 CPUs, AVX-512")},
+         "record": {"miou": 0.41}, "recorded": {"miou": 0.4}}
+  text = runner.verify_text("full", 0, out)
+  assert "the record differs" in text and "miou: recorded 0.4, now 0.41" in text
+  assert "cpu recorded 'AMD EPYC, 2 CPUs, AVX2', now 'AMD EPYC, 2 CPUs, AVX-512'" in text
