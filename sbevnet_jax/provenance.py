@@ -71,6 +71,20 @@ def recorded_units(cpu: str) -> str:
   return last if last and all(u in VECTOR_UNITS for u in last.split(" + ")) else ""
 
 
+NOT_RECORDED = "provenance not recorded"
+
+
+def family(record: dict | None) -> str:
+  """The machine family a record's provenance names, the unit of bitwise reproducibility: its
+  accelerator, else its CPU's vector units ("AVX2", "AVX-512 + BF16"); "CPU with unnamed
+  vector units" when its cpu string names none; `NOT_RECORDED` without provenance."""
+  if not record:
+    return NOT_RECORDED
+  if record.get("accelerator"):
+    return str(record["accelerator"])
+  return recorded_units(str(record.get("cpu", ""))) or "CPU with unnamed vector units"
+
+
 def accelerator() -> str | None:
   """The device kind of jax's default device when it is an accelerator (None on the CPU)."""
   import jax  # here: the commit and the CPU need no jax backend

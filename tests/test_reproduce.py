@@ -563,3 +563,28 @@ def test_verify_says_which_fields_and_which_provenance_differ():
   text = runner.verify_text("full", 0, out)
   assert "the record differs" in text and "miou: recorded 0.4, now 0.41" in text
   assert "cpu recorded 'AMD EPYC, 2 CPUs, AVX2', now 'AMD EPYC, 2 CPUs, AVX-512'" in text
+
+
+def test_tables_and_claims_say_where_each_rows_seeds_were_trained():
+  avx2 = {"cpu": "AMD EPYC, 2 CPUs, AVX2", "dirty": False, "accelerator": None}
+  avx512 = {"cpu": "AMD EPYC, 2 CPUs, AVX-512 + BF16", "dirty": True, "accelerator": None}
+  rec = lambda p: {"miou": 0.4, "iou": dict.fromkeys(CLASSES, 0.4), **({"provenance": p} if p
+                                                                      else {})}
+  res = {"study": "ablation", "condition": COND, "rows": [
+      {"name": "stereo", "seeds": {"0": rec(avx2), "1": rec(avx2)}},
+      {"name": "full", "seeds": {"0": rec(avx2), "1": rec(avx512), "2": rec(None)}},
+      {"name": "cmd", "seeds": {"0": rec(avx2), "1": rec(avx2)}}]}
+  assert report.machines_cell(res["rows"][0]) == "AVX2 (2)"
+  assert report.machines_cell(res["rows"][1]) == (
+      "AVX2 (1), AVX-512 + BF16 (1), provenance not recorded (1), dirty tree (1)")
+  assert report.claim_machines(res, ("stereo", "cmd")) == "AVX2"
+  assert report.claim_machines(res, ("stereo", "full")) == "mixed"
+  assert report.provenance.family({"cpu": "AMD EPYC, 2 CPUs", "accelerator": None}) == (
+      "CPU with unnamed vector units")
+  assert report.provenance.family({"cpu": "x", "accelerator": "NVIDIA H100"}) == "NVIDIA H100"
+  for r in res["rows"]:
+    r["mean"], r["std"] = studies.summarise(r["seeds"])
+  table = report.markdown_table(res)
+  assert "trained on |" in table.splitlines()[2] and "| AVX2 (2) |" in table
+  claims = report.claims_table(res)
+  assert "| cannot resolve | AVX2 |" in claims and "| mixed |" in claims

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from sbevnet_jax import config_lib, fileio, metrics
+from sbevnet_jax import config_lib, fileio, metrics, provenance
 from sbevnet_jax.studies import plots, stats
 from sbevnet_jax.studies.rows import PAPER, PAPER_SETUP
 from sbevnet_jax.studies.stats import compare
@@ -176,6 +176,7 @@ def _table(results: Mapping) -> str:
   probed = any(r.get("probe") for r in rows)
   if probed:                          # the probe of each row's runs (the probe study's records)
     lines = [lines[0][:-1] + "| probe 3-px error (%) |", lines[1] + "---|"]
+  lines = [lines[0] + " trained on |", lines[1] + "---|"]
   paper = results.get("paper", {})
   p_st = PAPER.get("stereo", {})
   for r in rows:
@@ -193,7 +194,7 @@ def _table(results: Mapping) -> str:
     dk = (f"{pk['miou'] - p_st['kitti']['miou']:+.2f}" if pk and r["name"] != "stereo" else "–")
     cells = [r["name"], str(n), _pm(mean, std, n=n)] + [_pm(mean, std, c, n) for c in CLASSES] + [
         gain, delta, f"{pc['miou']:.2f}" if pc else "–", dc, f"{pk['miou']:.2f}" if pk else "–",
-        dk] + ([_probe_cell(r.get("probe"))] if probed else [])
+        dk] + ([_probe_cell(r.get("probe"))] if probed else []) + [machines_cell(r)]
     lines.append("| " + " | ".join(cells) + " |")
     ens = r.get("ensemble")
     if ens:
@@ -209,10 +210,10 @@ def _table(results: Mapping) -> str:
              if "carla_ensemble" in pe else "–"),
             f"{pe['kitti_ensemble']['miou']:.2f}" if "kitti_ensemble" in pe else "–",
             (f"{pe['kitti_ensemble']['miou'] - pe['kitti']['miou']:+.2f} over the model"
-             if "kitti_ensemble" in pe else "–")] + (["–"] if probed else [])
+             if "kitti_ensemble" in pe else "–")] + (["–"] if probed else []) + ["–"]
         lines.append("| " + " | ".join(cells) + " |")
   if not any(r["name"] in paper for r in rows):   # a study the paper has no rows of
-    cut = slice(-6, -2) if probed else slice(-5, -1)          # the four paper columns
+    cut = slice(-7, -3) if probed else slice(-6, -2)          # the four paper columns
     lines = ["|".join(_without(line.split("|"), cut)) for line in lines]
   failed = [f"{r['name']} seed {k}" for r in rows for k, v in r.get("seeds", {}).items()
             if "failed" in v]
@@ -306,6 +307,31 @@ def _seed_gains(r: Mapping) -> str:
   return ", ".join(gains) or "no seeds"
 
 
+def machines_cell(row: Mapping) -> str:
+  """Where a row's seeds ran: each CPU family (`provenance.family`) with its seed count, e.g.
+  "AVX2 (2), AVX-512 + BF16 (1)"; "provenance not recorded (3)" for records made before
+  records carried it; ", dirty tree (k)" when k of them ran on uncommitted code."""
+  seeds = [s for s in row.get("seeds", {}).values() if isinstance(s, Mapping) and "failed" not in s]
+  if not seeds:
+    return "–"
+  counts: dict[str, int] = {}
+  for s in seeds:
+    fam = provenance.family(s.get("provenance"))
+    counts[fam] = counts.get(fam, 0) + 1
+  text = ", ".join(f"{k} ({n})" for k, n in sorted(counts.items(), key=lambda kv: -kv[1]))
+  dirty = sum(1 for s in seeds if (s.get("provenance") or {}).get("dirty"))
+  return text + (f", dirty tree ({dirty})" if dirty else "")
+
+
+def claim_machines(results: Mapping, names) -> str:
+  """The one CPU family every seed of the rows `names` ran on, or "mixed" (with "provenance
+  not recorded" as a family of its own: records without it cannot be shown to match)."""
+  fams = {provenance.family(s.get("provenance")) for n in names
+          for s in row_entry(results, n).get("seeds", {}).values()
+          if isinstance(s, Mapping) and "failed" not in s}
+  return fams.pop() if len(fams) == 1 else "mixed"
+
+
 def _wall_line(results: Mapping) -> str:
   walls = [v["wall_s"] for r in results["rows"] for v in r.get("seeds", {}).values()
            if isinstance(v, Mapping) and v.get("wall_s")]
@@ -317,7 +343,7 @@ def _wall_line(results: Mapping) -> str:
 
 def _probe_table(results: Mapping) -> str:
   lines = ["| probed run | seeds | EPE (px) | 3-px error (%) | KITTI D1 (%) | paper 3-px error, "
-           "CARLA (%) |", "|---|---|---|---|---|---|"]
+           "CARLA (%) | trained on |", "|---|---|---|---|---|---|---|"]
   for r in results["rows"]:
     m, s = r.get("mean") or {}, r.get("std") or {}
     n = sum(1 for x in r.get("seeds", {}).values() if "bad3_pct" in x)
@@ -326,7 +352,7 @@ def _probe_table(results: Mapping) -> str:
     variant = r.get("overrides", {}).get("model.variant", r["name"])
     p = PAPER.get(variant, {}).get("probe_carla_bad3_pct")
     lines.append(f"| {r['name']} | {n} | {cell('epe')} | {cell('bad3_pct')} | {cell('d1_pct')} "
-                 f"| {p if p is not None else '–'} |")
+                 f"| {p if p is not None else '–'} | {machines_cell(r)} |")
   lines += ["", "Probe wall times: " + _wall_line(results)]
   return "\n".join(lines) + "\n"
 
@@ -373,7 +399,8 @@ def _pair_claim(results, claim: str, low: str, high: str,
     return None
   paper = _paper_delta(low, high)
   verdict = VERDICT_WORDS.get(c["verdict"], "cannot resolve")
-  return {"claim": claim, "ours": c, "paper": paper, "verdict": verdict}
+  return {"claim": claim, "ours": c, "paper": paper, "verdict": verdict,
+          "machines": claim_machines(results, (low, high))}
 
 
 def _ensemble_claim(results) -> dict | None:
@@ -448,7 +475,8 @@ def _probe_claim(results, claim: str, base: str, other: str, paper: str) -> dict
   ours = {k: (None if c.get(k) is None else c[k] / 100) for k in ("diff", "se")}  # fractions
   ours["n"] = c["n"]
   verdict = LOWER_VERDICT_WORDS.get(c["verdict"], "cannot resolve")
-  return {"claim": claim, "ours": ours, "paper": paper, "verdict": verdict}
+  return {"claim": claim, "ours": ours, "paper": paper, "verdict": verdict,
+          "machines": claim_machines(results, (base, other))}
 
 
 def claims(results: Mapping) -> list[dict]:
@@ -528,17 +556,20 @@ def claims_table(results: Mapping) -> str:
 
 
 def _claims_lines(rows: list[dict], unit: str = "mIoU points") -> str:
-  lines = [f"| claim (paper) | paper | ours: difference ± SE ({unit}) | seeds | verdict |",
-           "|---|---|---|---|---|"]
+  lines = [f"| claim (paper) | paper | ours: difference ± SE ({unit}) | seeds | verdict | "
+           "trained on |", "|---|---|---|---|---|---|"]
   for c in rows:
     o = c["ours"]
     se = "" if o.get("se") is None else f" ± {100 * o['se']:.2f}"
     lines.append(f"| {c['claim']} | {c['paper']} | {100 * o['diff']:+.2f}{se} | "
-                 f"{'/'.join(str(n) for n in o.get('n', []))} | {c['verdict']} |")
+                 f"{'/'.join(str(n) for n in o.get('n', []))} | {c['verdict']} | "
+                 f"{c.get('machines', '–')} |")
   lines.append("")
   lines.append("A verdict is *supports* / *contradicts* when our difference exceeds two standard "
                "errors (from the seed spreads, Welch), else *cannot resolve*; a row with one "
-               "seed on either side has no standard error and cannot resolve.")
+               "seed on either side has no standard error and cannot resolve. *Trained on*: "
+               "the CPU family every seed of both rows ran on, or *mixed* (training is "
+               "deterministic on one family only).")
   return "\n".join(lines) + "\n"
 
 
