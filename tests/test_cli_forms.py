@@ -48,6 +48,7 @@ TOOLS = {
     "sbevnet_jax.parity": ("sbevnet_jax.parity", None, ([], "--fixture DIR")),
     "sbevnet_jax.data.synthetic": ("sbevnet_jax.data.synthetic.__main__", None,
                                    ([], "--out DIR")),
+    "sbevnet_jax.data.proxy_disparity": ("sbevnet_jax.data.proxy_disparity", None, None),
     "tools/kill_test.py": ("tools/kill_test.py", "kill_test.py", None),
     "tools/ship_checkpoint.py": ("tools/ship_checkpoint.py", "ship_checkpoint.py",
                                  ([], "--checkpoint DIR")),
@@ -56,7 +57,7 @@ TOOLS = {
 READS_A_CHECKPOINT = ("evaluate.py", "predict.py", "sbevnet_jax.predict.export",
                       "sbevnet_jax.probe", "tools/ship_checkpoint.py", "sbevnet_jax.convert_torch")
 READS_A_DATASET = ("train.py", "evaluate.py", "reproduce.py", "sbevnet_jax.probe",
-                   "sbevnet_jax.data.check")
+                   "sbevnet_jax.data.check", "sbevnet_jax.data.proxy_disparity")
 GLOBAL_FLAGS = ("help", "helpfull", "helpshort", "verbose", "verbosity", "flagfile")
 # argparse, not absl: its --help and refusals are argparse's own
 ARGPARSE_TOOLS = {"tools/readme_tables.py": "readme_tables.py"}

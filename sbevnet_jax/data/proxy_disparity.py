@@ -42,9 +42,10 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
+from absl import app, flags
 from tqdm import tqdm
 
-from sbevnet_jax import errors, fileio
+from sbevnet_jax import cli, errors, fileio
 from sbevnet_jax.data import authors_format
 
 KEY = "proxy_disparity"                 # the dataset.json key this tool writes
@@ -407,32 +408,25 @@ def sweep_table(rows: Sequence[Mapping]) -> str:
 
 # ----------------------------------------------------------------------------- command line
 
-
-def _flags():
-  from absl import flags   # here: importing the library needs no flag definitions
-
-  from sbevnet_jax import cli
-  fv = flags.FlagValues()
-  config = cli.DEFINE_config("config", "configs/synthetic.py", "config whose image size and "
-                             "disparity range (geometry.max_disp) the matcher uses",
-                             flag_values=fv)
-  cli.DEFINE_dataset_json("dataset.json whose pairs to match (default: the config's "
-                          "data.dataset_json)", fv, config="config")
-  flags.DEFINE_string("split", "train", "which split (the proxy trains; the test split needs "
-                      "none)", flag_values=fv)
-  flags.DEFINE_boolean("sweep", False, "score the parameter sweep (SWEEP) on the first --pairs "
-                       "pairs of the training split, print it as a table and write nothing",
-                       flag_values=fv)
-  flags.DEFINE_integer("pairs", 40, "pairs the sweep scores", flag_values=fv)
-  flags.DEFINE_boolean("progress", True, "progress bar", flag_values=fv)
-  return fv, config
+FLAGS = flags.FlagValues()
+_F = dict(flag_values=FLAGS)
+_CONFIG = cli.DEFINE_config("config", "configs/synthetic.py", "config whose image size and "
+                            "disparity range (geometry.max_disp) the matcher uses",
+                            flag_values=FLAGS)
+cli.DEFINE_dataset_json("dataset.json whose pairs to match (default: the config's "
+                        "data.dataset_json)", FLAGS, config="config")
+flags.DEFINE_string("split", "train", "which split (the proxy trains; the test split needs "
+                    "none)", **_F)
+flags.DEFINE_boolean("sweep", False, "score the parameter sweep (SWEEP) on the first --pairs "
+                     "pairs of the training split, print it as a table and write nothing", **_F)
+flags.DEFINE_integer("pairs", 40, "pairs the sweep scores", **_F)
+flags.DEFINE_boolean("progress", True, "progress bar", **_F)
 
 
-def main(argv, fv, config_flag) -> int:
-  from absl import app
+def main(argv) -> int:
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
-  config = config_flag.value
+  config = _CONFIG.value
   path = str(config.data.dataset_json)
   if not os.path.exists(path):
     raise authors_format.DatasetError("dataset.json not found (render or download the dataset "
@@ -440,21 +434,19 @@ def main(argv, fv, config_flag) -> int:
   g = config.geometry
   size = (int(g.image_w), int(g.image_h))
   outside = bool(config.data.get("allow_outside_paths", False))
-  if fv.sweep:
-    rows = sweep(path, int(g.max_disp), size, pairs=fv.pairs, allow_outside_paths=outside)
-    print(f"sweep on the first {fv.pairs} training pairs of {path} (geometry.max_disp "
+  if FLAGS.sweep:
+    rows = sweep(path, int(g.max_disp), size, pairs=FLAGS.pairs, allow_outside_paths=outside)
+    print(f"sweep on the first {FLAGS.pairs} training pairs of {path} (geometry.max_disp "
           f"{int(g.max_disp)}, {size[0]}x{size[1]}); one parameter at a time around the "
           "defaults")
     print(sweep_table(rows))
     return 0
-  summary = compute(path, params_of_config(config), size, split=fv.split,
-                    allow_outside_paths=outside, progress=fv.progress)
+  summary = compute(path, params_of_config(config), size, split=FLAGS.split,
+                    allow_outside_paths=outside, progress=FLAGS.progress)
   print(describe(summary) + f" ({summary['computed']} computed, {summary['already_done']} "
         f"already done); listed as '{KEY}' in {path}")
   return 0
 
 
 if __name__ == "__main__":
-  from sbevnet_jax import cli as _cli
-  _FV, _CONFIG = _flags()
-  _cli.run(lambda argv: main(argv, _FV, _CONFIG), _FV, __doc__)
+  cli.run(main, FLAGS, __doc__)
