@@ -202,6 +202,23 @@ class Prediction:
   setup: Setup
 
 
+def batch_from_images(config, left_u8: np.ndarray, right_u8: np.ndarray, camera=None, *,
+                      camera_height: float | None = None) -> dict:
+  """The model's batch (B = 1) of one stereo pair: every input `models.INPUT_KEYS` names, in
+  the order `sbevnet_jax.make_predict_fn` and the exported function take them (what the
+  variant does not read is zeros; `cam` is the camera at the network size). `left_u8`,
+  `right_u8`: uint8 RGB [H, W, 3]; `camera` as `Predictor` takes it (None: the checkpoint's),
+  the images cropped and resized to the network's size, the IPM computed from the camera."""
+  left, right = _as_u8(left_u8, "left"), _as_u8(right_u8, "right")
+  spec = Predictor(config, None).camera_spec(camera, camera_height)
+  setup = make_setup(config, spec, left.shape[1], left.shape[0])
+  batch, _ = prepare_batch(setup, left, right)
+  shapes = models.batch_shapes(models.spec_from_config(setup.config), 1)
+  batch.setdefault("cam", setup.camera.as_array()[None])
+  return {k: batch[k] if k in batch else np.zeros(shapes[k], np.float32)
+          for k in models.INPUT_KEYS}
+
+
 class Predictor:
   """Predicts BEV layouts of stereo pairs with one checkpoint, for any number of cameras.
 
