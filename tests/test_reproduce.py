@@ -393,21 +393,19 @@ def test_report_rewrites_outputs_from_results_alone(tmp_path, monkeypatch):
   assert "](results/synthetic/ablation/ablation.png)" in page
 
 
-def test_the_results_page_counts_the_seeds_trained_on_other_vector_units():
+def test_the_results_page_counts_the_seed_records_of_each_machine_family():
   def rec(cpu):
     return {"miou": 0.4, "provenance": {"cpu": cpu}} if cpu else {"miou": 0.4}
   res = {"rows": [{"name": "a", "seeds": {"0": rec(None), "1": rec("AMD EPYC, 2 CPUs"),
                                           "2": rec("AMD EPYC, 2 CPUs, AVX2")}},
                   {"name": "b", "seeds": {"0": rec("AMD EPYC, 2 CPUs, AVX-512 + BF16"),
                                           "1": rec("Intel Xeon, 8 CPUs, AVX-512 + BF16 + AMX"),
-                                          "2": rec("AMD EPYC, 2 CPUs, AVX-512 + BF16")}}]}
+                                          "2": rec("AMD EPYC, 2 CPUs, AVX-512 + BF16"),
+                                          "3": {"failed": "collapsed"}}}]}
   line = page.machines_line([("x", res, "")])
-  assert line.endswith(", except the 3 seed records whose `provenance.cpu` names other vector "
-                       "units: 2 on `AMD EPYC, 2 CPUs, AVX-512 + BF16`; 1 on `Intel Xeon, 8 "
-                       "CPUs, AVX-512 + BF16 + AMX`.")
-  assert "AVX2 (no AVX-512" in line
-  res["rows"].pop()                                   # AVX2 and unnamed only: no exception
-  assert page.machines_line([("x", res, "")]).endswith("(no AVX-512, no AMX).")
+  assert line.startswith("The 6 seed records: 2 AVX-512 + BF16; 1 AVX-512 + BF16 + AMX; 1 AVX2; "
+                         "1 CPU with unnamed vector units; 1 provenance not recorded")
+  assert page.machines_line([("x", {"rows": []}, "")]) == "No seed record yet."
 
 
 @pytest.mark.parametrize("study", ["ablation", "data_amount", "geometry", "parallax"])

@@ -32,43 +32,54 @@ TITLES = {
 
 
 def machines_line(studies: list[tuple[str, Mapping, str]]) -> str:
-  """Where the studies' seeds were trained: the project's AVX2 AMD EPYC unless a seed record's
-  `provenance.cpu` names other vector units (`provenance.recorded_units`), counted per CPU."""
-  other: dict[str, int] = {}
+  """How many seed records of all the studies each machine family made
+  (`provenance.family`), most first, and how many name no provenance."""
+  counts: dict[str, int] = {}
   for _, results, _ in studies:
     for r in results.get("rows", []):
       for rec in r.get("seeds", {}).values():
-        cpu = (rec.get("provenance") or {}).get("cpu", "") if isinstance(rec, Mapping) else ""
-        if provenance.recorded_units(cpu) not in ("", "AVX2"):
-          other[cpu] = other.get(cpu, 0) + 1
-  line = ("Every run here was trained and evaluated in December 2026 with jax 0.10 on a 2-core "
-          "AMD EPYC CPU with AVX2 (no AVX-512, no AMX)")
-  if not other:
-    return line + "."
-  n = sum(other.values())
-  return (line + f", except the {n} seed record{'s' if n > 1 else ''} whose `provenance.cpu` "
-          "names other vector units: " + "; ".join(f"{k} on `{cpu}`" for cpu, k in
-                                                  sorted(other.items())) + ".")
+        if isinstance(rec, Mapping) and "failed" not in rec:
+          fam = provenance.family(rec.get("provenance"))
+          counts[fam] = counts.get(fam, 0) + 1
+  if not counts:
+    return "No seed record yet."
+  n = sum(counts.values())
+  return (f"The {n} seed records: " + "; ".join(
+      f"{k} {fam}" for fam, k in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+      + " (the records without provenance name neither their commit nor their CPU).")
 
 
 def results_page(studies: list[tuple[str, Mapping, str]], page_dir: str) -> str:
   """docs/results.md: for each (study, results, its output folder), the table and claims the
-  runner wrote, each headed by its training condition, and the study's pictures (linked
-  relative to `page_dir`)."""
+  runner wrote and the study's pictures (linked relative to `page_dir`). The base config's
+  training condition is stated once when every study shares it; each study then says only how
+  its rows differ from it."""
+  bases = {report.base_condition_text(r.get("condition") or {}) for _, r, _ in studies}
+  shared = len(bases) == 1
   out = ["# Results", "",
          "Written by `python reproduce.py --report` from the committed `results/` (every table "
-         "and claim below is the runner's own, headed by how its rows were trained). Metrics in "
-         "percent on the synthetic test town; mean ± std over seeds. Training is deterministic on "
-         "one CPU and library version, not across CPUs: a rerun elsewhere gives other numbers "
-         "within the seed spreads. " + machines_line(studies) + " A record's `config_hash` and "
-         "`run_dir` in results.json name its run.", ""]
+         "and claim below is the runner's own). Metrics in percent on the synthetic test town; "
+         "mean ± std over seeds. Training is deterministic on one CPU family and library "
+         "version, not across them: a rerun elsewhere gives other numbers within the seed "
+         "spreads; each table's *trained on* column says where its seeds ran. "
+         + machines_line(studies) + " A record's `config_hash` and `run_dir` in results.json "
+         "name its run.", ""]
+  if shared:
+    out += ["**Training condition of every table below.** Every row is its study's base "
+            "config except where its name (and its study's list) says otherwise; the base "
+            f"differs from the paper's CARLA setup in: {bases.pop()}.", ""]
   for study, results, folder in studies:
     title, what = TITLES.get(study, (study, ""))
     record = os.path.relpath(os.path.join(folder, report.RESULTS_FILE), page_dir)
     out += [f"## {title}", "", what, "", f"`python reproduce.py --study={study}` · "
             f"[results.json]({record})", ""]
-    out += [report.markdown_table(results).rstrip(), ""]
+    table = report.markdown_table(results).rstrip()
     claims = report.claims_table(results)
+    if shared:                        # drop the repeated condition; keep the rows' own part
+      rows = report.rows_condition_text(results.get("condition") or {})
+      table = table.split("\n\n", 1)[1]
+      out += [rows, ""] if rows else []
+    out += [table, ""]
     if claims:
       out += [claims.split("\n\n", 1)[1].rstrip(), ""]
     for name in report.PLOTS.get(study, {}):

@@ -124,20 +124,30 @@ def _fmt(v: Any) -> str:
   return f"{v:g}" if isinstance(v, float) else str(v)
 
 
+def base_condition_text(condition: Mapping) -> str:
+  """Where a study's base config differs from the paper's CARLA setup, as a phrase."""
+  parts = [f"{_LABELS[k]} {_fmt(v['ours'])} (paper: {_fmt(v['paper'])})"
+           for k, v in condition.get("common", {}).items()]
+  return "; ".join(parts) if parts else "nothing"
+
+
+def rows_condition_text(condition: Mapping) -> str:
+  """The rows' own differences from the base, as a sentence ("" when none differs)."""
+  rows = {n: d for n, d in condition.get("rows", {}).items() if d}
+  if not rows:
+    return ""
+  return "Rows that differ from the base: " + "; ".join(
+      f"*{n}*: " + ", ".join(f"{_LABELS[k]} {_fmt(v)}" for k, v in d.items())
+      for n, d in rows.items()) + "."
+
+
 def condition_text(condition: Mapping) -> str:
   """One paragraph: the training condition of a results file (`results['condition']`)."""
-  common = condition.get("common", {})
-  parts = [f"{_LABELS[k]} {_fmt(v['ours'])} (paper: {_fmt(v['paper'])})"
-           for k, v in common.items()]
   text = ("**Training condition.** Every row is the study's base config except where its "
           "name (and the list below) says otherwise; the base differs from the paper's CARLA "
-          "setup in: " + ("; ".join(parts) if parts else "nothing") + ".")
-  rows = {n: d for n, d in condition.get("rows", {}).items() if d}
-  if rows:
-    text += " Rows that differ from the base: " + "; ".join(
-        f"*{n}*: " + ", ".join(f"{_LABELS[k]} {_fmt(v)}" for k, v in d.items())
-        for n, d in rows.items()) + "."
-  return text
+          "setup in: " + base_condition_text(condition) + ".")
+  rows = rows_condition_text(condition)
+  return text + (" " + rows if rows else "")
 
 
 def _with_condition(results: Mapping, body: str) -> str:
