@@ -389,7 +389,8 @@ def test_report_rewrites_outputs_from_results_alone(tmp_path, monkeypatch):
   assert open(out / "ablation" / "table.md").read() == open(
       os.path.join(ROOT, "results", "synthetic", "ablation", "table.md")).read()
   page = studies.results_page([("ablation", res, str(out / "ablation"))], str(tmp_path))
-  assert "## The paper's ablation" in page and "**Training condition of every table below.**" in page
+  assert "## The paper's ablation" in page
+  assert "**Training condition of every table below.**" in page
   assert page.count("Training condition") == 1           # stated once
   assert "](results/synthetic/ablation/ablation.png)" in page
 
