@@ -287,7 +287,13 @@ def test_probe_picture_labels_each_row_by_variant_and_depth_signal(tmp_path):
   assert [plots._depth_signal(results, r["name"]) for r in rows[:3]] == [
       "disparity loss", "no depth loss", "photometric loss"]
   path = tmp_path / "probe.png"
-  assert plots.plot_probe_rows(results, path, {"cmd": {"probe_carla_bad3_pct": 6.84}})
+  labels = plots.plot_probe_rows(results, path, {"cmd": {"probe_carla_bad3_pct": 6.84},
+                                                 "stereo": {"probe_carla_bad3_pct": 7.92}})
+  assert list(labels) == ["stereo: disparity loss (2 seeds)", "cmd, no disparity loss: no depth "
+                          "loss (1 seed)", "stereo, photometric loss: photometric loss (3 seeds)"]
+  # the paper's value only beside the row trained as the paper trained (no depth loss)
+  assert list(labels.values()) == [None, 6.84, None]
+  assert len(set(labels)) == len(labels)                 # every row told apart
   assert Image.open(path).size[1] > 150                  # three rows drawn, `full` has none
   assert not plots.plot_probe_rows({"study": "probe", "rows": rows[3:]}, tmp_path / "none.png")
   assert not (tmp_path / "none.png").exists()

@@ -76,47 +76,60 @@ def _depth_signal(results: Mapping, name: str) -> str:
   weights = {k: v.get("ours") for k, v in cond.get("common", {}).items()
              if k in ("loss.disparity_weight", "loss.photometric_weight")}
   weights.update(cond.get("rows", {}).get(name, {}))
-  on = [label for key, label in (("loss.disparity_weight", "disparity loss"),
+  row = next((r for r in results.get("rows", []) if r["name"] == name), {})
+  proxy = row.get("overrides", {}).get("loss.disparity_key") == "proxy_disparity"
+  on = [label for key, label in (("loss.disparity_weight",
+                                  "proxy disparity loss" if proxy else "disparity loss"),
                                  ("loss.photometric_weight", "photometric loss"))
         if float(weights.get(key) or 0) > 0]
   return " + ".join(on) or "no depth loss"
 
 
-def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> bool:
+def probe_label(results: Mapping, r: Mapping, n: int) -> str:
+  """A probed row's label: its name (unique in the study), the depth signal that trained its
+  volume and its seed count."""
+  return f"{r['name']}: {_depth_signal(results, r['name'])} ({n} seed{'s' if n > 1 else ''})"
+
+
+def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> dict[str, float | None]:
   """The disparity probe's 3-px error per probed row (lower: the frozen cost volume holds more
   depth) as seed mean ± std bars, one dot per seed, and the paper's CARLA value of the row's
-  variant (`paper[variant]['probe_carla_bad3_pct']`). False when no row is probed."""
+  variant (`paper[variant]['probe_carla_bad3_pct']`) beside the rows trained as the paper
+  trained (no depth loss). Returns {label: the paper's value drawn beside it, or None}, top
+  to bottom (empty, and nothing written, when no row is probed)."""
   rows = [(r, [s["bad3_pct"] for s in r.get("seeds", {}).values() if "bad3_pct" in s])
           for r in results["rows"]]
   rows = [(r, v) for r, v in rows if v]
   if not rows:
-    return False
-  fig = Figure(figsize=(8, 0.45 * len(rows) + 1.6))
+    return {}
+  fig = Figure(figsize=(9, 0.45 * len(rows) + 1.6))
   ax = fig.subplots()
   y = np.arange(len(rows))[::-1]
   stat = [metrics.seed_mean_std(v) for _, v in rows]
   ax.barh(y, [m for m, _ in stat], color="#6a9fd4", capsize=4, xerr=[s for _, s in stat],
           label="ours: seed mean ± std")
-  first = True
+  first, drawn = True, {}
   for yi, (r, v) in zip(y, rows):
     ax.scatter(v, np.full(len(v), yi) + np.linspace(-0.15, 0.15, len(v)), s=12,
                color="#1b3b6f", zorder=3)
     variant = r.get("overrides", {}).get("model.variant", r["name"])
     p = paper.get(variant, {}).get("probe_carla_bad3_pct")
+    if _depth_signal(results, r["name"]) != "no depth loss":
+      p = None                        # the paper's volumes were trained by the BEV loss only
+    drawn[probe_label(results, r, len(v))] = p
     if p is not None:
       ax.scatter([p], [yi], marker="D", color="#c0392b", zorder=5,
                  label="paper, CARLA (no depth loss)" if first else None)
       first = False
-  ax.set_yticks(y, [f"{r.get('overrides', {}).get('model.variant', r['name'])}, "
-                    f"{_depth_signal(results, r['name'])} ({len(v)} seed"
-                    f"{'s' if len(v) > 1 else ''})" for r, v in rows])
+  labels = [probe_label(results, r, len(v)) for r, v in rows]
+  ax.set_yticks(y, labels)
   ax.set_xlabel("3-px disparity error of the probe (%), lower is better")
   ax.set_title("disparity probe: how much depth each frozen cost volume holds")
   ax.legend(fontsize=8, loc="upper right")
   ax.grid(axis="x", alpha=0.3)
   fig.tight_layout()
   fig.savefig(str(path), dpi=120)
-  return True
+  return {label: drawn[label] for label in labels}
 
 
 def plot_study_distance(results: Mapping, path, names: Sequence[str] = ("stereo", "full")
