@@ -124,7 +124,7 @@ def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> dict[str, fl
   labels = [probe_label(results, r, len(v)) for r, v in rows]
   ax.set_yticks(y, labels)
   ax.set_xlabel("3-px disparity error of the probe (%), lower is better")
-  ax.set_title("disparity probe: how much depth each frozen cost volume holds")
+  ax.set_title("disparity probe: the depth in each frozen cost volume")
   ax.legend(fontsize=8, loc="upper right")
   ax.grid(axis="x", alpha=0.3)
   fig.tight_layout()
