@@ -1,6 +1,7 @@
-"""The README's examples run as written: its Python blocks, in order, against the shipped model
-(a block that starts with "# after `COMMAND`" runs that command first), and its minimal
-dataset.json reads. Its command lines are parsed by their tools' flags in test_cli_forms.py."""
+"""The examples of the README and docs/ run as written: each page's Python blocks, in order,
+against the shipped model (a block that starts with "# after `COMMAND`" runs that command
+first), and the README's minimal dataset.json reads. Their command lines are parsed by their
+tools' flags in test_cli_forms.py."""
 import json
 import os
 import re
@@ -16,6 +17,8 @@ from sbevnet_jax.data import authors_format as af
 from sbevnet_jax.data.synthetic import writer
 
 README = os.path.join(ROOT, "README.md")
+PAGES = ["README.md"] + sorted(os.path.join("docs", f)
+                               for f in os.listdir(os.path.join(ROOT, "docs")) if f.endswith(".md"))
 AFTER = re.compile(r"^# after `(.+)`$")
 
 
@@ -39,13 +42,21 @@ def test_the_block_reader_finds_the_readmes_examples():
   assert any(AFTER.match(code.splitlines()[0]) for _, code in blocks(README, "python"))
 
 
+WITH_PYTHON = [p for p in PAGES if blocks(os.path.join(ROOT, p), "python")]
+
+
+def test_the_pages_with_python_examples_are_the_ones_the_suite_runs():
+  assert {"README.md", "docs/predict.md", "docs/export.md"} <= set(WITH_PYTHON)
+
+
 @pytest.mark.slow
-def test_the_readmes_python_blocks_run_as_written(tmp_path, monkeypatch):
-  for name in ("checkpoints", "examples", "configs"):
+@pytest.mark.parametrize("page", WITH_PYTHON)
+def test_the_python_blocks_of_a_page_run_as_written(page, tmp_path, monkeypatch):
+  for name in ("checkpoints", "examples", "configs", "results"):
     os.symlink(os.path.join(ROOT, name), tmp_path / name)
   monkeypatch.chdir(tmp_path)
   namespace: dict = {}
-  for line, code in blocks(README, "python"):
+  for line, code in blocks(os.path.join(ROOT, page), "python"):
     first = code.splitlines()[0]
     m = AFTER.match(first)
     if m:
@@ -53,10 +64,11 @@ def test_the_readmes_python_blocks_run_as_written(tmp_path, monkeypatch):
       assert cmd[0] == "python", first
       r = subprocess.run([sys.executable, *cmd[1:]], capture_output=True, text=True,
                          env=child_env(), timeout=900)
-      assert r.returncode == 0, f"README.md:{line}: {m.group(1)}\n{r.stderr[-3000:]}"
-    exec(compile(code, f"README.md:{line}", "exec"), namespace)
-  assert namespace["log_probs"].shape[0] == 1
-  assert (namespace["out"].label.shape == namespace["log_probs"].shape[1:3])
+      assert r.returncode == 0, f"{page}:{line}: {m.group(1)}\n{r.stderr[-3000:]}"
+    exec(compile(code, f"{page}:{line}", "exec"), namespace)
+  if page == "README.md":
+    assert namespace["log_probs"].shape[0] == 1
+    assert namespace["out"].label.shape == namespace["log_probs"].shape[1:3]
 
 
 def test_the_readmes_minimal_dataset_json_is_enough_to_read(tmp_path):
