@@ -541,6 +541,11 @@ def test_the_proxy_claims_and_the_rule_that_decides_the_default():
                          stereo_both=((38, 12), (39, 11), (37, 13)))
   assert report.default_rule(both)["signal"] == "proxy + photometric loss"
   assert report.default_rule({"study": "self_supervised", "rows": []}) is None
+  # decided on three seeds a row only
+  one = _signal_results(stereo_proxy=((38, 15),), full_proxy=((49, 5), (50, 6), (51, 7)))
+  one["rows"][2]["stereo_gain_mean"] = 0.15
+  r = report.default_rule(one)
+  assert r["switch"] is None and "not decided yet" in r["text"] and "have 1 so far" in r["text"]
 
 
 @pytest.mark.slow

@@ -281,6 +281,7 @@ def depth_signal_summary(results: Mapping) -> list[str]:
 
 PROXY_SIGNALS = ("proxy disparity loss", "proxy + photometric loss")
 RULE_MIN_GAIN = 0.10      # the stereo gain (a fraction of mIoU) the proxy must reach for stereo
+RULE_SEEDS = 3            # seeds a row the rule is decided on
 
 
 def default_rule(results: Mapping) -> dict | None:
@@ -288,11 +289,16 @@ def default_rule(results: Mapping) -> dict | None:
   were trained: if `stereo` with the proxy (alone or with the photometric loss, whichever has
   the higher mean stereo gain) reaches a stereo gain of at least +10 and `full`'s mIoU with
   that signal is not below its mIoU with the ground-truth loss by more than two Welch standard
-  errors (a 'contradicts' verdict), the default trains with no depth label. Returns
+  errors (a 'contradicts' verdict), the default trains with no depth label. It is decided on
+  `RULE_SEEDS` seeds a row: before that, 'switch' is None and the text says so. Returns
   {'signal', 'gain', 'full', 'switch', 'text'}, or None while a row it needs has no seed."""
   gains = {k: row_entry(results, f"stereo ({k})").get("stereo_gain_mean") for k in PROXY_SIGNALS}
   if any(v is None for v in gains.values()):
     return None
+  names = ([f"stereo ({k})" for k in PROXY_SIGNALS] + ["full (disparity loss)"]
+           + [f"full ({k})" for k in PROXY_SIGNALS])
+  fewest = min(sum(1 for s in row_entry(results, n).get("seeds", {}).values() if "miou" in s)
+               for n in names)
   signal = max(PROXY_SIGNALS, key=lambda k: gains[k])
   full = _pair_claim(results, "", "full (disparity loss)", f"full ({signal})")
   if full is None:
@@ -301,12 +307,17 @@ def default_rule(results: Mapping) -> dict | None:
   full_ok = full["verdict"] != "contradicts"
   c = full["ours"]
   se = "no SE" if c["se"] is None else f"SE {100 * c['se']:.2f}"
-  switch = gain_ok and full_ok
+  switch = (gain_ok and full_ok) if fewest >= RULE_SEEDS else None
   text = (f"The default's rule: `stereo`'s better proxy signal ({signal}) gives a stereo gain "
           f"of {100 * gains[signal]:+.2f} ({'at least' if gain_ok else 'below'} +10), and "
           f"`full`'s mIoU with it differs from the ground-truth loss's by "
-          f"{100 * c['diff']:+.2f} ({se}, {full['verdict']}): the synthetic default "
-          + ("trains with no depth label." if switch else "keeps the ground-truth disparity."))
+          f"{100 * c['diff']:+.2f} ({se}, {full['verdict']})")
+  if switch is None:
+    text += (f": not decided yet (it is decided on {RULE_SEEDS} seeds a row; the rows it reads "
+             f"have {fewest} so far).")
+  else:
+    text += (": the synthetic default " + ("trains with no depth label." if switch
+                                           else "keeps the ground-truth disparity."))
   return {"signal": signal, "gain": gains[signal], "full": full, "switch": switch, "text": text}
 
 
