@@ -4,8 +4,9 @@ records every run as it finishes, then the seed summaries, the ensembles and the
 Done. A (row, seed) is done when `results.json` in the output folder records it under the
 same config hash (a clean clone with committed results has nothing to do), when another
 study's results beside it record the same run, or when its run directory holds the final
-checkpoint and its evaluation (`eval/metrics.json`), which is then harvested. Anything else
-is trained (an interrupted run resumes from its last checkpoint) and evaluated;
+checkpoint and its evaluation (`eval/metrics.json`), which is then harvested. A run whose
+training finished but whose evaluation did not is only evaluated. Anything else is trained
+(an interrupted run resumes from its last checkpoint) and evaluated;
 `results.json` is rewritten after every run. `max_runs` stops after that many new runs.
 `describe` is the dry run: what is done and what remains, with a time estimate.
 
@@ -163,18 +164,21 @@ def harvest(run_path: str, chash: str) -> dict | None:
   return record
 
 
-def _is_finished(run_path: str, config) -> bool:
-  """The run directory holds the final step (its config's total) and its evaluation."""
-  if not os.path.exists(_eval_file(run_path)):
-    return False
+def _is_trained(run_path: str) -> bool:
+  """The run directory holds its final step (the total its checkpoint's metadata records)."""
   step = _final_step(run_path)
-  meta = os.path.join(checkpoints.checkpoint_dir(run_path), str(step), "meta", "metadata")
   if step is None:
     return False
+  meta = os.path.join(checkpoints.checkpoint_dir(run_path), str(step), "meta", "metadata")
   if os.path.exists(meta):
     total = (_read_json(meta) or {}).get("total_steps")
     return total is None or int(total) == int(step)
   return True
+
+
+def _is_finished(run_path: str, config) -> bool:
+  """The run directory holds the final step (its config's total) and its evaluation."""
+  return os.path.exists(_eval_file(run_path)) and _is_trained(run_path)
 
 
 
@@ -296,6 +300,8 @@ def status(plan: Plan, results: Mapping) -> list[tuple[Task, str, dict | None]]:
       out.append((t, "finished" if os.path.exists(p) else "todo", None))
     elif _is_finished(t.run_dir, t.config):
       out.append((t, "finished", None))
+    elif _is_trained(t.run_dir):        # killed between its training and its evaluation
+      out.append((t, "trained", None))
     elif _final_step(t.run_dir) is not None:
       out.append((t, "partial", None))
     else:
@@ -345,7 +351,7 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
   code = provenance.git_commit()        # the code this process runs, whatever HEAD is later
   todo = status(plan, results)
   remaining = sum(1 for _, s, _ in todo if s not in ("recorded",))
-  check_datasets([t.config for t, s, _ in todo if s in ("todo", "partial")
+  check_datasets([t.config for t, s, _ in todo if s in ("todo", "partial", "trained")
                   and t.row.kind != "probe"])
   for task, state, rec in todo:
     entry = report.row_entry(results, task.row.name)
@@ -358,7 +364,7 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
     if task.row.kind == "probe":
       record = _do_probe(task, state, probe_steps, plan, log, code)
     else:
-      if state != "finished":
+      if state not in ("finished", "trained"):    # (a trained run is only evaluated below)
         if max_runs is not None and new >= max_runs:
           continue
         new += 1
@@ -426,8 +432,9 @@ def _do_probe(task: Task, state: str, steps: int, plan: Plan, log,
   result = _read_json(path) if state == "finished" else None
   if result is None:                  # not probed, or its probe.json is unreadable: probe
     if not _is_finished(task.run_dir, task.config):
-      log(f"[{plan.study}] {task.row.name} seed {task.seed}: training the probed run first")
-      train_run(task.config, task.run_dir, code)
+      if not _is_trained(task.run_dir):
+        log(f"[{plan.study}] {task.row.name} seed {task.seed}: training the probed run first")
+        train_run(task.config, task.run_dir, code)
       evaluate_run(task.run_dir, task.config)
     # written before probe.json (the done marker), so a probe that finished has it
     fileio.atomic_write_json(prov_path, provenance.provenance(code=code), indent=1)
@@ -548,7 +555,7 @@ def describe(plan: Plan, results: Mapping) -> str:
     if rec and "recorded_in" in rec and _recorded(results, t) is None:
       score += f" (recorded in {rec['recorded_in']})"
     lines.append(f"  {t.row.name:28s} seed {t.seed}: {s:9s}{score}  ({t.run_dir})")
-  n_todo = sum(1 for _, s, _ in st if s in ("todo", "partial"))
+  n_todo = sum(1 for _, s, _ in st if s in ("todo", "partial", "trained"))
   n_done = len(st) - n_todo
   est = estimate_s(results, plan)
   eta = (f"about {n_todo * est / 3600:.1f} h at {est / 60:.1f} min per run (the mean of the "
