@@ -121,12 +121,11 @@ def test_sidecar_describes_the_call(carla_run):
 
 
 def _doc_snippet() -> str:
-  """The python block of docs/predict.md's 'Exported function' section, as written."""
-  with open(os.path.join(ROOT, "docs", "predict.md")) as f:
+  """The python block of docs/export.md, as written."""
+  with open(os.path.join(ROOT, "docs", "export.md")) as f:
     text = f.read()
-  section = text.split("## Exported function", 1)[1].split("\n## ", 1)[0]
-  blocks = re.findall(r"```python\n(.*?)```", section, re.S)
-  assert len(blocks) == 1, "docs/predict.md 'Exported function' needs one python block"
+  blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+  assert len(blocks) == 1, "docs/export.md needs one python block"
   return blocks[0]
 
 
@@ -223,7 +222,7 @@ def test_cli_help_and_errors(tmp_path):
   assert first == ("Exports a checkpoint's inference function as one jax.export file plus a "
                    "JSON sidecar.")
   entries = proc.stdout.split("\n  --")[1:]
-  for flag in ("checkpoint", "out", "batch", "step", "platforms"):
+  for flag in ("checkpoint", "out", "batch_size", "step", "platforms"):
     (line,) = [e for e in entries if e.startswith(flag + ":")]
     assert "default" in line or "required" in line, line
   missing = str(tmp_path / "nope")

@@ -59,7 +59,7 @@ def test_probe_cli_on_a_smoke_checkpoint_writes_finite_scores(smoke_run, capsys)
   c, run_dir, root = smoke_run
   probe.TRACE_COUNTS.clear()
   rest = cli.parse_flags(probe.FLAGS, ["probe", "--checkpoint", run_dir, "--steps", "4",
-                                       "--batch_size-size", "2", "--out", str(root / "out"),
+                                       "--batch-size", "2", "--out", str(root / "out"),
                                        "--log-every", "2", "--bn-batches", "2"], probe.__doc__)
   try:
     assert probe.main(rest) == 0
