@@ -60,7 +60,8 @@ READS_A_DATASET = ("train.py", "evaluate.py", "reproduce.py", "sbevnet_jax.probe
                    "sbevnet_jax.data.check", "sbevnet_jax.data.proxy_disparity")
 GLOBAL_FLAGS = ("help", "helpfull", "helpshort", "verbose", "verbosity", "flagfile")
 # argparse, not absl: its --help and refusals are argparse's own
-ARGPARSE_TOOLS = {"tools/readme_tables.py": "readme_tables.py"}
+ARGPARSE_TOOLS = {"tools/readme_tables.py": "readme_tables.py",
+                  "tools/geometry_slips.py": "geometry_slips.py"}
 
 
 def tool_module(name):
@@ -306,3 +307,22 @@ def test_exports_default_outside_the_source_tree():
   assert r.returncode == 0, f"the default export {out} is not ignored by git"
   r = subprocess.run(["git", "check-ignore", "-q", "model.jax"], cwd=ROOT)
   assert r.returncode == 0, "an export written as model.jax into the root is not ignored"
+
+
+def test_documented_argparse_command_lines_parse():
+  """The README's and docs' command lines of the argparse tools parse with their parsers."""
+  seen = 0
+  for path in [os.path.join(ROOT, "README.md")] + sorted(glob.glob(os.path.join(ROOT, "docs",
+                                                                                 "*.md"))):
+    for text in open(path).read().splitlines():
+      for name in ARGPARSE_TOOLS:
+        m = re.search(rf"python3? {re.escape(name)}((?: --[\w=./:-]+| \[--[\w=./:.-]+\])*)", text)
+        if m:
+          args = [a.strip("[]") for a in m.group(1).split()]
+          mod = _script(name)
+          parser = getattr(mod, "parser", None)
+          if parser is None:
+            continue
+          parser().parse_args(args)
+          seen += 1
+  assert seen >= 1

@@ -593,3 +593,11 @@ def test_tables_and_claims_say_where_each_rows_seeds_were_trained():
   assert "trained on |" in table.splitlines()[2] and "| AVX2 (2) |" in table
   claims = report.claims_table(res)
   assert "| cannot resolve | AVX2 |" in claims and "| mixed |" in claims
+
+
+def test_the_ablations_full_seed_0_is_the_first_commands_training():
+  first = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
+  plan = studies.make_plan(first, "ablation", seeds=[0])
+  (full,) = [t for t in studies.tasks(plan) if t.row.name == "full"]
+  assert full.config.to_dict() == first.to_dict()          # field for field, seed 0 included
+  assert full.chash == studies.config_hash(first)

@@ -91,13 +91,17 @@ def slip_summary(slips: dict, grid: geometry.BEVGrid, edges=(5.0, 10.0, 20.0, 30
   return rows
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  p.add_argument("--config", default="configs/carla.py")
+  p.add_argument("--config", default="configs/carla.py", help="the config whose rig is read")
   p.add_argument("--feature_centre", type=float, default=0.5,
                  help="continuous image coordinate of feature 0's centre (0.5: ours; 2.0: the "
                       "centre of the 4x4 block)")
-  a = p.parse_args(argv)
+  return p
+
+
+def main(argv=None) -> int:
+  a = parser().parse_args(argv)
   g = config_lib.load_config(a.config).geometry
   grid = geometry.BEVGrid.from_config(g)
   s = reference_slips(geometry.Camera.from_config(g), grid, int(g.image_w), int(g.image_h),

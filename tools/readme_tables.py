@@ -86,12 +86,16 @@ def rewrite(text: str, results_dir: str, sections, name: str = "README.md"
   return "\n".join(lines), changed
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--check", action="store_true", help="report differences, change nothing")
   ap.add_argument("--results", default=os.path.join(ROOT, "results", "synthetic"),
                   help="the folder of the studies' results")
-  args = ap.parse_args(argv)
+  return ap
+
+
+def main(argv=None) -> int:
+  args = parser().parse_args(argv)
   differ = 0
   for name, sections in FILES.items():
     path = os.path.join(ROOT, name)
