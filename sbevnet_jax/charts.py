@@ -39,7 +39,7 @@ def plot_distance_curves(curves: Mapping[str, Mapping], path, *, title: str = ""
   """
   fig = Figure(figsize=(10, 4))
   distance_axes(fig, [(name, c["d"], c["within"]["miou"], c["beyond"]["miou"], None,
-                        name == "ensemble") for name, c in curves.items()])
+                        name.startswith("ensemble")) for name, c in curves.items()])
   if title:
     fig.suptitle(title)
   fig.tight_layout()

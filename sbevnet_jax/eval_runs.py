@@ -154,15 +154,16 @@ def output_paths(out_dir: str) -> dict:
       ("curves_png", "distance_curves.png"))}
 
 
-def write_outputs(rep: Mapping, out_dir: str) -> dict:
+def write_outputs(rep: Mapping, out_dir: str, labels: Mapping[str, str] | None = None) -> dict:
   """table.md, distance_curves.json and .png, then metrics.json in `out_dir`, each written
   atomically (`fileio`); metrics.json comes last, so its presence says the evaluation is
-  complete (what the study runner reads back). Returns the paths."""
+  complete (what the study runner reads back). `labels`: the picture's legend entry of each
+  model name (default the name). Returns the paths."""
   os.makedirs(out_dir, exist_ok=True)
   paths = output_paths(out_dir)
   fileio.atomic_write(paths["table"], eval_lib.markdown_table(rep))
   fileio.atomic_write_json(paths["curves_json"], rep["distance_curves"], indent=2)
-  curves = {n: c for n, c in rep["distance_curves"].items()
+  curves = {(labels or {}).get(n, n): c for n, c in rep["distance_curves"].items()
             if not n.endswith(eval_lib.NO_PARALLAX)}
   charts.plot_distance_curves(curves, paths["curves_png"])
   fileio.atomic_write_json(paths["metrics"],
@@ -208,5 +209,9 @@ def evaluate_run_dirs(run_dirs: Sequence[str], *, split: str = "test", out_dir: 
   if writer is not None:
     rep["outputs"].update(predictions=writer.pred_dir, panels=writer.panels,
                           legend=os.path.join(out_dir, "legend.png"))
-  write_outputs(rep, out_dir)
+  labels = {n: f"{n} ({c.model.variant}, {c.name})" for n, c in zip(names, configs)}
+  labels["ensemble"] = f"ensemble of the {len(names)} runs"
+  rep["outputs"]["curves_legend"] = [labels.get(n, n) for n in rep["distance_curves"]
+                                     if not n.endswith(eval_lib.NO_PARALLAX)]
+  write_outputs(rep, out_dir, labels)
   return rep

@@ -69,6 +69,9 @@ def test_cli_writes_table_curves_and_pictures(cli_run, capsys):
     assert os.path.getsize(os.path.join(out, f)) > 0
   curves = json.load(open(os.path.join(out, "distance_curves.json")))
   assert set(curves) == {"ckpt_0", "ckpt_1", "ensemble"} and curves["ensemble"]["d"] == [10, 20, 30]
+  # the distance picture's legend names each model's variant and config, and the ensemble
+  assert rep["outputs"]["curves_legend"] == ["ckpt_0 (full, tiny)", "ckpt_1 (full, tiny)",
+                                             "ensemble of the 2 runs"]
   assert sorted(os.listdir(os.path.join(out, "panels"))) == ["000000.png", "000001.png"]
   assert len(os.listdir(os.path.join(out, "predictions"))) == 6   # raw + colour per sample
 
