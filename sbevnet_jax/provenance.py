@@ -11,9 +11,15 @@ import subprocess
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+# What the tools write into a checkout (results and the results page): a difference there is
+# output, not code, and does not make a record's tree dirty.
+OUTPUTS = ("results", "docs/results.md")
+
+
 def git_commit(root: str = ROOT) -> tuple[str, bool | None]:
-  """(HEAD's commit, whether tracked files differ from it) of the git checkout whose top level
-  is `root`; ("unknown", None) when `root` is not one (an unpacked archive, no git)."""
+  """(HEAD's commit, whether tracked files other than the `OUTPUTS` differ from it) of the git
+  checkout whose top level is `root`; ("unknown", None) when `root` is not one (an unpacked
+  archive, no git)."""
   def git(*args):
     return subprocess.run(["git", "-C", root, *args], capture_output=True, text=True,
                           timeout=60)
@@ -23,7 +29,8 @@ def git_commit(root: str = ROOT) -> tuple[str, bool | None]:
     if top.returncode != 0 or len(lines) != 2 or (
         os.path.realpath(lines[0]) != os.path.realpath(root)):
       return "unknown", None
-    status = git("status", "--porcelain", "--untracked-files=no")
+    status = git("status", "--porcelain", "--untracked-files=no", "--", ".",
+                 *(f":(exclude){p}" for p in OUTPUTS))
   except (OSError, subprocess.SubprocessError):
     return "unknown", None
   return lines[1], (bool(status.stdout.strip()) if status.returncode == 0 else None)

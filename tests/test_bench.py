@@ -195,13 +195,17 @@ def test_git_commit_is_head_and_dirty_means_a_tracked_file_changed(tmp_path):
   repo.mkdir()
   _git(repo, "init", "-q")
   (repo / "a.txt").write_text("1")
-  _git(repo, "add", "a.txt")
+  (repo / "results").mkdir()
+  (repo / "results" / "r.json").write_text("{}")
+  _git(repo, "add", "a.txt", "results/r.json")
   _git(repo, "commit", "-q", "-m", "one")
   head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
                         text=True, check=True).stdout.strip()
   assert bench_common.git_commit(str(repo)) == (head, False)
   (repo / "new.txt").write_text("untracked files do not count")
   assert bench_common.git_commit(str(repo)) == (head, False)
+  (repo / "results" / "r.json").write_text('{"a study": "writes its results"}')
+  assert bench_common.git_commit(str(repo)) == (head, False)   # output, not code
   (repo / "a.txt").write_text("2")
   assert bench_common.git_commit(str(repo)) == (head, True)
   # not a checkout, or only a folder inside one: nothing to name
