@@ -1,6 +1,7 @@
 """The proxy disparity: closed-form scenes, its filters, its files, resume, and the reader."""
 import json
 import os
+import shutil
 
 import cv2
 import numpy as np
@@ -131,11 +132,18 @@ def _smoke():
   return config_lib.load_config("configs/synthetic.py:smoke")    # 96x56, max_disp 16
 
 
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+  return writer.generate(str(tmp_path_factory.mktemp("rendered") / "towns"), num_train=4,
+                         num_test=2, geometry=_smoke().geometry, workers=0, progress=False,
+                         supersample=1)
+
+
 @pytest.fixture
-def towns(tmp_path):
-  """Four training pairs in the smoke config's geometry."""
-  return writer.generate(str(tmp_path / "towns"), num_train=4, num_test=2,
-                         geometry=_smoke().geometry, workers=0, progress=False, supersample=1)
+def towns(rendered, tmp_path):
+  """Four training pairs in the smoke config's geometry (a fresh copy for each test)."""
+  shutil.copytree(os.path.dirname(rendered), tmp_path / "towns")
+  return str(tmp_path / "towns" / "dataset.json")
 
 
 def test_the_tool_writes_lists_scores_and_resumes(towns, monkeypatch):
