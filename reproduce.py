@@ -24,6 +24,7 @@ from absl import app, flags
 
 from sbevnet_jax import cli, fileio, sharding, studies
 from sbevnet_jax.studies import runner
+from sbevnet_jax.studies import verify as verify_study
 
 FLAGS = flags.FlagValues()
 _F = dict(flag_values=FLAGS)
@@ -86,8 +87,8 @@ def verify(plan) -> int:
   if not sep or not row or not seed.isdigit():
     raise app.UsageError(f"--verify={FLAGS.verify!r}: expected ROW:SEED, e.g. full:0")
   scratch = FLAGS.scratch or tempfile.mkdtemp(prefix="sbevnet_verify_")
-  out = runner.verify(plan, row, int(seed), scratch)
-  print(runner.verify_text(row, int(seed), out))
+  out = verify_study.verify(plan, row, int(seed), scratch)
+  print(verify_study.verify_text(row, int(seed), out))
   return 0 if out["same"] else 1
 
 

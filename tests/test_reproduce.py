@@ -11,7 +11,7 @@ import pytest
 from helpers import ROOT
 
 from sbevnet_jax import checkpoints, config_lib, errors, studies, training
-from sbevnet_jax.studies import page, report, runner
+from sbevnet_jax.studies import page, report, runner, verify
 
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
 COND = {"common": {"geometry.tx": {"ours": 0.8, "paper": 0.2}}, "rows": {}}
@@ -552,20 +552,20 @@ def test_the_proxy_claims_and_the_rule_that_decides_the_default():
 @ON_THE_STUDY
 def test_verify_retrains_a_recorded_seed_and_finds_it_bitwise_the_same(study, tmp_path):
   plan = study[0]
-  out = runner.verify(plan, "stereo", 0, str(tmp_path), log=lambda m: None)
+  out = verify.verify(plan, "stereo", 0, str(tmp_path), log=lambda m: None)
   assert out["same"], out["differences"]
   assert "cpu" not in out["provenance"] and "jax" not in out["provenance"]   # same machine
   assert out["record"]["miou"] == out["recorded"]["miou"]
-  assert "bitwise the same record" in runner.verify_text("stereo", 0, out)
+  assert "bitwise the same record" in verify.verify_text("stereo", 0, out)
   with pytest.raises(errors.UserInputError, match="exists; give an empty scratch folder"):
-    runner.verify(plan, "stereo", 0, str(tmp_path), log=lambda m: None)
+    verify.verify(plan, "stereo", 0, str(tmp_path), log=lambda m: None)
 
 
 def test_verify_says_which_fields_and_which_provenance_differ():
   out = {"same": False, "differences": {"miou": (0.4, 0.41)},
          "provenance": {"cpu": ("AMD EPYC, 2 CPUs, AVX2", "AMD EPYC, 2 CPUs, AVX-512")},
          "record": {"miou": 0.41}, "recorded": {"miou": 0.4}}
-  text = runner.verify_text("full", 0, out)
+  text = verify.verify_text("full", 0, out)
   assert "the record differs" in text and "miou: recorded 0.4, now 0.41" in text
   assert "cpu recorded 'AMD EPYC, 2 CPUs, AVX2', now 'AMD EPYC, 2 CPUs, AVX-512'" in text
 

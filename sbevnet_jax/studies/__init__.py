@@ -13,8 +13,8 @@ docs/studies.md describes the studies and how to run them.
 from sbevnet_jax.config_lib import apply_overrides, with_seed
 from sbevnet_jax.studies.identity import config_hash, run_dir
 from sbevnet_jax.studies.page import results_page
+from sbevnet_jax.studies.plots import PLOTS
 from sbevnet_jax.studies.report import (
-                                        PLOTS,
                                         RESULTS_FILE,
                                         claims,
                                         claims_table,

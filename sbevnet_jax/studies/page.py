@@ -7,7 +7,7 @@ import os
 from collections.abc import Mapping
 
 from sbevnet_jax import provenance
-from sbevnet_jax.studies import report
+from sbevnet_jax.studies import plots, report
 
 TITLES = {
     "ablation": ("The paper's ablation",
@@ -82,7 +82,7 @@ def results_page(studies: list[tuple[str, Mapping, str]], page_dir: str) -> str:
     out += [table, ""]
     if claims:
       out += [claims.split("\n\n", 1)[1].rstrip(), ""]
-    for name in report.PLOTS.get(study, {}):
+    for name in plots.PLOTS.get(study, {}):
       if os.path.exists(os.path.join(folder, name)):
         out += [f"![{study}: {name}]({os.path.relpath(os.path.join(folder, name), page_dir)})",
                 ""]

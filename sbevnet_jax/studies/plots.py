@@ -11,6 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from sbevnet_jax import charts, metrics
+from sbevnet_jax.studies.rows import PAPER
 
 
 def _done_rows(results: Mapping) -> list:
@@ -189,3 +190,22 @@ def plot_data_amount(results: Mapping, path) -> bool:
   fig.tight_layout()
   fig.savefig(str(path), dpi=120)
   return True
+
+
+def _distance_plot(names):
+  return lambda results, path: plot_study_distance(results, path, names)
+
+
+# The pictures of each study: file name -> writer(results, path) -> bool (False: nothing to draw).
+PLOTS = {
+    "ablation": {"ablation.png": lambda r, p: plot_study_rows(r, p, PAPER),
+                 "distance.png": _distance_plot(("stereo", "full"))},
+    "data_amount": {"data_amount.png": plot_data_amount},
+    "probe": {"probe.png": lambda r, p: plot_probe_rows(r, p, PAPER)},
+    "geometry": {"geometry.png": lambda r, p: plot_study_rows(r, p, PAPER),
+                 "distance.png": _distance_plot(("stereo", "stereo + exact geometry", "full",
+                                                 "full + exact geometry"))},
+    "self_supervised": {"self_supervised.png": lambda r, p: plot_study_rows(r, p, PAPER),
+                        "stereo_gain.png": lambda r, p: plot_study_rows(
+                            r, p, metric="stereo_gain")},
+}

@@ -387,8 +387,8 @@ def write_outputs(plan: Any, results: Mapping) -> dict:
   text = claims_table(results)
   if text:
     paths["claims"] = fileio.atomic_write(os.path.join(plan.out_dir, "claims.md"), text)
-  if plan.study in PLOTS:
-    for name, fn in PLOTS[plan.study].items():
+  if plan.study in plots.PLOTS:
+    for name, fn in plots.PLOTS[plan.study].items():
       path = os.path.join(plan.out_dir, name)
       if fn(results, path):
         paths[name] = path
@@ -592,27 +592,3 @@ def _claims_lines(rows: list[dict], unit: str = "mIoU points") -> str:
                "the CPU family every seed of both rows ran on, or *mixed* (training is "
                "deterministic on one family only).")
   return "\n".join(lines) + "\n"
-
-
-
-
-def _distance_plot(names):
-  return lambda results, path: plots.plot_study_distance(results, path, names)
-
-
-# The pictures of each study: file name -> writer(results, path) -> bool (False: nothing to draw).
-PLOTS = {
-    "ablation": {"ablation.png": lambda r, p: plots.plot_study_rows(r, p, PAPER),
-                 "distance.png": _distance_plot(("stereo", "full"))},
-    "data_amount": {"data_amount.png": plots.plot_data_amount},
-    "probe": {"probe.png": lambda r, p: plots.plot_probe_rows(r, p, PAPER)},
-    "geometry": {"geometry.png": lambda r, p: plots.plot_study_rows(r, p, PAPER),
-                 "distance.png": _distance_plot(("stereo", "stereo + exact geometry", "full",
-                                                 "full + exact geometry"))},
-    "self_supervised": {"self_supervised.png": lambda r, p: plots.plot_study_rows(r, p, PAPER),
-                        "stereo_gain.png": lambda r, p: plots.plot_study_rows(
-                            r, p, metric="stereo_gain")},
-}
-
-
-# ----------------------------------------------------------------------------- results page
