@@ -357,6 +357,7 @@ def test_training_condition_names_what_differs_from_the_paper_and_each_rows_chan
   cond = studies.training_condition(base)
   assert cond["geometry.tx"] == {"ours": 0.8, "paper": 0.2}
   assert cond["loss.disparity_weight"] == {"ours": 1.0, "paper": 0.0}
+  assert cond["loss.disparity_key"] == {"ours": "ground truth", "paper": "none"}
   assert cond["optim.num_epochs"]["ours"] == 3 and cond["image"]["ours"] == "192x112"
   assert cond["data.dataset_json"]["ours"].startswith("synthetic towns (600 train")
   assert cond["model"]["ours"].startswith("reduced")
@@ -369,7 +370,10 @@ def test_training_condition_names_what_differs_from_the_paper_and_each_rows_chan
   assert common == cond
   assert per_row["stereo (disparity loss)"] == {}
   assert per_row["stereo (photometric loss)"] == {"loss.disparity_weight": 0.0,
+                                                  "loss.disparity_key": "none",
                                                   "loss.photometric_weight": 1.0}
+  assert per_row["stereo (proxy disparity loss)"] == {
+      "loss.disparity_key": "a classical matcher's proxy (no label)"}
   with pytest.raises(ValueError, match="no training condition"):
     studies.markdown_table({"study": "x", "rows": []})
 
@@ -525,7 +529,8 @@ def test_the_proxy_claims_and_the_rule_that_decides_the_default():
   assert photo["ours"]["diff"] == pytest.approx(0.08) and photo["verdict"] == "supports"
   rule = report.default_rule(res)
   assert rule["signal"] == "proxy disparity loss" and rule["gain"] == pytest.approx(0.15)
-  assert rule["switch"] and "trains with no depth label" in rule["text"]
+  assert rule["switch"] and rule["text"].endswith(
+      "switch the synthetic default to no depth label (the proxy disparity loss).")
   # below +10, or full's mIoU clearly lower with the proxy: the default keeps the label
   low = _signal_results(stereo_proxy=((38, 9), (39, 9.5), (37, 8)),
                         full_proxy=((49, 5), (50, 6), (51, 7)))
@@ -534,7 +539,7 @@ def test_the_proxy_claims_and_the_rule_that_decides_the_default():
                           full_proxy=((44, 5), (45, 6), (44.5, 7)))
   r = report.default_rule(worse)
   assert r["full"]["verdict"] == "contradicts" and not r["switch"]
-  assert "keeps the ground-truth disparity" in r["text"]
+  assert r["text"].endswith("keep the ground-truth disparity in the synthetic default.")
   # the better of the two proxy signals is the one the rule takes
   both = _signal_results(stereo_proxy=((38, 9), (39, 9.5), (37, 8)),
                          full_proxy=((49, 5), (50, 6), (51, 7)),

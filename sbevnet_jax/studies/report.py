@@ -52,7 +52,8 @@ _WIDTHS = ("backbone_widths", "backbone_blocks", "spp_channels", "lastconv_chann
 _LABELS = {"data.dataset_json": "data", "geometry.tx": "stereo baseline (m)",
            "image": "image size", "geometry.max_disp": "disparity range (px)",
            "geometry.n_hmap": "BEV cells per side", "loss.disparity_weight":
-           "ground-truth disparity loss weight", "loss.photometric_weight":
+           "disparity loss weight", "loss.disparity_key": "disparity loss target",
+           "loss.photometric_weight":
            "photometric loss weight", "optim.num_epochs": "epochs",
            "optim.batch_size": "batch size", "model": "widths",
            "model.exact_geometry": "exact geometry", "train_fraction": "training data used"}
@@ -72,6 +73,14 @@ def _data_text(c: Mapping) -> str:
           + "".join(f", {e}" for e in extras) + ")")
 
 
+def _target_text(c: Mapping) -> str:
+  """What the disparity loss reads: none (weight 0), the ground truth or the matcher's proxy."""
+  if not _at(c, "loss.disparity_weight", 0.0):
+    return "none"
+  key = _at(c, "loss.disparity_key", "disparity")
+  return "ground truth" if key == "disparity" else "a classical matcher's proxy (no label)"
+
+
 def _widths_text(m: Mapping) -> str:
   ref = config_lib.base_config().model
   if all(list(_as_tuple(m.get(k))) == list(_as_tuple(ref[k])) for k in _WIDTHS):
@@ -89,10 +98,10 @@ def _readable(config: Any) -> tuple[dict, dict]:
   c = config.to_dict() if hasattr(config, "to_dict") else dict(config)
   ours = {"data.dataset_json": _data_text(c),
           "image": f"{_at(c, 'geometry.image_w')}x{_at(c, 'geometry.image_h')}",
-          "model": _widths_text(c.get("model", {}))}
+          "model": _widths_text(c.get("model", {})), "loss.disparity_key": _target_text(c)}
   paper = {"data.dataset_json": PAPER_SETUP["data.dataset_json"],
            "image": f"{PAPER_SETUP['geometry.image_w']}x{PAPER_SETUP['geometry.image_h']}",
-           "model": "the reference's"}
+           "model": "the reference's", "loss.disparity_key": "none"}
   for path in ("geometry.tx", "geometry.max_disp", "geometry.n_hmap", "loss.disparity_weight",
                "loss.photometric_weight", "optim.num_epochs", "optim.batch_size",
                "model.exact_geometry", "train_fraction"):
@@ -289,7 +298,7 @@ def default_rule(results: Mapping) -> dict | None:
   were trained: if `stereo` with the proxy (alone or with the photometric loss, whichever has
   the higher mean stereo gain) reaches a stereo gain of at least +10 and `full`'s mIoU with
   that signal is not below its mIoU with the ground-truth loss by more than two Welch standard
-  errors (a 'contradicts' verdict), the default trains with no depth label. It is decided on
+  errors (a 'contradicts' verdict), the default is to train with no depth label. It is decided on
   `RULE_SEEDS` seeds a row: before that, 'switch' is None and the text says so. Returns
   {'signal', 'gain', 'full', 'switch', 'text'}, or None while a row it needs has no seed."""
   gains = {k: row_entry(results, f"stereo ({k})").get("stereo_gain_mean") for k in PROXY_SIGNALS}
@@ -316,8 +325,8 @@ def default_rule(results: Mapping) -> dict | None:
     text += (f": not decided yet (it is decided on {RULE_SEEDS} seeds a row; the rows it reads "
              f"have {fewest} so far).")
   else:
-    text += (": the synthetic default " + ("trains with no depth label." if switch
-                                           else "keeps the ground-truth disparity."))
+    text += (f": switch the synthetic default to no depth label (the {signal})." if switch
+             else ": keep the ground-truth disparity in the synthetic default.")
   return {"signal": signal, "gain": gains[signal], "full": full, "switch": switch, "text": text}
 
 
