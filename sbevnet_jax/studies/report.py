@@ -73,11 +73,11 @@ def _data_text(c: Mapping) -> str:
           + "".join(f", {e}" for e in extras) + ")")
 
 
-def _target_text(c: Mapping) -> str:
-  """What the disparity loss reads: none (weight 0), the ground truth or the matcher's proxy."""
-  if not _at(c, "loss.disparity_weight", 0.0):
+def _target_text(weight: float, key: str = "disparity") -> str:
+  """What a disparity loss of `weight` on the batch key `key` reads: none (weight 0), the
+  ground truth or the matcher's proxy."""
+  if not weight:
     return "none"
-  key = _at(c, "loss.disparity_key", "disparity")
   return "ground truth" if key == "disparity" else "a classical matcher's proxy (no label)"
 
 
@@ -98,10 +98,12 @@ def _readable(config: Any) -> tuple[dict, dict]:
   c = config.to_dict() if hasattr(config, "to_dict") else dict(config)
   ours = {"data.dataset_json": _data_text(c),
           "image": f"{_at(c, 'geometry.image_w')}x{_at(c, 'geometry.image_h')}",
-          "model": _widths_text(c.get("model", {})), "loss.disparity_key": _target_text(c)}
+          "model": _widths_text(c.get("model", {})), "loss.disparity_key": _target_text(
+              _at(c, "loss.disparity_weight", 0.0), _at(c, "loss.disparity_key", "disparity"))}
   paper = {"data.dataset_json": PAPER_SETUP["data.dataset_json"],
            "image": f"{PAPER_SETUP['geometry.image_w']}x{PAPER_SETUP['geometry.image_h']}",
-           "model": "the reference's", "loss.disparity_key": "none"}
+           "model": "the reference's",
+           "loss.disparity_key": _target_text(PAPER_SETUP["loss.disparity_weight"])}
   for path in ("geometry.tx", "geometry.max_disp", "geometry.n_hmap", "loss.disparity_weight",
                "loss.photometric_weight", "optim.num_epochs", "optim.batch_size",
                "model.exact_geometry", "train_fraction"):
