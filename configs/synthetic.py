@@ -6,13 +6,17 @@ Smoke:  python train.py --config=configs/synthetic.py:smoke   (tiny model, 12 sa
 Data:   rendered by `sbevnet_jax.data.synthetic` into `data/synthetic/` the first time the config
         runs (CARLA's field of view at 192x112, max_disp 32, 48x48 BEV cells over CARLA's range
         and label ids; 600 train / 100 test samples); later runs reuse it.
-Rig:    a 0.8 m stereo baseline, and a disparity loss on the cost volume
-        (loss.disparity_weight = 1, the synthetic data's exact disparity). At CARLA's 0.2 m and
-        without that loss the trained network ignores the right image at this scale (the
-        stereo gain, mIoU with parallax minus with right = left, is about 0); with both, the
-        stereo-only variant gains several mIoU from parallax. Measured in
-        `python reproduce.py --study=parallax` (README, docs/studies.md). Paper-faithful
-        training: --config.loss.disparity_weight=0.
+Rig:    a 0.8 m stereo baseline, and no depth label: the cost volume is trained on the
+        disparity of a classical matcher's confident pixels (`loss.disparity_key =
+        "proxy_disparity"`, written once beside the images by
+        `sbevnet_jax.data.proxy_disparity`) and the photometric loss (right image warped onto
+        the left). At CARLA's 0.2 m and without a depth signal the trained network ignores
+        the right image at this scale (the stereo gain, mIoU with parallax minus with
+        right = left, is about 0); measured in `python reproduce.py --study=parallax` and
+        `--study=self_supervised` (README, docs/studies.md). Ground-truth depth instead:
+        --config.loss.disparity_key=disparity --config.loss.photometric_weight=0. Paper-faithful
+        training (no depth loss): --config.loss.disparity_weight=0
+        --config.loss.photometric_weight=0.
 Model:  the SBEVNet architecture ("full": stereo + RGB IPM + feature IPM) at reduced widths,
         between `config_lib.tiny_model` and the reference (~1.8M parameters instead of ~36M).
 Result: 3 epochs (600 steps of batch 3); the README's results table has the seeds and times.
@@ -58,8 +62,11 @@ def get_config(arg=None) -> ml_collections.ConfigDict:
   g.tx = 0.8                        # a wide-baseline rig (CARLA's is 0.2 m; see the docstring)
   # Model
   small_model(c)
-  # Loss: the disparity loss on the cost volume (the data has exact disparity; 0 = the paper)
+  # Loss: depth from the pair alone, the matcher's proxy disparity and the photometric loss
+  # (the paper: neither; the label: disparity_key="disparity", photometric_weight=0)
   c.loss.disparity_weight = 1.0
+  c.loss.disparity_key = "proxy_disparity"
+  c.loss.photometric_weight = 1.0
   # Optim: the authors' Adam, batch 3.
   c.optim.batch_size = 3
   c.optim.num_epochs = 3

@@ -219,9 +219,10 @@ def test_the_reader_reads_the_proxy_and_never_opens_the_ground_truth(towns, monk
 
 def test_disparity_key_is_checked_and_leaves_other_run_identities_alone():
   c = config_lib.load_config("configs/synthetic.py")
-  h = identity.config_hash(c)
   c.loss.disparity_key = "disparity"
-  assert identity.config_hash(c) == h                 # the default: the same runs as before
+  h = identity.config_hash(c)
+  del c.loss["disparity_key"]                         # the key at its default: the same runs
+  assert identity.config_hash(c) == h
   c.loss.disparity_key = "proxy_disparity"
   assert identity.config_hash(c) != h
   validate.check_config(c, training=True)

@@ -243,8 +243,12 @@ def test_cli_dry_run_on_a_clean_output_folder(tmp_path):
 
 def test_parallax_levers_match_the_embedded_default():
   c = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
-  default = studies.apply_overrides(c, studies.levers("full"))
+  signal = studies.DEPTH_SIGNALS["proxy + photometric loss"]
+  default = studies.apply_overrides(c, studies.levers("full", **signal))
   assert studies.config_hash(default) == studies.config_hash(c)   # levers() of the default
+  label = studies.apply_overrides(c, studies.levers("full"))       # the label: its own runs
+  assert label.loss.disparity_key == "disparity" and label.loss.photometric_weight == 0.0
+  assert studies.config_hash(label) != studies.config_hash(c)
   first = studies.apply_overrides(c, studies.levers(tx=0.2, disparity_weight=0.0))
   assert first.geometry.tx == 0.2 and first.loss.disparity_weight == 0.0
   assert first.data.dataset_json != c.data.dataset_json          # its own rendering
@@ -357,23 +361,25 @@ def test_training_condition_names_what_differs_from_the_paper_and_each_rows_chan
   cond = studies.training_condition(base)
   assert cond["geometry.tx"] == {"ours": 0.8, "paper": 0.2}
   assert cond["loss.disparity_weight"] == {"ours": 1.0, "paper": 0.0}
-  assert cond["loss.disparity_key"] == {"ours": "ground truth", "paper": "none"}
+  assert cond["loss.disparity_key"] == {"ours": "a classical matcher's proxy (no label)",
+                                        "paper": "none"}
+  assert cond["loss.photometric_weight"] == {"ours": 1.0, "paper": 0.0}
   assert cond["optim.num_epochs"]["ours"] == 3 and cond["image"]["ours"] == "192x112"
   assert cond["data.dataset_json"]["ours"].startswith("synthetic towns (600 train")
   assert cond["model"]["ours"].startswith("reduced")
-  assert "loss.photometric_weight" not in cond and "optim.batch_size" not in cond
+  assert "optim.batch_size" not in cond
   carla = config_lib.load_config(os.path.join(ROOT, "configs/carla.py"))
   assert set(studies.training_condition(carla)) == {"data.dataset_json"}   # PAPER_SETUP agrees
   rows = {r.name: studies.apply_overrides(base, r.overrides)
           for r in studies.STUDIES["self_supervised"]}
   common, per_row = studies.report.study_condition(base, rows)
   assert common == cond
-  assert per_row["stereo (disparity loss)"] == {}
+  assert per_row["stereo (proxy + photometric loss)"] == {}       # the default
   assert per_row["stereo (photometric loss)"] == {"loss.disparity_weight": 0.0,
-                                                  "loss.disparity_key": "none",
-                                                  "loss.photometric_weight": 1.0}
-  assert per_row["stereo (proxy disparity loss)"] == {
-      "loss.disparity_key": "a classical matcher's proxy (no label)"}
+                                                  "loss.disparity_key": "none"}
+  assert per_row["stereo (disparity loss)"] == {"loss.disparity_key": "ground truth",
+                                                "loss.photometric_weight": 0.0}
+  assert per_row["stereo (proxy disparity loss)"] == {"loss.photometric_weight": 0.0}
   with pytest.raises(ValueError, match="no training condition"):
     studies.markdown_table({"study": "x", "rows": []})
 
@@ -414,14 +420,26 @@ def test_the_results_page_counts_the_seed_records_of_each_machine_family():
   assert page.machines_line([("x", {"rows": []}, "")]) == "No seed record yet."
 
 
-@pytest.mark.parametrize("study", ["ablation", "data_amount", "geometry", "parallax"])
-def test_a_clean_clone_has_nothing_left_to_train_for_the_finished_studies(study, tmp_path):
+FINISHED_STUDIES = ("geometry", "parallax", "self_supervised")
+
+
+@pytest.mark.parametrize("study", sorted(studies.STUDIES))
+def test_a_clean_clone_finds_every_committed_record_and_nothing_to_train_in_finished_ones(
+    study, tmp_path):
   base = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
-  plan = studies.make_plan(base, study, out_dir=os.path.join(ROOT, "results", "synthetic", study),
-                           runs_root=str(tmp_path / "no_runs"))
-  states = {s for _, s, _ in studies.status(plan, studies.load_results(plan.out_dir))}
-  assert states == {"recorded"}, states
-  assert plan.seeds == ([0] if study == "parallax" else [0, 1, 2])
+  out_dir = os.path.join(ROOT, "results", "synthetic", study)
+  results = studies.load_results(out_dir)
+  committed = {(r["name"], s) for r in results.get("rows", [])
+               for s, rec in r.get("seeds", {}).items() if "failed" not in rec}
+  plan = studies.make_plan(base, study, out_dir=out_dir, runs_root=str(tmp_path / "no_runs"),
+                           seeds=sorted({int(s) for _, s in committed} | {0}))
+  recorded = {(t.row.name, str(t.seed)) for t, s, _ in studies.status(plan, results)
+              if s == "recorded"}
+  assert committed <= recorded, sorted(committed - recorded)   # no record of a stale config
+  if study in FINISHED_STUDIES:
+    plan = studies.make_plan(base, study, out_dir=out_dir, runs_root=str(tmp_path / "no_runs"))
+    assert {s for _, s, _ in studies.status(plan, results)} == {"recorded"}
+    assert plan.seeds == ([0] if study == "parallax" else [0, 1, 2])
 
 
 def test_the_self_supervised_summary_compares_the_three_depth_signals():

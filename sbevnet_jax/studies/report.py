@@ -390,19 +390,25 @@ def _probe_table(results: Mapping) -> str:
 
 
 def write_outputs(plan: Any, results: Mapping) -> dict:
-  """table.md and the study's pictures in the output folder."""
+  """table.md, claims.md and the study's pictures in the output folder; a claims file or
+  picture that the results no longer give (no row to compare or draw) is removed, so the
+  folder never shows what its results.json does not hold."""
   os.makedirs(plan.out_dir, exist_ok=True)
   paths = {"results": os.path.join(plan.out_dir, RESULTS_FILE),
            "table": os.path.join(plan.out_dir, "table.md")}
   fileio.atomic_write(paths["table"], markdown_table(results))
   text = claims_table(results)
+  claims_path = os.path.join(plan.out_dir, "claims.md")
   if text:
-    paths["claims"] = fileio.atomic_write(os.path.join(plan.out_dir, "claims.md"), text)
-  if plan.study in plots.PLOTS:
-    for name, fn in plots.PLOTS[plan.study].items():
-      path = os.path.join(plan.out_dir, name)
-      if fn(results, path):
-        paths[name] = path
+    paths["claims"] = fileio.atomic_write(claims_path, text)
+  elif os.path.exists(claims_path):
+    os.remove(claims_path)
+  for name, fn in plots.PLOTS.get(plan.study, {}).items():
+    path = os.path.join(plan.out_dir, name)
+    if fn(results, path):
+      paths[name] = path
+    elif os.path.exists(path):
+      os.remove(path)
   return paths
 
 

@@ -48,8 +48,10 @@ def _variant(v: str, **more) -> dict:
   return {"model.variant": v, **more}
 
 
-# The rendering and training levers of the embedded default (configs/synthetic.py; a test
-# checks they agree): a 0.8 m baseline and the disparity loss on the cost volume.
+# The levers' reference point: the embedded default's rig and schedule (configs/synthetic.py; a
+# test checks they agree), a 0.8 m baseline, with the ground-truth disparity loss as the depth
+# signal the parallax study varies its rig under. The default itself trains on the matcher's
+# proxy and the photometric loss: `levers(**DEPTH_SIGNALS["proxy + photometric loss"])`.
 DEFAULT_LEVERS = dict(tx=0.8, max_disp=32, width=192, epochs=3, exact=False,
                       disparity_weight=1.0, disparity_key="disparity", photometric_weight=0.0,
                       texture=1.0, pitch_jitter=0.0)
@@ -84,10 +86,8 @@ def levers(variant: str = "stereo", **changes) -> dict:
           "geometry.cy": height / 2, "optim.num_epochs": int(v["epochs"]),
           "model.exact_geometry": bool(v["exact"]),
           "loss.disparity_weight": float(v["disparity_weight"]),
-          **({"loss.photometric_weight": float(v["photometric_weight"])}
-             if v["photometric_weight"] else {}),
-          **({"loss.disparity_key": str(v["disparity_key"])}
-             if v["disparity_key"] != DEFAULT_LEVERS["disparity_key"] else {}),
+          "loss.photometric_weight": float(v["photometric_weight"]),
+          "loss.disparity_key": str(v["disparity_key"]),
           "data.synthetic.texture": float(v["texture"]),
           "data.synthetic.pitch_jitter": float(v["pitch_jitter"]),
           "data.synthetic.height_jitter": 0.1 if v["pitch_jitter"] else 0.0,
@@ -108,8 +108,8 @@ PARALLAX = (
     Row("stereo, 1.0 m baseline, 16 levels", levers(tx=1.0, max_disp=64, disparity_weight=0.0)),
     Row("stereo, 0.8 m, pitch and bounce", levers(disparity_weight=0.0, pitch_jitter=0.03)),
     Row("stereo, 0.8 m, pitch and bounce, disparity loss", levers(pitch_jitter=0.03)),
-    Row("stereo, default (0.8 m + disparity loss)", levers()),
-    Row("full, default (0.8 m + disparity loss)", levers("full")),
+    Row("stereo, 0.8 m + disparity loss", levers()),
+    Row("full, 0.8 m + disparity loss", levers("full")),
 )
 
 
@@ -146,16 +146,17 @@ STUDIES: dict[str, tuple[Row, ...]] = {
                              _variant("full", train_fraction=f,
                                       **({} if f == 1.0 else {"train.check_degenerate": False})))
                          for f in FRACTIONS),
-    "geometry": (Row("stereo", _variant("stereo")),
-                 Row("stereo + exact geometry",
-                     _variant("stereo", **{"model.exact_geometry": True})),
-                 Row("full", _variant("full")),
-                 Row("full + exact geometry", _variant("full", **{"model.exact_geometry": True}))),
-    "probe": (Row("stereo", _variant("stereo"), kind="probe"),
-              Row("cmd", _variant("cmd"), kind="probe"),
-              Row("stereo, no disparity loss", _variant("stereo", **{"loss.disparity_weight": 0.0}),
+    # The geometry and probe studies' label rows hold the depth signal at the ground-truth
+    # disparity loss (`levers`), the condition they compare the geometry and the volumes under.
+    "geometry": (Row("stereo", levers("stereo")),
+                 Row("stereo + exact geometry", levers("stereo", exact=True)),
+                 Row("full", levers("full")),
+                 Row("full + exact geometry", levers("full", exact=True))),
+    "probe": (Row("stereo", levers("stereo"), kind="probe"),
+              Row("cmd", levers("cmd"), kind="probe"),
+              Row("stereo, no disparity loss", levers("stereo", **DEPTH_SIGNALS["no depth loss"]),
                   kind="probe"),
-              Row("cmd, no disparity loss", _variant("cmd", **{"loss.disparity_weight": 0.0}),
+              Row("cmd, no disparity loss", levers("cmd", **DEPTH_SIGNALS["no depth loss"]),
                   kind="probe"),
               Row("stereo, photometric loss", levers(**DEPTH_SIGNALS["photometric loss"]),
                   kind="probe"),
@@ -163,7 +164,7 @@ STUDIES: dict[str, tuple[Row, ...]] = {
                   kind="probe"),
               Row("full, photometric loss", levers("full", **DEPTH_SIGNALS["photometric loss"]),
                   kind="probe"),
-              Row("full", _variant("full"), kind="probe"),
+              Row("full", levers("full"), kind="probe"),
               # the self_supervised study's texture x2 rows: does more texture give the
               # photometric loss's volume more depth?
               Row("stereo, no disparity loss, texture x2",
