@@ -114,9 +114,9 @@ PARALLAX = (
 
 
 # Depth signals of the stereo branch at the default rig (0.8 m): none (the paper), the
-# self-supervised photometric loss, the ground-truth disparity loss (the default), and the
-# disparity loss on a classical matcher's proxy (no label read), alone and with the
-# photometric loss.
+# self-supervised photometric loss, the ground-truth disparity loss, and the disparity loss on
+# a classical matcher's proxy (no label read), alone and with the photometric loss (the
+# default).
 PROXY = dict(disparity_key="proxy_disparity")
 DEPTH_SIGNALS = {"no depth loss": dict(disparity_weight=0.0),
                  "photometric loss": dict(disparity_weight=0.0, photometric_weight=1.0),
