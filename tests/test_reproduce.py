@@ -624,3 +624,12 @@ def test_the_ablations_full_seed_0_is_the_first_commands_training():
   (full,) = [t for t in studies.tasks(plan) if t.row.name == "full"]
   assert full.config.to_dict() == first.to_dict()          # field for field, seed 0 included
   assert full.chash == studies.config_hash(first)
+
+
+def test_the_probe_table_gives_the_papers_error_only_beside_rows_trained_as_the_paper():
+  res = studies.load_results(os.path.join(ROOT, "results", "synthetic", "probe"))
+  lines = [x for x in report.markdown_table(res).splitlines() if x.startswith("| ")][1:]
+  cells = {x.split(" | ")[0][2:]: x.split(" | ")[5] for x in lines}
+  with_paper = {name for name, p in cells.items() if p != "–"}
+  assert with_paper and all("no disparity loss" in name for name in with_paper), with_paper
+  assert cells["stereo"] == "–" and cells["stereo, no disparity loss"] == "7.92"

@@ -44,7 +44,7 @@ def test_train_batches_cover_each_epoch_once_and_shard_by_process():
     seen = sum(full[2 * epoch:2 * epoch + 2], [])
     assert len(set(seen)) == 8
   assert full[0] != full[2]                                    # reshuffled each epoch
-  # the old TrainBatches order: epoch e is default_rng([seed, e]).permutation(subset)
+  # the order: epoch e is default_rng([seed, e]).permutation(subset)
   perm0 = np.random.default_rng([3, 0]).permutation(10)
   assert full[0] == perm0[:4].tolist() and full[1] == perm0[4:8].tolist()
   halves = [_local_indices(src, 4, global_batch=4, seed=3, process_index=p, process_count=2)

@@ -284,13 +284,13 @@ def test_probe_picture_labels_each_row_by_variant_and_depth_signal(tmp_path):
            "seeds": seeds(11, 12, 10)},
           {"name": "full", "overrides": {"model.variant": "full"}, "seeds": {}}]
   results = {"study": "probe", "rows": rows, "condition": cond}
-  assert [plots._depth_signal(results, r["name"]) for r in rows[:3]] == [
-      "disparity loss", "no depth loss", "photometric loss"]
+  assert [plots.depth_signal(results, r["name"]) for r in rows[:3]] == [
+      "ground-truth disparity loss", "no depth loss", "photometric loss"]
   path = tmp_path / "probe.png"
   labels = plots.plot_probe_rows(results, path, {"cmd": {"probe_carla_bad3_pct": 6.84},
                                                  "stereo": {"probe_carla_bad3_pct": 7.92}})
-  assert list(labels) == ["stereo: disparity loss (2 seeds)", "cmd, no disparity loss: no depth "
-                          "loss (1 seed)", "stereo, photometric loss: photometric loss (3 seeds)"]
+  assert list(labels) == ["stereo: ground-truth disparity loss (2 seeds)",
+                          "cmd, no disparity loss (1 seed)", "stereo, photometric loss (3 seeds)"]
   # the paper's value only beside the row trained as the paper trained (no depth loss)
   assert list(labels.values()) == [None, 6.84, None]
   assert len(set(labels)) == len(labels)                 # every row told apart

@@ -70,9 +70,10 @@ def plot_study_rows(results: Mapping, path, paper: Mapping = {}, title: str | No
   return True
 
 
-def _depth_signal(results: Mapping, name: str) -> str:
-  """What supervised row `name`'s cost volume, from the results' training condition: 'disparity
-  loss', 'photometric loss' (both when both weigh) or 'no depth loss'."""
+def depth_signal(results: Mapping, name: str) -> str:
+  """What supervised row `name`'s cost volume, from the results' training condition:
+  'ground-truth disparity loss' or 'proxy disparity loss', 'photometric loss' (joined by ' + '
+  when both weigh) or 'no depth loss'."""
   cond = results.get("condition") or {}
   weights = {k: v.get("ours") for k, v in cond.get("common", {}).items()
              if k in ("loss.disparity_weight", "loss.photometric_weight")}
@@ -80,7 +81,8 @@ def _depth_signal(results: Mapping, name: str) -> str:
   row = next((r for r in results.get("rows", []) if r["name"] == name), {})
   proxy = row.get("overrides", {}).get("loss.disparity_key") == "proxy_disparity"
   on = [label for key, label in (("loss.disparity_weight",
-                                  "proxy disparity loss" if proxy else "disparity loss"),
+                                  "proxy disparity loss" if proxy
+                                  else "ground-truth disparity loss"),
                                  ("loss.photometric_weight", "photometric loss"))
         if float(weights.get(key) or 0) > 0]
   return " + ".join(on) or "no depth loss"
@@ -88,8 +90,9 @@ def _depth_signal(results: Mapping, name: str) -> str:
 
 def probe_label(results: Mapping, r: Mapping, n: int) -> str:
   """A probed row's label: its name (unique in the study), the depth signal that trained its
-  volume and its seed count."""
-  return f"{r['name']}: {_depth_signal(results, r['name'])} ({n} seed{'s' if n > 1 else ''})"
+  volume where the name does not name a loss, and its seed count."""
+  name = r["name"] if "loss" in r["name"] else f"{r['name']}: {depth_signal(results, r['name'])}"
+  return f"{name} ({n} seed{'s' if n > 1 else ''})"
 
 
 def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> dict[str, float | None]:
@@ -115,7 +118,7 @@ def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> dict[str, fl
                color="#1b3b6f", zorder=3)
     variant = r.get("overrides", {}).get("model.variant", r["name"])
     p = paper.get(variant, {}).get("probe_carla_bad3_pct")
-    if _depth_signal(results, r["name"]) != "no depth loss":
+    if depth_signal(results, r["name"]) != "no depth loss":
       p = None                        # the paper's volumes were trained by the BEV loss only
     drawn[probe_label(results, r, len(v))] = p
     if p is not None:
@@ -125,7 +128,7 @@ def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> dict[str, fl
   labels = [probe_label(results, r, len(v)) for r, v in rows]
   ax.set_yticks(y, labels)
   ax.set_xlabel("3-px disparity error of the probe (%), lower is better")
-  ax.set_title("disparity probe: the depth in each frozen cost volume")
+  fig.suptitle("disparity probe: the depth in each frozen cost volume")
   ax.legend(fontsize=8, loc="upper right")
   ax.grid(axis="x", alpha=0.3)
   fig.tight_layout()
@@ -164,8 +167,8 @@ def plot_study_distance(results: Mapping, path, names: Sequence[str] = ("stereo"
 
 
 def plot_data_amount(results: Mapping, path) -> bool:
-  """mIoU against the fraction of the training data used (seed mean ± std, seeds as dots),
-  with the paper's CARLA points (10%, 100%)."""
+  """`full`'s mIoU against the fraction of the training data used (seed mean ± std, seeds as
+  dots), with the paper's CARLA points (`PAPER`'s data-amount rows)."""
   pts = sorted(((r["overrides"].get("train_fraction", 1.0), r) for r in _done_rows(results)),
                key=lambda p: p[0])
   if not pts:
@@ -175,12 +178,15 @@ def plot_data_amount(results: Mapping, path) -> bool:
   f = [100 * p[0] for p in pts]
   ax.errorbar(f, [100 * p[1]["mean"]["miou"] for p in pts],
               yerr=[100 * p[1]["std"]["miou"] for p in pts], marker="o", capsize=4,
-              label="ours: seed mean ± std")
+              label="ours (full): seed mean ± std")
   for x, (_, r) in zip(f, pts):
     vals = [100 * v["miou"] for v in r["seeds"].values() if "miou" in v]
     ax.scatter([x] * len(vals), vals, s=10, color="#1b3b6f")
-  ax.scatter([10, 100], [26.10, 44.36], marker="D", color="#c0392b", zorder=5,
-             label="paper, CARLA (10%, 100%)")
+  paper = [(int(name.split(", ")[1].split("%")[0]), v["carla"]["miou"])
+           for name, v in PAPER.items() if name.startswith("full, ") and "% of the data" in name]
+  ax.scatter([x for x, _ in paper], [m for _, m in paper], marker="D", color="#c0392b",
+             zorder=5, label=f"paper, CARLA ({', '.join(f'{x}%' for x, _ in paper)})")
+  ax.set_title("full (SBEVNet): mIoU against the training data used", fontsize=10)
   ax.set_xscale("log")
   ax.set_xticks(f, [f"{v:g}%" for v in f])
   ax.set_xlabel("training data used")

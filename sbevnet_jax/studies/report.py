@@ -375,7 +375,7 @@ def _wall_line(results: Mapping) -> str:
 
 def _probe_table(results: Mapping) -> str:
   lines = ["| probed run | seeds | EPE (px) | 3-px error (%) | KITTI D1 (%) | paper 3-px error, "
-           "CARLA (%) | trained on |", "|---|---|---|---|---|---|---|"]
+           "CARLA, no depth loss (%) | trained on |", "|---|---|---|---|---|---|---|"]
   for r in results["rows"]:
     m, s = r.get("mean") or {}, r.get("std") or {}
     n = sum(1 for x in r.get("seeds", {}).values() if "bad3_pct" in x)
@@ -383,6 +383,8 @@ def _probe_table(results: Mapping) -> str:
       return "–" if k not in m else f"{m[k]:.2f}" if n < 2 else f"{m[k]:.2f} ± {s.get(k, 0):.2f}"
     variant = r.get("overrides", {}).get("model.variant", r["name"])
     p = PAPER.get(variant, {}).get("probe_carla_bad3_pct")
+    if plots.depth_signal(results, r["name"]) != "no depth loss":
+      p = None                        # the paper's volumes were trained by the BEV loss only
     lines.append(f"| {r['name']} | {n} | {cell('epe')} | {cell('bad3_pct')} | {cell('d1_pct')} "
                  f"| {p if p is not None else '–'} | {machines_cell(r)} |")
   lines += ["", "Probe wall times: " + _wall_line(results)]
