@@ -21,7 +21,7 @@ import sys
 import pytest
 from helpers import ROOT
 
-from sbevnet_jax import cli
+from sbevnet_jax import cli, config_lib
 
 
 def _script(path):
@@ -249,7 +249,21 @@ def test_refusals_of_real_processes():
 
 DOC_TOOLS = {**{n: n for n in TOOLS if n.endswith(".py")},
              **{f"-m {n}": n for n in TOOLS if not n.endswith(".py")}}
+# the benchmarks' command lines in the docs are checked against their flags too
+BENCH_TOOLS = {f"bench/{os.path.basename(p)}": f"bench/{os.path.basename(p)}"
+               for p in glob.glob(os.path.join(ROOT, "bench", "*.py"))
+               if "flags.FlagValues()" in open(p).read()}
 COMMAND = re.compile(r"python3? (-m [\w.]+|[\w/]+\.py)")
+
+
+def doc_tool_flags(tool):
+  """The FlagValues of a documented tool (a tool of TOOLS, or a benchmark script)."""
+  if tool in BENCH_TOOLS:
+    bench = os.path.join(ROOT, "bench")
+    if bench not in sys.path:
+      sys.path.insert(0, bench)                # bench scripts import bench/common.py
+    return _script(BENCH_TOOLS[tool]).FLAGS
+  return tool_module(DOC_TOOLS[tool]).FLAGS
 
 
 def documented_commands():
@@ -270,7 +284,7 @@ def documented_commands():
         tool = m.group(1)
         if tool.startswith("-m ") and not tool.startswith("-m sbevnet_jax"):
           continue
-        if tool.startswith("-m ") or tool in DOC_TOOLS:
+        if tool.startswith("-m ") or tool in DOC_TOOLS or tool in BENCH_TOOLS:
           rest = re.split(r"`|\s#|\s\|", text[m.end():])[0]
           out.append((os.path.relpath(path, ROOT), start + 1, tool, rest))
   return out
@@ -279,13 +293,18 @@ def documented_commands():
 def test_documented_command_lines_use_their_tools_flags():
   cmds = documented_commands()
   assert len(cmds) > 30
+  assert {t for _, _, t, _ in cmds} & set(BENCH_TOOLS)        # the benchmarks are read too
+  fields = config_lib.base_config().to_dict()
   bad = []
   for path, line, tool, rest in cmds:
     where = f"{path}:{line}: python {tool}{rest}"
-    if tool not in DOC_TOOLS:
+    if tool not in DOC_TOOLS and tool not in BENCH_TOOLS:
       bad.append(f"{where}: no such tool")
       continue
-    fv = tool_module(DOC_TOOLS[tool]).FLAGS
+    fv = doc_tool_flags(tool)
+    for field in re.findall(r"--config\.([A-Za-z][\w.]*)", rest):
+      if config_lib.get_path(fields, field.rstrip("."), KeyError) is KeyError:
+        bad.append(f"{where}: --config.{field}: no such config field")
     first = rest.split()[0] if rest.split() else ""
     if first and not first.startswith(("--", "[", "\\", "...", "$", "<", ">", "&", ";", ")")):
       bad.append(f"{where}: a positional argument {first!r}")

@@ -147,3 +147,21 @@ print("\\n".join(bad) or "ALL IMPORTED")
   assert r.returncode == 0, r.stderr[-3000:]
   assert r.stdout.strip().endswith("ALL IMPORTED"), r.stdout[-5000:]
   assert len(names) > 30                                # the walk found the package
+
+
+MAX_MODULE_LINES = 600
+
+
+def test_every_library_module_fits_in_600_lines_and_says_its_job():
+  too_long, silent = [], []
+  for folder, _, files in os.walk(os.path.join(ROOT, "sbevnet_jax")):
+    for name in files:
+      if name.endswith(".py"):
+        path = os.path.join(folder, name)
+        text = open(path).read()
+        if text.count("\n") > MAX_MODULE_LINES:
+          too_long.append(f"{os.path.relpath(path, ROOT)}: {text.count(chr(10))} lines")
+        if name != "__init__.py" and not ast.get_docstring(ast.parse(text)):
+          silent.append(os.path.relpath(path, ROOT))
+  assert not too_long, too_long
+  assert not silent, f"modules without a docstring saying their job: {silent}"

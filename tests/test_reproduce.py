@@ -11,7 +11,7 @@ import pytest
 from helpers import ROOT
 
 from sbevnet_jax import checkpoints, config_lib, errors, studies, training
-from sbevnet_jax.studies import page, report, runner, verify
+from sbevnet_jax.studies import condition, page, report, runner, verify
 
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
 COND = {"common": {"geometry.tx": {"ours": 0.8, "paper": 0.2}}, "rows": {}}
@@ -348,7 +348,7 @@ def test_every_committed_table_and_claims_file_is_headed_by_its_training_conditi
       if os.path.exists(path):
         head = open(path).read().split("\n\n", 1)[0]
         assert head.startswith("**Training condition.**"), path
-        assert head == studies.report.condition_text(res["condition"]), path
+        assert head == condition.condition_text(res["condition"]), path
     # the base config the runner recorded agrees with the condition it states
     c = res["config"]
     assert cond.get("geometry.tx", {}).get("ours", 0.2) == c["geometry"]["tx"]
@@ -372,7 +372,7 @@ def test_training_condition_names_what_differs_from_the_paper_and_each_rows_chan
   assert set(studies.training_condition(carla)) == {"data.dataset_json"}   # PAPER_SETUP agrees
   rows = {r.name: studies.apply_overrides(base, r.overrides)
           for r in studies.STUDIES["self_supervised"]}
-  common, per_row = studies.report.study_condition(base, rows)
+  common, per_row = condition.study_condition(base, rows)
   assert common == cond
   assert per_row["stereo (proxy + photometric loss)"] == {}       # the default
   assert per_row["stereo (photometric loss)"] == {"loss.disparity_weight": 0.0,

@@ -11,6 +11,7 @@
 docs/studies.md describes the studies and how to run them.
 """
 from sbevnet_jax.config_lib import apply_overrides, with_seed
+from sbevnet_jax.studies.condition import training_condition
 from sbevnet_jax.studies.identity import config_hash, run_dir
 from sbevnet_jax.studies.page import results_page
 from sbevnet_jax.studies.plots import PLOTS
@@ -19,7 +20,6 @@ from sbevnet_jax.studies.report import (
                                         claims,
                                         claims_table,
                                         markdown_table,
-                                        training_condition,
                                         write_outputs,
 )
 from sbevnet_jax.studies.rows import (

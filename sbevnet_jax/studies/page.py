@@ -7,7 +7,7 @@ import os
 from collections.abc import Mapping
 
 from sbevnet_jax import provenance
-from sbevnet_jax.studies import plots, report
+from sbevnet_jax.studies import condition, plots, report
 
 TITLES = {
     "ablation": ("The paper's ablation",
@@ -54,7 +54,7 @@ def results_page(studies: list[tuple[str, Mapping, str]], page_dir: str) -> str:
   runner wrote and the study's pictures (linked relative to `page_dir`). The base config's
   training condition is stated once when every study shares it; each study then says only how
   its rows differ from it."""
-  bases = {report.base_condition_text(r.get("condition") or {}) for _, r, _ in studies}
+  bases = {condition.base_condition_text(r.get("condition") or {}) for _, r, _ in studies}
   shared = len(bases) == 1
   out = ["# Results", "",
          "Written by `python reproduce.py --report` from the committed `results/` (every table "
@@ -76,7 +76,7 @@ def results_page(studies: list[tuple[str, Mapping, str]], page_dir: str) -> str:
     table = report.markdown_table(results).rstrip()
     claims = report.claims_table(results)
     if shared:                        # drop the repeated condition; keep the rows' own part
-      rows = report.rows_condition_text(results.get("condition") or {})
+      rows = condition.rows_condition_text(results.get("condition") or {})
       table = table.split("\n\n", 1)[1]
       out += [rows, ""] if rows else []
     out += [table, ""]

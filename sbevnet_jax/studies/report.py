@@ -1,5 +1,5 @@
-"""The studies' report: the paper-style tables, the paper's claims with our verdicts, the
-training condition every table is headed by, and the files they are written to."""
+"""The studies' report: the paper-style tables (headed by their training condition,
+`condition`), the paper's claims with our verdicts, and the files they are written to."""
 from __future__ import annotations
 
 import os
@@ -8,9 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from sbevnet_jax import config_lib, fileio, metrics, provenance
+from sbevnet_jax import fileio, metrics, provenance
 from sbevnet_jax.studies import plots, stats
-from sbevnet_jax.studies.rows import PAPER, PAPER_SETUP
+from sbevnet_jax.studies.condition import condition_text
+from sbevnet_jax.studies.rows import PAPER
 from sbevnet_jax.studies.stats import compare
 
 # A claim's verdict from `stats.verdict` of (ours - the baseline): where higher is better, and
@@ -42,123 +43,6 @@ def _pm(mean, std, key=None, n: int = 2) -> str:
   m = mean["miou"] if key is None else mean["iou"].get(key)
   s = std["miou"] if key is None else std["iou"].get(key)
   return f"{100 * m:.2f}" if n < 2 else f"{100 * m:.2f} ± {100 * s:.2f}"
-
-
-# ----------------------------------------------------------------------------- condition
-
-_WIDTHS = ("backbone_widths", "backbone_blocks", "spp_channels", "lastconv_channels",
-           "feat_channels", "refine_channels", "refine_blocks", "bev_channels", "unet_widths",
-           "head_res_blocks")
-_LABELS = {"data.dataset_json": "data", "geometry.tx": "stereo baseline (m)",
-           "image": "image size", "geometry.max_disp": "disparity range (px)",
-           "geometry.n_hmap": "BEV cells per side", "loss.disparity_weight":
-           "disparity loss weight", "loss.disparity_key": "disparity loss target",
-           "loss.photometric_weight":
-           "photometric loss weight", "optim.num_epochs": "epochs",
-           "optim.batch_size": "batch size", "model": "widths",
-           "model.exact_geometry": "exact geometry", "train_fraction": "training data used"}
-
-
-_at = config_lib.get_path
-
-
-def _data_text(c: Mapping) -> str:
-  syn = _at(c, "data.synthetic") or {}
-  if not syn:
-    return str(_at(c, "data.dataset_json", ""))
-  extras = [f"texture x{syn['texture']:g}"] if syn.get("texture", 1.0) != 1.0 else []
-  if syn.get("pitch_jitter"):
-    extras.append(f"pitch jitter {syn['pitch_jitter']:g} rad")
-  return (f"synthetic towns ({syn.get('num_train')} train / {syn.get('num_test')} test samples"
-          + "".join(f", {e}" for e in extras) + ")")
-
-
-def _target_text(weight: float, key: str = "disparity") -> str:
-  """What a disparity loss of `weight` on the batch key `key` reads: none (weight 0), the
-  ground truth or the matcher's proxy."""
-  if not weight:
-    return "none"
-  return "ground truth" if key == "disparity" else "a classical matcher's proxy (no label)"
-
-
-def _widths_text(m: Mapping) -> str:
-  ref = config_lib.base_config().model
-  if all(list(_as_tuple(m.get(k))) == list(_as_tuple(ref[k])) for k in _WIDTHS):
-    return "the reference's"
-  return (f"reduced (backbone {tuple(m['backbone_widths'])}, BEV {m['bev_channels']} channels, "
-          f"U-Net {tuple(m['unet_widths'])})")
-
-
-def _as_tuple(v) -> tuple:
-  return tuple(v) if isinstance(v, (list, tuple)) else (v,)
-
-
-def _readable(config: Any) -> tuple[dict, dict]:
-  """(ours, the paper's) readable values of every `_LABELS` field of a training config."""
-  c = config.to_dict() if hasattr(config, "to_dict") else dict(config)
-  ours = {"data.dataset_json": _data_text(c),
-          "image": f"{_at(c, 'geometry.image_w')}x{_at(c, 'geometry.image_h')}",
-          "model": _widths_text(c.get("model", {})), "loss.disparity_key": _target_text(
-              _at(c, "loss.disparity_weight", 0.0), _at(c, "loss.disparity_key", "disparity"))}
-  paper = {"data.dataset_json": PAPER_SETUP["data.dataset_json"],
-           "image": f"{PAPER_SETUP['geometry.image_w']}x{PAPER_SETUP['geometry.image_h']}",
-           "model": "the reference's",
-           "loss.disparity_key": _target_text(PAPER_SETUP["loss.disparity_weight"])}
-  for path in ("geometry.tx", "geometry.max_disp", "geometry.n_hmap", "loss.disparity_weight",
-               "loss.photometric_weight", "optim.num_epochs", "optim.batch_size",
-               "model.exact_geometry", "train_fraction"):
-    ours[path], paper[path] = _at(c, path, PAPER_SETUP[path]), PAPER_SETUP[path]
-  return ours, paper
-
-
-def training_condition(config: Any) -> dict:
-  """Where a training config differs from the paper's CARLA setup (`PAPER_SETUP`): field ->
-  {'ours', 'paper'} (readable values), in a fixed order. `config`: a ConfigDict or its dict."""
-  ours, paper = _readable(config)
-  return {k: {"ours": ours[k], "paper": paper[k]} for k in _LABELS if ours[k] != paper[k]}
-
-
-def study_condition(base: Any, row_configs: Mapping[str, Any]) -> tuple[dict, dict[str, dict]]:
-  """(`training_condition` of the study's base config, row name -> {field: value} where that
-  row's training config differs from the base) over a study's rows (name -> config)."""
-  ref, _ = _readable(base)
-  rows = {}
-  for name, c in row_configs.items():
-    ours, _ = _readable(c)
-    rows[name] = {k: ours[k] for k in _LABELS if ours[k] != ref[k]}
-  return training_condition(base), rows
-
-
-def _fmt(v: Any) -> str:
-  if isinstance(v, bool):
-    return "on" if v else "off"
-  return f"{v:g}" if isinstance(v, float) else str(v)
-
-
-def base_condition_text(condition: Mapping) -> str:
-  """Where a study's base config differs from the paper's CARLA setup, as a phrase."""
-  parts = [f"{_LABELS[k]} {_fmt(v['ours'])} (paper: {_fmt(v['paper'])})"
-           for k, v in condition.get("common", {}).items()]
-  return "; ".join(parts) if parts else "nothing"
-
-
-def rows_condition_text(condition: Mapping) -> str:
-  """The rows' own differences from the base, as a sentence ("" when none differs)."""
-  rows = {n: d for n, d in condition.get("rows", {}).items() if d}
-  if not rows:
-    return ""
-  return "Rows that differ from the base: " + "; ".join(
-      f"*{n}*: " + ", ".join(f"{_LABELS[k]} {_fmt(v)}" for k, v in d.items())
-      for n, d in rows.items()) + "."
-
-
-def condition_text(condition: Mapping) -> str:
-  """One paragraph: the training condition of a results file (`results['condition']`)."""
-  text = ("**Training condition.** Every row is the study's base config except where its "
-          "name (and the list below) says otherwise; the base differs from the paper's CARLA "
-          "setup in: " + base_condition_text(condition) + ".")
-  rows = rows_condition_text(condition)
-  return text + (" " + rows if rows else "")
 
 
 def _with_condition(results: Mapping, body: str) -> str:

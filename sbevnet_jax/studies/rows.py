@@ -19,7 +19,7 @@ A study is a list of rows (`Row`: a name and config overrides on top of the base
                    full
 
 `PAPER` holds the paper's numbers; `PAPER_SETUP` the training setup of its CARLA rows, which
-every results table states its own differences from (`report.training_condition`).
+every results table states its own differences from (`condition.training_condition`).
 """
 from __future__ import annotations
 

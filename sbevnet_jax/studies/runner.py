@@ -48,7 +48,7 @@ from sbevnet_jax import (
 )
 from sbevnet_jax.config_lib import apply_overrides, with_seed
 from sbevnet_jax.data import pipeline
-from sbevnet_jax.studies import report
+from sbevnet_jax.studies import condition, report
 from sbevnet_jax.studies.identity import config_hash, run_dir
 from sbevnet_jax.studies.rows import DEFAULT_SEEDS, PAPER, SEEDS, STUDIES, Row
 from sbevnet_jax.studies.stats import summarise
@@ -470,7 +470,8 @@ def _skeleton(plan: Plan, results: Mapping) -> dict:
   out["rows"] = rows
   out["paper"] = {r["name"]: PAPER[r["name"]] for r in rows if r["name"] in PAPER}
   every = STUDIES.get(plan.study, plan.rows)
-  common, per_row = report.study_condition(plan.base, {r.name: plan.row_config(r) for r in every})
+  common, per_row = condition.study_condition(plan.base,
+                                              {r.name: plan.row_config(r) for r in every})
   out["condition"] = {"common": common,
                       "rows": {n: d for n, d in per_row.items() if n in have | {
                           r.name for r in plan.rows}}}
