@@ -68,9 +68,13 @@ def test_scores_projection_averages_the_points_of_a_cell():
 
 
 def smoke_config(variant):
+  """The smoke config with a Pseudo-LiDAR variant, its depth network on the ground truth (the
+  photometric loss is the SBEVNet variants'; these variants do not read it)."""
   c = synthetic.get_config("smoke")
   c.model.variant = variant
   c.model.n_classes = 11
+  c.loss.disparity_key = "disparity"
+  c.loss.photometric_weight = 0.0
   return c
 
 

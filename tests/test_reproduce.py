@@ -18,9 +18,14 @@ COND = {"common": {"geometry.tx": {"ours": 0.8, "paper": 0.2}}, "rows": {}}
 
 
 def smoke_config(tmp):
+  """The smoke config for the runner's mechanics, which do not depend on the depth signal:
+  the ground-truth disparity loss alone (a smaller train step to compile than the default's
+  proxy + photometric loss, and no proxy to compute)."""
   c = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py:smoke"))
   c.data.dataset_json = str(tmp / "data" / "dataset.json")
   c.train.log_images = 0
+  c.loss.disparity_key = "disparity"
+  c.loss.photometric_weight = 0.0
   return c
 
 
