@@ -75,3 +75,19 @@ def test_a_missing_section_or_table_is_named(tmp_path):
   os.remove(tmp_path / "ablation" / "table.md")
   with pytest.raises(SystemExit, match="ablation/table.md does not exist"):
     readme_tables.rewrite(README, res, SECTIONS)
+
+
+def test_the_first_commands_figure_is_the_ablations_full_seed_0_on_the_cpu_it_names():
+  import json
+  import re
+  readme = open(os.path.join(ROOT, "README.md")).read()
+  m = re.search(r"leaves the run in `runs/synthetic/ckpt_0`:\s+([\d.]+) mIoU on the (\S+) EPYC",
+                readme)
+  assert m, "the README's first-command figure"
+  with open(os.path.join(ROOT, "results", "synthetic", "ablation", "results.json")) as f:
+    rows = {r["name"]: r for r in json.load(f)["rows"]}
+  rec = rows["full"]["seeds"]["0"]
+  assert m.group(1) == f"{100 * rec['miou']:.2f}"
+  assert rec["provenance"]["cpu"].endswith(m.group(2)) and not rec["provenance"]["dirty"]
+  shipped = open(os.path.join(ROOT, "docs", "shipped_model.md")).read()
+  assert f"**{100 * rec['miou']:.2f} mIoU**" in shipped          # the shipped model is that run
