@@ -91,3 +91,15 @@ def test_the_first_commands_figure_is_the_ablations_full_seed_0_on_the_cpu_it_na
   assert rec["provenance"]["cpu"].endswith(m.group(2)) and not rec["provenance"]["dirty"]
   shipped = open(os.path.join(ROOT, "docs", "shipped_model.md")).read()
   assert f"**{100 * rec['miou']:.2f} mIoU**" in shipped          # the shipped model is that run
+
+
+def test_ci_runs_exactly_the_readmes_two_commands_test_one():
+  import re
+  readme = open(os.path.join(ROOT, "README.md")).read()
+  blocks = re.findall(r"```bash\n(.*?)\n```", readme, re.S)
+  install, tests = blocks[0].strip(), blocks[1].strip()
+  assert install.endswith("pip install -e . && python train.py --config=configs/synthetic.py")
+  assert "ruff check ." in tests and '-m "not slow"' in tests and "-m slow" in tests
+  ci = [line for line in open(os.path.join(ROOT, ".ci", "run")).read().splitlines()
+        if line and not line.startswith(("#", "set ", "cd "))]
+  assert ci == [tests]
