@@ -179,9 +179,11 @@ def rendered_batch(c, n=2):
   return {k: np.stack([o[k] for o in out]) for k in out[0]}
 
 
-def train_steps(model, config, variables, batch, steps: int, lr: float) -> list[dict]:
+def train_steps(model, config, variables, batch, steps: int, lr: float,
+                with_state: bool = False):
   """`steps` of the real train step (`training.train_step`, Adam at `lr`) on one batch;
-  returns each step's metrics as floats (loss parts, loss, grad norm, ...)."""
+  returns each step's metrics as floats (loss parts, loss, grad norm, ...), and with
+  `with_state` the final train state too: (metrics, state)."""
   config = ml_collections.ConfigDict(config.to_dict())
   config.optim.lr = lr
   tx = training.make_optimizer(config)
@@ -191,7 +193,7 @@ def train_steps(model, config, variables, batch, steps: int, lr: float) -> list[
   for _ in range(steps):
     state, metrics = step(state, batch)
     hist.append({k: float(v) for k, v in jax.device_get(metrics).items()})
-  return hist
+  return (hist, state) if with_state else hist
 
 
 # ----------------------------------------------------------------------------- training runs

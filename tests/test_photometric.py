@@ -127,20 +127,21 @@ def test_photometric_weight_adds_the_head_and_trains_without_disparity_in_the_ba
   assert "disparity_head" in v["params"]
   batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, 2))
   del batch["disparity"]                                      # never read by this loss
-
-  def photo(params):
-    (_, aux), _ = m.apply({**v, "params": params}, batch, train=True, mutable=["batch_stats"])
-    return losses.sbevnet_loss(aux["bev_concat"][..., :0].sum() + jnp.zeros((2, 16, 16, 11)),
-                               aux, {**batch, "mask": jnp.zeros((2, 16, 16), bool)}, c)[0]
-
-  # the photometric loss alone reaches the head, the 3-D refinement and the feature extractor
-  g = jax.jit(jax.grad(photo))(v["params"])
-  for name in ("disparity_head", "cost_vol_refine", "feature_extraction"):
-    assert float(optax_norm(g[name])) > 0, name
-  hist = fakes.train_steps(m, c, v, batch, 2, 3e-3)
+  # No visible BEV cell: the cross-entropy is 0 and gives no gradient, so what the real train
+  # step (one compilation) moves, the photometric loss alone moved (Adam moves a parameter
+  # only where its gradient was ever non-zero).
+  batch["mask"] = jnp.zeros_like(batch["mask"])
+  hist, state = fakes.train_steps(m, c, v, batch, 2, 3e-3, with_state=True)
   assert all(h["finite"] == 1 and np.isfinite(h["photo"]) for h in hist)
-  assert "disp_l1" not in hist[0] and 0 < hist[0]["photo_frac"] <= 1
+  assert "disp_l1" not in hist[0] and 0 < hist[0]["photo_frac"] <= 1 and hist[0]["ce"] == 0
   assert hist[1]["photo"] != hist[0]["photo"]                  # the disparity head moved
+  moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), state.params, v["params"])
+  # it reaches the head, the 3-D refinement and the feature extractor, and not the BEV head
+  for name in ("disparity_head", "cost_vol_refine", "feature_extraction"):
+    assert max(jax.tree.leaves(moved[name])) > 0, name
+  bev = [k for k in moved if k not in ("disparity_head", "cost_vol_refine",
+                                        "feature_extraction")]
+  assert bev and max(max(jax.tree.leaves(moved[k])) for k in bev) == 0, bev
 
 
 def test_the_train_step_traces_without_disparity_in_the_batch():
@@ -159,10 +160,6 @@ def test_the_train_step_traces_without_disparity_in_the_batch():
   _, metrics = jax.eval_shape(functools.partial(training.train_step, model=m, config=c),
                               state, batch)
   assert {"photo", "photo_smooth", "photo_frac"} <= set(metrics) and "disp_l1" not in metrics
-
-
-def optax_norm(tree):
-  return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(tree)))
 
 
 def test_photometric_loss_is_ignored_by_a_variant_without_a_cost_volume():
