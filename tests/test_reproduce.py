@@ -638,3 +638,12 @@ def test_the_probe_table_gives_the_papers_error_only_beside_rows_trained_as_the_
   with_paper = {name for name, p in cells.items() if p != "–"}
   assert with_paper and all("no disparity loss" in name for name in with_paper), with_paper
   assert cells["stereo"] == "–" and cells["stereo, no disparity loss"] == "7.92"
+
+
+@pytest.mark.parametrize("study", ["ablation", "data_amount"])
+def test_every_headline_record_has_clean_provenance_from_one_cpu_family(study):
+  res = studies.load_results(os.path.join(ROOT, "results", "synthetic", study))
+  recs = [rec for r in res["rows"] for rec in r.get("seeds", {}).values() if "miou" in rec]
+  assert recs
+  assert all(rec.get("provenance", {}).get("dirty") is False for rec in recs)
+  assert len({rec["provenance"]["cpu"] for rec in recs}) == 1
