@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import ROOT
 
-from sbevnet_jax import checkpoints, config_lib, errors, studies, training
+from sbevnet_jax import checkpoints, config_lib, errors, provenance, studies, training
 from sbevnet_jax.studies import condition, page, report, runner, verify
 
 CLASSES = ("road", "sidewalk", "car", "building", "vegetation")
@@ -646,4 +646,4 @@ def test_every_headline_record_has_clean_provenance_from_one_cpu_family(study):
   recs = [rec for r in res["rows"] for rec in r.get("seeds", {}).values() if "miou" in rec]
   assert recs
   assert all(rec.get("provenance", {}).get("dirty") is False for rec in recs)
-  assert len({rec["provenance"]["cpu"] for rec in recs}) == 1
+  assert len({provenance.family(rec["provenance"]) for rec in recs}) == 1
