@@ -647,3 +647,18 @@ def test_every_headline_record_has_clean_provenance_from_one_cpu_family(study):
   assert recs
   assert all(rec.get("provenance", {}).get("dirty") is False for rec in recs)
   assert len({provenance.family(rec["provenance"]) for rec in recs}) == 1
+
+
+def test_write_outputs_removes_claims_and_pictures_the_results_no_longer_give(tmp_path):
+  base = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py"))
+  plan = studies.make_plan(base, "data_amount", out_dir=str(tmp_path / "out"),
+                           runs_root=str(tmp_path / "runs"))
+  committed = studies.load_results(os.path.join(ROOT, "results", "synthetic", "data_amount"))
+  paths = report.write_outputs(plan, committed)
+  assert {"claims", "data_amount.png"} <= set(paths)
+  assert os.path.exists(paths["claims"]) and os.path.exists(paths["data_amount.png"])
+  empty = runner._skeleton(plan, {})                         # no row recorded any more
+  paths = report.write_outputs(plan, empty)
+  assert not (tmp_path / "out" / "claims.md").exists()
+  assert not (tmp_path / "out" / "data_amount.png").exists()
+  assert os.path.exists(paths["table"])

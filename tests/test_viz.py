@@ -6,7 +6,7 @@ from PIL import Image, ImageDraw
 
 from sbevnet_jax import charts, geometry, viz
 from sbevnet_jax import config_lib as common
-from sbevnet_jax.studies import plots
+from sbevnet_jax.studies import condition, plots
 
 GRID = geometry.BEVGrid(1, 39, -19, 19, 8, 0.9, -0.1)
 
@@ -284,7 +284,7 @@ def test_probe_picture_labels_each_row_by_variant_and_depth_signal(tmp_path):
            "seeds": seeds(11, 12, 10)},
           {"name": "full", "overrides": {"model.variant": "full"}, "seeds": {}}]
   results = {"study": "probe", "rows": rows, "condition": cond}
-  assert [plots.depth_signal(results, r["name"]) for r in rows[:3]] == [
+  assert [condition.depth_signal(results, r["name"]) for r in rows[:3]] == [
       "ground-truth disparity loss", "no depth loss", "photometric loss"]
   path = tmp_path / "probe.png"
   labels = plots.plot_probe_rows(results, path, {"cmd": {"probe_carla_bad3_pct": 6.84},

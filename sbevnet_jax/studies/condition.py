@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from sbevnet_jax import config_lib
-from sbevnet_jax.studies.rows import PAPER_SETUP
+from sbevnet_jax.studies.rows import PAPER, PAPER_SETUP
 
 _WIDTHS = ("backbone_widths", "backbone_blocks", "spp_channels", "lastconv_channels",
            "feat_channels", "refine_channels", "refine_blocks", "bev_channels", "unet_widths",
@@ -122,3 +122,31 @@ def condition_text(condition: Mapping) -> str:
           "setup in: " + base_condition_text(condition) + ".")
   rows = rows_condition_text(condition)
   return text + (" " + rows if rows else "")
+
+
+def depth_signal(results: Mapping, name: str) -> str:
+  """What supervised row `name`'s cost volume, from the results' training condition:
+  'ground-truth disparity loss' or 'proxy disparity loss', 'photometric loss' (joined by ' + '
+  when both weigh) or 'no depth loss'."""
+  cond = results.get("condition") or {}
+  weights = {k: v.get("ours") for k, v in cond.get("common", {}).items()
+             if k in ("loss.disparity_weight", "loss.photometric_weight")}
+  weights.update(cond.get("rows", {}).get(name, {}))
+  row = next((r for r in results.get("rows", []) if r["name"] == name), {})
+  proxy = row.get("overrides", {}).get("loss.disparity_key") == "proxy_disparity"
+  on = [label for key, label in (("loss.disparity_weight",
+                                  "proxy disparity loss" if proxy
+                                  else "ground-truth disparity loss"),
+                                 ("loss.photometric_weight", "photometric loss"))
+        if float(weights.get(key) or 0) > 0]
+  return " + ".join(on) or "no depth loss"
+
+
+def paper_probe_error(results: Mapping, row: Mapping, paper: Mapping = PAPER) -> float | None:
+  """The paper's CARLA probe 3-px error (%) of a probed row's variant
+  (`paper[variant]['probe_carla_bad3_pct']`), where the row was trained as the paper trained (no
+  depth loss; the paper's volumes learnt from the BEV loss only), else None."""
+  if depth_signal(results, row["name"]) != "no depth loss":
+    return None
+  variant = row.get("overrides", {}).get("model.variant", row["name"])
+  return paper.get(variant, {}).get("probe_carla_bad3_pct")

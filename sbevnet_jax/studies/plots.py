@@ -11,7 +11,8 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from sbevnet_jax import charts, metrics
-from sbevnet_jax.studies.rows import PAPER
+from sbevnet_jax.studies import condition
+from sbevnet_jax.studies.rows import FRACTIONS, PAPER, data_amount_row
 
 
 def _done_rows(results: Mapping) -> list:
@@ -70,28 +71,12 @@ def plot_study_rows(results: Mapping, path, paper: Mapping = {}, title: str | No
   return True
 
 
-def depth_signal(results: Mapping, name: str) -> str:
-  """What supervised row `name`'s cost volume, from the results' training condition:
-  'ground-truth disparity loss' or 'proxy disparity loss', 'photometric loss' (joined by ' + '
-  when both weigh) or 'no depth loss'."""
-  cond = results.get("condition") or {}
-  weights = {k: v.get("ours") for k, v in cond.get("common", {}).items()
-             if k in ("loss.disparity_weight", "loss.photometric_weight")}
-  weights.update(cond.get("rows", {}).get(name, {}))
-  row = next((r for r in results.get("rows", []) if r["name"] == name), {})
-  proxy = row.get("overrides", {}).get("loss.disparity_key") == "proxy_disparity"
-  on = [label for key, label in (("loss.disparity_weight",
-                                  "proxy disparity loss" if proxy
-                                  else "ground-truth disparity loss"),
-                                 ("loss.photometric_weight", "photometric loss"))
-        if float(weights.get(key) or 0) > 0]
-  return " + ".join(on) or "no depth loss"
-
-
 def probe_label(results: Mapping, r: Mapping, n: int) -> str:
   """A probed row's label: its name (unique in the study), the depth signal that trained its
   volume where the name does not name a loss, and its seed count."""
-  name = r["name"] if "loss" in r["name"] else f"{r['name']}: {depth_signal(results, r['name'])}"
+  name = r["name"]
+  if "loss" not in name:
+    name = f"{name}: {condition.depth_signal(results, name)}"
   return f"{name} ({n} seed{'s' if n > 1 else ''})"
 
 
@@ -116,10 +101,7 @@ def plot_probe_rows(results: Mapping, path, paper: Mapping = {}) -> dict[str, fl
   for yi, (r, v) in zip(y, rows):
     ax.scatter(v, np.full(len(v), yi) + np.linspace(-0.15, 0.15, len(v)), s=12,
                color="#1b3b6f", zorder=3)
-    variant = r.get("overrides", {}).get("model.variant", r["name"])
-    p = paper.get(variant, {}).get("probe_carla_bad3_pct")
-    if depth_signal(results, r["name"]) != "no depth loss":
-      p = None                        # the paper's volumes were trained by the BEV loss only
+    p = condition.paper_probe_error(results, r, paper)
     drawn[probe_label(results, r, len(v))] = p
     if p is not None:
       ax.scatter([p], [yi], marker="D", color="#c0392b", zorder=5,
@@ -182,10 +164,10 @@ def plot_data_amount(results: Mapping, path) -> bool:
   for x, (_, r) in zip(f, pts):
     vals = [100 * v["miou"] for v in r["seeds"].values() if "miou" in v]
     ax.scatter([x] * len(vals), vals, s=10, color="#1b3b6f")
-  paper = [(int(name.split(", ")[1].split("%")[0]), v["carla"]["miou"])
-           for name, v in PAPER.items() if name.startswith("full, ") and "% of the data" in name]
+  paper = [(100 * f, PAPER[data_amount_row(f)]["carla"]["miou"]) for f in FRACTIONS
+           if data_amount_row(f) in PAPER]
   ax.scatter([x for x, _ in paper], [m for _, m in paper], marker="D", color="#c0392b",
-             zorder=5, label=f"paper, CARLA ({', '.join(f'{x}%' for x, _ in paper)})")
+             zorder=5, label=f"paper, CARLA ({', '.join(f'{x:g}%' for x, _ in paper)})")
   ax.set_title("full (SBEVNet): mIoU against the training data used", fontsize=10)
   ax.set_xscale("log")
   ax.set_xticks(f, [f"{v:g}%" for v in f])

@@ -10,7 +10,7 @@ import numpy as np
 
 from sbevnet_jax import fileio, metrics, provenance
 from sbevnet_jax.studies import plots, stats
-from sbevnet_jax.studies.condition import condition_text
+from sbevnet_jax.studies.condition import condition_text, paper_probe_error
 from sbevnet_jax.studies.rows import PAPER
 from sbevnet_jax.studies.stats import compare
 
@@ -265,10 +265,7 @@ def _probe_table(results: Mapping) -> str:
     n = sum(1 for x in r.get("seeds", {}).values() if "bad3_pct" in x)
     def cell(k, m=m, s=s, n=n):
       return "–" if k not in m else f"{m[k]:.2f}" if n < 2 else f"{m[k]:.2f} ± {s.get(k, 0):.2f}"
-    variant = r.get("overrides", {}).get("model.variant", r["name"])
-    p = PAPER.get(variant, {}).get("probe_carla_bad3_pct")
-    if plots.depth_signal(results, r["name"]) != "no depth loss":
-      p = None                        # the paper's volumes were trained by the BEV loss only
+    p = paper_probe_error(results, r)
     lines.append(f"| {r['name']} | {n} | {cell('epe')} | {cell('bad3_pct')} | {cell('d1_pct')} "
                  f"| {p if p is not None else '–'} | {machines_cell(r)} |")
   lines += ["", "Probe wall times: " + _wall_line(results)]

@@ -44,6 +44,11 @@ ABLATION_VARIANTS = ("stereo", "stereo+rgb_ipm", "stereo+feat_ipm", "full", "cmd
 FRACTIONS = (0.1, 0.25, 0.5, 1.0)
 
 
+def data_amount_row(fraction: float) -> str:
+  """The data-amount study's row name of a training fraction (also its key in `PAPER`)."""
+  return f"full, {int(fraction * 100)}% of the data"
+
+
 def _variant(v: str, **more) -> dict:
   return {"model.variant": v, **more}
 
@@ -142,7 +147,7 @@ STUDIES: dict[str, tuple[Row, ...]] = {
     # Below 100% the authors' collapse check (after every epoch) is off: at 10% an epoch is 20
     # steps, too early to judge. It does not change a run that completes, so the 100% row
     # keeps it and is the ablation's `full`.
-    "data_amount": tuple(Row(f"full, {int(f * 100)}% of the data",
+    "data_amount": tuple(Row(data_amount_row(f),
                              _variant("full", train_fraction=f,
                                       **({} if f == 1.0 else {"train.check_degenerate": False})))
                          for f in FRACTIONS),
