@@ -235,6 +235,13 @@ def apply_overrides(config: ml_collections.ConfigDict,
   return out
 
 
+def program_key(config: ml_collections.ConfigDict) -> str:
+  """Every field of `config` but `seed`, as canonical JSON: configs equal here build the same
+  train step and initialisation programs (the seed enters them as data, not as a constant)."""
+  fields = {k: v for k, v in config.to_dict().items() if k != "seed"}
+  return json.dumps(fields, sort_keys=True, default=repr)
+
+
 def with_seed(config: ml_collections.ConfigDict, seed: int) -> ml_collections.ConfigDict:
   """A copy of `config` with `seed`."""
   return apply_overrides(config, {"seed": int(seed)})

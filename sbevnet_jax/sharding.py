@@ -12,8 +12,9 @@ JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, or lets JAX detect
 """
 from __future__ import annotations
 
+import collections
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -94,16 +95,45 @@ def shard_batch(batch: Mapping[str, np.ndarray], mesh: Mesh) -> dict:
           for k, v in batch.items()}
 
 
-def aot_compile(jitted, *args, opt_level: int = -1):
+# Compiled programs kept for the life of the process, so that the runs of a study (seeds of one
+# row) and repeated trainings in one process reuse them instead of tracing, lowering and
+# loading again; the oldest is dropped beyond `_KEEP`.
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+_KEEP = 4
+
+
+def _signature(args) -> tuple:
+  """The tree, shapes, dtypes and shardings of `args`: what a compiled program is called with."""
+  leaves, tree = jax.tree.flatten(args)
+  return tree, tuple((tuple(np.shape(x)), str(getattr(x, "dtype", type(x))),
+                      getattr(x, "sharding", None)) for x in leaves)
+
+
+def aot_compile(jitted, *args, opt_level: int = -1, key: Hashable = None):
   """`jitted.lower(*args).compile()`: compiled exactly once, for these shapes and shardings.
 
   `opt_level` >= 0 sets XLA's backend optimisation level for this function only (0 compiles
   the CPU code several times faster and runs it somewhat slower: right for run-once init;
   -1 keeps XLA's default).
+  `key` (hashable) names what `jitted` computes apart from its arguments (the model, the
+  config but its seed, ...): a later call with an equal key, options and argument signature
+  returns the program compiled then, the same executable, so no result can differ.
   """
+  memo = None if key is None else (key, opt_level, _signature(args))
+  try:
+    hash(memo)
+  except TypeError:                    # a model or argument that cannot be a key: no reuse
+    memo = None
+  if memo is not None and memo in _PROGRAMS:
+    _PROGRAMS.move_to_end(memo)
+    return _PROGRAMS[memo]
   options = None if opt_level < 0 else {"xla_backend_optimization_level": int(opt_level)}
   compiled = jitted.lower(*args).compile(compiler_options=options)
   host_malloc.release_freed_heap()
+  if memo is not None:
+    _PROGRAMS[memo] = compiled
+    while len(_PROGRAMS) > _KEEP:
+      _PROGRAMS.popitem(last=False)
   return compiled
 
 

@@ -19,6 +19,7 @@ from absl import logging
 
 from sbevnet_jax import (
   checkpoints,
+  config_lib,
   eval_lib,
   fileio,
   geometry,
@@ -124,7 +125,8 @@ def compile_step(run: Run, state: TrainState, sample: Mapping[str, Any]) -> None
   opt = int(run.config.train.get("xla_opt_level", -1))
   t0 = time.time()
   batch = sharding.abstract_batch(sample, int(run.config.optim.batch_size), run.mesh)
-  run.step_fn = sharding.aot_compile(run.step_fn, state, batch, opt_level=opt)
+  key = ("train_step", run.model, config_lib.program_key(run.config))
+  run.step_fn = sharding.aot_compile(run.step_fn, state, batch, opt_level=opt, key=key)
   logging.info("compiled the train step in %.1f s", time.time() - t0)
 
 

@@ -16,6 +16,7 @@ import optax
 
 from sbevnet_jax import (
   checkpoints,
+  config_lib,
   losses,
   sharding,
 )
@@ -39,15 +40,27 @@ class TrainState:
 
 def learning_rate(config: ml_collections.ConfigDict) -> Callable[[Any], Any]:
   """The schedule: constant `optim.lr` (the authors' Adam without decay)."""
-  return optax.constant_schedule(float(config.optim.lr))
+  return _schedule(float(config.optim.lr))
+
+
+def _schedule(lr: float) -> Callable[[Any], Any]:
+  return optax.constant_schedule(lr)
 
 
 def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
-  """Adam(lr, b1, b2), with global-norm clipping first when `optim.grad_clip > 0`."""
+  """Adam(lr, b1, b2), with global-norm clipping first when `optim.grad_clip > 0`.
+
+  Equal settings give the same (stateless) object, so train states built from equal configs
+  have equal tree structures and share compiled programs (`sharding.aot_compile`'s key)."""
   o = config.optim
-  adam = optax.adam(learning_rate(config), b1=float(o.b1), b2=float(o.b2))
-  if float(o.grad_clip) > 0:
-    return optax.chain(optax.clip_by_global_norm(float(o.grad_clip)), adam)
+  return _optimizer(float(o.lr), float(o.b1), float(o.b2), float(o.grad_clip))
+
+
+@functools.lru_cache(maxsize=16)
+def _optimizer(lr: float, b1: float, b2: float, grad_clip: float) -> optax.GradientTransformation:
+  adam = optax.adam(_schedule(lr), b1=b1, b2=b2)
+  if grad_clip > 0:
+    return optax.chain(optax.clip_by_global_norm(grad_clip), adam)
   return adam
 
 
@@ -122,8 +135,9 @@ def init_state(model: Any, config: ml_collections.ConfigDict, sample: Mapping, m
     variables = model.init(init_rng, batch, train=False)
     return create_train_state(variables, tx, state_rng)
 
+  key = ("init", model, tx, config_lib.program_key(config))
   return sharding.aot_compile(jax.jit(init, out_shardings=rep), rng, dummy,
-                              opt_level=0)(rng, dummy)
+                              opt_level=0, key=key)(rng, dummy)
 
 
 def _train_items(state: TrainState) -> dict:
