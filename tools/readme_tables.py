@@ -25,7 +25,7 @@ FILES = {
     "README.md": (
         ("## Results", "ablation", (0, 1, 2, 3, 4, 5, 6, 7, 8, 10), HEADLINE_ROWS, False),),
     "docs/geometry.md": (
-        ("## What the correction is worth", "geometry", (0, 1, 2, 5, 8), None, True),),
+        ("## What the correction is worth", "geometry", (0, 1, 2, 5, 8, 14), None, True),),
 }
 WALL = re.compile(r"^(\d+ runs, |Probe wall times: )")
 
