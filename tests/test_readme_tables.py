@@ -1,5 +1,7 @@
 """tools/readme_tables.py: the README's headline table is the committed study table."""
+import glob
 import os
+import re
 import sys
 
 import pytest
@@ -103,3 +105,15 @@ def test_ci_runs_exactly_the_readmes_two_commands_test_one():
   ci = [line for line in open(os.path.join(ROOT, ".ci", "run")).read().splitlines()
         if line and not line.startswith(("#", "set ", "cd "))]
   assert ci == [tests]
+
+
+def test_every_spread_in_the_readmes_results_is_in_a_committed_table_or_claims_file():
+  """A figure "mean ± spread" in the README's results is copied from the committed study
+  outputs (`results/synthetic/*/table.md`, `claims.md`), so it changes when they do."""
+  text = open(os.path.join(ROOT, "README.md")).read()
+  section = text[text.index("## Results"):text.index("\n## ", text.index("## Results") + 3)]
+  figures = re.findall(r"[+-]?\d+\.\d+ ± \d+\.\d+", section)
+  outputs = "".join(open(f).read() for f in glob.glob(
+      os.path.join(ROOT, "results", "synthetic", "*", "*.md")))
+  assert len(figures) > 20
+  assert [f for f in figures if f.lstrip("+") not in outputs] == []

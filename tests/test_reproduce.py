@@ -425,7 +425,7 @@ def test_the_results_page_counts_the_seed_records_of_each_machine_family():
   assert page.machines_line([("x", {"rows": []}, "")]) == "No seed record yet."
 
 
-FINISHED_STUDIES = ("geometry", "parallax", "self_supervised")
+FINISHED_STUDIES = ("ablation", "data_amount", "geometry", "parallax", "self_supervised")
 
 
 @pytest.mark.parametrize("study", sorted(studies.STUDIES))
