@@ -180,7 +180,7 @@ def test_done_from_results_alone_and_dry_run(study, tmp_path):
 
 @pytest.mark.slow
 @ON_THE_STUDY
-def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
+def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path, monkeypatch):
   plan, first, done, logs, t = study
   # another study next to the ablation's output folder, one row with the same run as
   # `stereo` (as the data-amount 1.0 row is the ablation's `full`) and one probe row
@@ -210,6 +210,21 @@ def test_a_run_recorded_by_another_study_is_not_trained_again(study, tmp_path):
   runner._save(p3, stale)
   res = studies.execute(p3, log=log.append)
   assert res["rows"][0]["seeds"]["0"]["miou"] == ref["0"]["miou"]
+  # recorded by the other study only after this plan was made (a second process): each
+  # task's state is taken again before it runs, so the record is borrowed, not retrained
+  calls, real = [], runner.recorded_elsewhere
+
+  def not_at_first(p):
+    calls.append(p.study)
+    return {} if len(calls) == 1 else real(p)
+  monkeypatch.setattr(runner, "recorded_elsewhere", not_at_first)
+  p4 = studies.Plan("late", other["other"][:1], [0, 1], plan.base, str(tmp_path / "none"),
+                    os.path.join(os.path.dirname(plan.out_dir), "late"))
+  log = []
+  res = studies.execute(p4, log=log.append)
+  assert len(calls) == 3 and not any("training in" in line for line in log), log
+  assert {s: r["miou"] for s, r in res["rows"][0]["seeds"].items()} == {
+      s: ref[s]["miou"] for s in ("0", "1")}
 
 
 @pytest.mark.slow

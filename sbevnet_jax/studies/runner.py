@@ -287,26 +287,27 @@ def recorded_elsewhere(plan: Plan) -> dict[tuple[str, str], dict]:
 def status(plan: Plan, results: Mapping) -> list[tuple[Task, str, dict | None]]:
   """(task, 'recorded' | 'finished' | 'partial' | 'todo', record or None) per task; a run
   recorded by another study (same configuration and seed) counts as recorded."""
-  out = []
   elsewhere = recorded_elsewhere(plan)
-  for t in tasks(plan):
-    rec = _recorded(results, t)
-    if rec is None and t.row.kind != "probe":
-      rec = elsewhere.get((t.chash, str(t.seed)))
-    if rec is not None:
-      out.append((t, "recorded", rec))
-    elif t.row.kind == "probe":
-      p = os.path.join(t.run_dir, "probe", probe.PROBE_FILE)
-      out.append((t, "finished" if os.path.exists(p) else "todo", None))
-    elif _is_finished(t.run_dir, t.config):
-      out.append((t, "finished", None))
-    elif _is_trained(t.run_dir):        # killed between its training and its evaluation
-      out.append((t, "trained", None))
-    elif _final_step(t.run_dir) is not None:
-      out.append((t, "partial", None))
-    else:
-      out.append((t, "todo", None))
-  return out
+  return [(t, *task_state(t, results, elsewhere)) for t in tasks(plan)]
+
+
+def task_state(t: Task, results: Mapping, elsewhere: Mapping) -> tuple[str, dict | None]:
+  """One task's (state, record) as `status` gives it, from the files as they are now."""
+  rec = _recorded(results, t)
+  if rec is None and t.row.kind != "probe":
+    rec = elsewhere.get((t.chash, str(t.seed)))
+  if rec is not None:
+    return "recorded", rec
+  if t.row.kind == "probe":
+    p = os.path.join(t.run_dir, "probe", probe.PROBE_FILE)
+    return ("finished" if os.path.exists(p) else "todo"), None
+  if _is_finished(t.run_dir, t.config):
+    return "finished", None
+  if _is_trained(t.run_dir):        # killed between its training and its evaluation
+    return "trained", None
+  if _final_step(t.run_dir) is not None:
+    return "partial", None
+  return "todo", None
 
 
 def estimate_s(results: Mapping, plan: Plan) -> float | None:
@@ -353,7 +354,10 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
   remaining = sum(1 for _, s, _ in todo if s not in ("recorded",))
   check_datasets([t.config for t, s, _ in todo if s in ("todo", "partial", "trained")
                   and t.row.kind != "probe"])
-  for task, state, rec in todo:
+  for task, _, _ in todo:
+    # taken again now: another process (another seed's or study's) may have trained or
+    # recorded this run since the plan was made
+    state, rec = task_state(task, results, recorded_elsewhere(plan))
     entry = report.row_entry(results, task.row.name)
     if state == "recorded":
       if _recorded(results, task) is None:          # another study's record of this run
