@@ -1,4 +1,6 @@
 """sharding helpers: compiling ahead of time."""
+import collections
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,9 +19,11 @@ def test_aot_compile_returns_a_working_executable_after_releasing_the_heap(monke
   assert isinstance(real(), bool)
 
 
-def test_aot_compile_reuses_a_program_only_for_an_equal_key_and_signature():
+def test_aot_compile_reuses_a_program_only_for_an_equal_key_and_signature(monkeypatch):
   """A keyed program is compiled once per (key, options, argument signature); another key,
-  shape or dtype compiles anew, and an unhashable key is never reused."""
+  shape or dtype compiles anew, the oldest beyond `_KEEP` is dropped, and an unhashable key is
+  never reused."""
+  monkeypatch.setattr(sharding, "_PROGRAMS", collections.OrderedDict())
   lowered = []
 
   class Counting:
@@ -41,11 +45,14 @@ def test_aot_compile_reuses_a_program_only_for_an_equal_key_and_signature():
   assert sharding.aot_compile(double, jnp.arange(3.0), key=("double", 1),
                               opt_level=0) is not a                           # options
   assert len(lowered) == 5
+  assert len(sharding._PROGRAMS) <= sharding._KEEP                            # oldest dropped
+  assert sharding.aot_compile(double, jnp.arange(3.0), key=("double", 1)) is not a
+  assert len(lowered) == 6
   sharding.aot_compile(double, jnp.arange(3.0), key=[1])                      # unhashable
   sharding.aot_compile(double, jnp.arange(3.0), key=[1])
-  assert len(lowered) == 7
-  sharding.aot_compile(double, jnp.arange(3.0))                               # no key
   assert len(lowered) == 8
+  sharding.aot_compile(double, jnp.arange(3.0))                               # no key
+  assert len(lowered) == 9
 
 
 def test_equal_optimiser_settings_give_one_object_so_states_share_programs():

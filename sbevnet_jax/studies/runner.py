@@ -354,10 +354,9 @@ def execute(plan: Plan, *, max_runs: int | None = None, probe_steps: int = 600,
   remaining = sum(1 for _, s, _ in todo if s not in ("recorded",))
   check_datasets([t.config for t, s, _ in todo if s in ("todo", "partial", "trained")
                   and t.row.kind != "probe"])
-  for task, _, _ in todo:
-    # taken again now: another process (another seed's or study's) may have trained or
-    # recorded this run since the plan was made
-    state, rec = task_state(task, results, recorded_elsewhere(plan))
+  for task, state, rec in todo:
+    if state != "recorded":     # another process (another seed's or study's) may have
+      state, rec = task_state(task, results, recorded_elsewhere(plan))   # done it since
     entry = report.row_entry(results, task.row.name)
     if state == "recorded":
       if _recorded(results, task) is None:          # another study's record of this run
