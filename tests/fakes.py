@@ -96,6 +96,12 @@ def fake_config(**train):
 # --- a tiny real model saved as run dirs, and a tiny synthetic test split (entry-point tests)
 
 
+def normal(seed: int, shape) -> jax.Array:
+  """Standard-normal float32 test values drawn with numpy: nothing compiled (each shape of
+  `jax.random.normal` called outside jit is a compilation of its own, seconds on a CPU)."""
+  return jnp.asarray(np.random.default_rng(seed).standard_normal(shape).astype(np.float32))
+
+
 def tiny_config(variant: str = "full", *, n_hmap: int = 16, image_w: int = 64,
                 image_h: int = 32, max_disp: int = 16, n_classes: int = 25,
                 fixed_cam: bool = True):

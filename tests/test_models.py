@@ -198,7 +198,7 @@ def test_train_mode_updates_batch_stats(full_model):
 
 
 def test_conv3x3x3_as_2d_convs_equals_conv3d():
-  x = jax.random.normal(jax.random.key(3), (2, 5, 6, 7, 4))
+  x = fakes.normal(3, (2, 5, 6, 7, 4))
   mod = layers.Conv3x3x3(3)
   v = models.module_init(mod, 4, x)
   ours = mod.apply(v, x)
@@ -209,8 +209,8 @@ def test_conv3x3x3_as_2d_convs_equals_conv3d():
 
 
 def test_cost_volume_levels_shift_right_features():
-  fl = jax.random.normal(jax.random.key(5), (1, 3, 8, 2))
-  fr = jax.random.normal(jax.random.key(6), (1, 3, 8, 2))
+  fl = fakes.normal(5, (1, 3, 8, 2))
+  fr = fakes.normal(6, (1, 3, 8, 2))
   vol = np.asarray(cost_volume.build_cost_volume(fl, fr, 4))
   assert vol.shape == (1, 4, 3, 8, 4)
   for d in range(4):
@@ -222,11 +222,8 @@ def test_cost_volume_levels_shift_right_features():
 @pytest.mark.slow
 @pytest.mark.parametrize("n_levels,w", [(4, 9), (6, 5)])   # W < D: shifts past the edge
 def test_volume_conv_equals_conv3d_of_built_cost_volume_values_and_gradients(n_levels, w):
-  k = jax.random.split(jax.random.key(11), 4)
-  fl = jax.random.normal(k[0], (2, 5, w, 3))
-  fr = jax.random.normal(k[1], (2, 5, w, 3))
-  kernel = jax.random.normal(k[2], (3, 3, 3, 6, 4))
-  probe = jax.random.normal(k[3], (2, n_levels, 5, w, 4))
+  fl, fr = fakes.normal(11, (2, 5, w, 3)), fakes.normal(12, (2, 5, w, 3))
+  kernel, probe = fakes.normal(13, (3, 3, 3, 6, 4)), fakes.normal(14, (2, n_levels, 5, w, 4))
 
   def ref(fl, fr, kernel):
     vol = cost_volume.build_cost_volume(fl, fr, n_levels)
@@ -257,7 +254,7 @@ def test_volume_conv_module_has_the_conv3x3x3_parameter():
 
 
 def test_conv_transpose_matches_torch_formula():
-  x = jax.random.normal(jax.random.key(7), (1, 2, 3, 4))
+  x = fakes.normal(7, (1, 2, 3, 4))
   mod = layers.ConvTranspose2x2(5)
   v = models.module_init(mod, 8, x)
   v = {"params": {"kernel": v["params"]["kernel"], "bias": jnp.arange(5.0)}}
@@ -278,12 +275,12 @@ def test_unet_any_bev_size(n):
 
 
 def test_batchnorm_train_gradient_and_running_stats_follow_torch():
-  x = jax.random.normal(jax.random.key(10), (3, 5, 4, 6)) * 2 + 1
+  x = fakes.normal(10, (3, 5, 4, 6)) * 2 + 1
   bn = layers.BatchNorm(train=True)
   v = models.module_init(bn, 11, x)
   v = {"params": {"scale": jnp.linspace(0.5, 1.5, 6), "bias": jnp.linspace(-1, 1, 6)},
        "batch_stats": v["batch_stats"]}
-  dy = jax.random.normal(jax.random.key(12), x.shape)
+  dy = fakes.normal(12, x.shape)
 
   def ref(x, s, b):
     m, var = x.mean((0, 1, 2)), x.var((0, 1, 2))
@@ -349,8 +346,8 @@ def test_pending_bn_convolution_has_the_values_and_gradients_of_the_normalised_m
   x = jnp.asarray(np.random.default_rng(3).normal(1.5, 2.0, shape), jnp.float32)
   r = jnp.asarray(np.random.default_rng(4).normal(size=shape[:-1] + (4,)), jnp.float32)
   plain, deferred = _BNChain(False, 3, three_d), _BNChain(True, 3, three_d)
-  v = plain.init(jax.random.key(0), x)
-  assert jax.tree.structure(v) == jax.tree.structure(deferred.init(jax.random.key(0), x))
+  v = models.module_init(plain, 0, x)
+  assert jax.tree.structure(v) == jax.tree.structure(models.module_init(deferred, 0, x))
 
   def loss(model):
     def f(params, x):
@@ -379,7 +376,7 @@ def test_pending_bn_keeps_only_the_batchnorm_inputs_for_the_backward_pass():
   temp = {}
   for defer in (False, True):
     model = _BNChain(defer, 8)
-    v = model.init(jax.random.key(0), x)
+    v = models.module_init(model, 0, x)
 
     def f(params, model=model, v=v):
       out, _ = model.apply({"params": params, "batch_stats": v["batch_stats"]}, x,

@@ -1,4 +1,5 @@
 """Sampling tables restricted to the pixels they read, and 3x3 convolutions at listed pixels."""
+import fakes
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -81,7 +82,7 @@ def test_align_corners_upsample_puts_input_positions_where_geometry_says(n_in, n
 @pytest.mark.parametrize("size,out", [((4, 3), (16, 12)), ((5, 7), (9, 3)), ((1, 2), (6, 8))])
 def test_resize_matmul_form_equals_the_lerp_form(align_corners, size, out):
   """The one-hot-product form (the stereo BEV's upsample) gives the lerp's values exactly."""
-  x = jax.random.normal(jax.random.key(3), (2,) + size + (5,))
+  x = fakes.normal(3, (2,) + size + (5,))
   lerp = sampling.resize_bilinear(x, *out, align_corners=align_corners)
   mat = sampling.resize_bilinear(x, *out, align_corners=align_corners, form="matmul")
   assert mat.shape == (2,) + out + (5,)

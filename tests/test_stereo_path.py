@@ -81,7 +81,7 @@ def test_volume_conv_equals_conv3d_on_the_built_volume_in_train_mode():
   b, h, w4, c, o, levels, k = 2, 4, 10, 3, 5, 4, 2
   fl, fr = (jnp.asarray(a) for a in _shifted_pair(rng, b, h, w4, c, k))
   mod = cost_volume.VolumeConvBN3D(o, levels)
-  variables = mod.init(jax.random.key(0), fl, fr, train=False)
+  variables = models.module_init(mod, 0, fl, fr, train=False)
   params = jax.tree_util.tree_map(
       lambda p: jnp.asarray(rng.standard_normal(p.shape).astype(np.float32)), variables["params"])
   stats = variables["batch_stats"]
