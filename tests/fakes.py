@@ -4,7 +4,6 @@ FakeSBEVNet reads `ipm_rgb` (and `left`, pooled) through a conv + BatchNorm, so 
 and batch_stats and trains in a few steps; FakeSource makes samples whose label is a function of
 `ipm_rgb` (learnable) with a random visibility mask.
 """
-import functools
 import json
 import os
 
@@ -15,7 +14,7 @@ import ml_collections
 import numpy as np
 
 from sbevnet_jax import config_lib as common
-from sbevnet_jax import geometry, training
+from sbevnet_jax import geometry, sharding, training
 from sbevnet_jax.data import authors_format as af
 from sbevnet_jax.data.synthetic import writer
 
@@ -119,6 +118,26 @@ def tiny_config(variant: str = "full", *, n_hmap: int = 16, image_w: int = 64,
   return c
 
 
+# Tests that train `label_smoke_config("stereo")` run in one pytest-xdist worker, so that the
+# first one's compiled train step serves the others (conftest.py's compilation cache).
+LABEL_SMOKE_GROUP = "label_smoke_stereo"
+
+
+def label_smoke_config(variant: str = "stereo", n_classes: int | None = None):
+  """configs/synthetic.py:smoke with `variant` and its depth loss on the ground-truth
+  disparity alone: no proxy to compute and no photometric loss, a smaller train step to
+  compile than the default's (for tests of mechanics that do not depend on the depth
+  signal)."""
+  from configs import synthetic
+  c = synthetic.get_config("smoke")
+  c.model.variant = variant
+  if n_classes is not None:
+    c.model.n_classes = n_classes
+  c.loss.disparity_key = "disparity"
+  c.loss.photometric_weight = 0.0
+  return c
+
+
 def tiny_model_config(variant: str = "full", **kw):
   """`tiny_config` with a 20 x 20 BEV grid (not a multiple of 16) and 6 classes: the model
   tests' config."""
@@ -185,19 +204,28 @@ def rendered_batch(c, n=2):
   return {k: np.stack([o[k] for o in out]) for k in out[0]}
 
 
-def train_steps(model, config, variables, batch, steps: int, lr: float,
+def train_steps(model, config, variables, batch, steps: int, lr: float | None = None,
                 with_state: bool = False):
-  """`steps` of the real train step (`training.train_step`, Adam at `lr`) on one batch;
-  returns each step's metrics as floats (loss parts, loss, grad norm, ...), and with
-  `with_state` the final train state too: (metrics, state)."""
-  config = ml_collections.ConfigDict(config.to_dict())
-  config.optim.lr = lr
-  tx = training.make_optimizer(config)
-  state = training.create_train_state(variables, tx, jax.random.key(0))
-  step = jax.jit(functools.partial(training.train_step, model=model, config=config))
+  """`steps` of the trainer's compiled train step on one batch (`training.compiled_train_step`,
+  Adam at `optim.lr` unless `lr` is given), starting from `variables`; returns each step's
+  metrics as floats (loss parts, loss, grad norm, ...), and with `with_state` the final train
+  state too: (metrics, state). The batch must hold `optim.batch_size` samples of the keys
+  the dataset gives; with the config's own lr it is the very program a run of `config`
+  trains with, so a test training that config in the same session finds it compiled (in
+  this process, or in the persistent compilation cache of conftest.py)."""
+  if lr is not None:
+    config = ml_collections.ConfigDict(config.to_dict())
+    config.optim.lr = lr
+  mesh = sharding.make_mesh()
+  state = training.create_train_state(variables, training.make_optimizer(config),
+                                      jax.random.PRNGKey(0))
+  state = sharding.put_replicated(state, mesh)
+  host = {k: np.asarray(v) for k, v in batch.items()}
+  step = training.compiled_train_step(model, config, mesh, state,
+                                      {k: v[0] for k, v in host.items()})
   hist = []
   for _ in range(steps):
-    state, metrics = step(state, batch)
+    state, metrics = step(state, sharding.shard_batch(host, mesh))
     hist.append({k: float(v) for k, v in jax.device_get(metrics).items()})
   return (hist, state) if with_state else hist
 

@@ -94,12 +94,14 @@ def test_batch_without_disparity_is_refused_at_trace_time():
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group(fakes.LABEL_SMOKE_GROUP)   # the study tests' stereo train step
 def test_a_few_train_steps_reduce_the_disparity_loss():
-  c = tiny_config(1.0, "stereo")
+  c = fakes.label_smoke_config("stereo")
+  assert c.loss.disparity_weight > 0
   m = models.build_model(c)
   v = models.init_variables(m, jax.random.key(0), c)
-  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, 2))
-  assert float(losses.known_disparity(batch["disparity"], 16).mean()) > 0.3
-  hist = fakes.train_steps(m, c, v, batch, 8, 3e-3)
+  batch = fakes.rendered_batch(c, c.optim.batch_size)
+  assert float(losses.known_disparity(batch["disparity"], c.geometry.max_disp).mean()) > 0.3
+  hist = fakes.train_steps(m, c, v, batch, 8)
   assert all(np.isfinite(h["disp_l1"]) and np.isfinite(h["disp_epe"]) for h in hist)
   assert hist[-1]["disp_l1"] < 0.8 * hist[0]["disp_l1"], [h["disp_l1"] for h in hist]

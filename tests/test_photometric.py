@@ -125,7 +125,7 @@ def test_photometric_weight_adds_the_head_and_trains_without_disparity_in_the_ba
   m = models.build_model(c)
   v = models.init_variables(m, jax.random.key(0), c)
   assert "disparity_head" in v["params"]
-  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, 2))
+  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, c.optim.batch_size))
   del batch["disparity"]                                      # never read by this loss
   # No visible BEV cell: the cross-entropy is 0 and gives no gradient, so what the real train
   # step (one compilation) moves, the photometric loss alone moved (Adam moves a parameter

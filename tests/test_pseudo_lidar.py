@@ -6,7 +6,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import synthetic
 from sbevnet_jax import geometry, losses, models
 from sbevnet_jax.models import pseudo_lidar as pl
 
@@ -70,18 +69,20 @@ def test_scores_projection_averages_the_points_of_a_cell():
 def smoke_config(variant):
   """The smoke config with a Pseudo-LiDAR variant, its depth network on the ground truth (the
   photometric loss is the SBEVNet variants'; these variants do not read it)."""
-  c = synthetic.get_config("smoke")
-  c.model.variant = variant
-  c.model.n_classes = 11
-  c.loss.disparity_key = "disparity"
-  c.loss.photometric_weight = 0.0
-  return c
+  return fakes.label_smoke_config(variant, n_classes=11)
+
+
+# The Pseudo-LiDAR seg tests that train run in one pytest-xdist worker: the first one's
+# compiled train step serves the other (conftest.py's compilation cache).
+ON_THE_SEG_STEP = pytest.mark.xdist_group("pseudo_lidar_seg_step")
 
 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", pl.PSEUDO_LIDAR_VARIANTS)
+@pytest.mark.parametrize("variant", [pytest.param(v, marks=ON_THE_SEG_STEP)
+                                     if v == "pseudo_lidar_seg" else v
+                                     for v in pl.PSEUDO_LIDAR_VARIANTS])
 def test_variant_trains_with_finite_decreasing_loss(variant):
   c = smoke_config(variant)
   m = models.build_model(c)
@@ -90,12 +91,13 @@ def test_variant_trains_with_finite_decreasing_loss(variant):
   assert {"feature_extraction", "cost_vol_refine", "disparity_head"} <= set(p)
   assert ("bev_seg_head" in p) == (variant == "pseudo_lidar_unet")
   assert ({"fv_seg_head", "empty_cell"} <= set(p)) == (variant == "pseudo_lidar_seg")
-  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c))
+  b = c.optim.batch_size
+  batch = fakes.rendered_batch(c, b)
   n, h, w = c.geometry.n_hmap, c.geometry.image_h, c.geometry.image_w
   lp, aux = jax.jit(lambda v, b: m.apply(v, b, train=False))(v, batch)
-  assert lp.shape == (2, n, n, 11) and aux["disparity"].shape == (2, h, w)
+  assert lp.shape == (b, n, n, 11) and aux["disparity"].shape == (b, h, w)
   np.testing.assert_allclose(np.exp(lp).sum(-1), 1.0, atol=1e-5)
-  hist = fakes.train_steps(m, c, v, batch, 6, 2e-3)
+  hist = fakes.train_steps(m, c, v, batch, 6)     # the program a run of `c` trains with
   assert all(np.isfinite(list(h.values())).all() for h in hist), hist
   assert {"ce", "disp_l1", "disp_epe"} <= set(hist[0])
   assert ("fv_ce" in hist[0]) == (variant == "pseudo_lidar_seg")
@@ -150,6 +152,7 @@ def test_bad_height_edges_are_refused():
 
 
 @pytest.mark.slow
+@ON_THE_SEG_STEP
 def test_seg_variant_end_to_end_and_probe_of_its_volume(tmp_path):
   """configs/synthetic.py:smoke through training (rgb_seg reaches the loss through the
   pipeline), then the disparity probe on the run it wrote."""

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import fakes
 import numpy as np
 import pytest
 from helpers import ROOT
@@ -18,14 +19,11 @@ COND = {"common": {"geometry.tx": {"ours": 0.8, "paper": 0.2}}, "rows": {}}
 
 
 def smoke_config(tmp):
-  """The smoke config for the runner's mechanics, which do not depend on the depth signal:
-  the ground-truth disparity loss alone (a smaller train step to compile than the default's
-  proxy + photometric loss, and no proxy to compute)."""
-  c = config_lib.load_config(os.path.join(ROOT, "configs/synthetic.py:smoke"))
+  """The smoke config for the runner's mechanics, which do not depend on the depth signal
+  (`fakes.label_smoke_config`), its data in `tmp`."""
+  c = fakes.label_smoke_config("full")
   c.data.dataset_json = str(tmp / "data" / "dataset.json")
   c.train.log_images = 0
-  c.loss.disparity_key = "disparity"
-  c.loss.photometric_weight = 0.0
   return c
 
 
@@ -86,8 +84,9 @@ def test_summaries_and_table_against_hand_values():
 
 
 # The tests of the `study` fixture run in one pytest-xdist worker (`--dist loadgroup`,
-# pyproject), so that its trainings happen once, not once per worker.
-ON_THE_STUDY = pytest.mark.xdist_group("reproduce_study")
+# pyproject), so that its trainings happen once, not once per worker; with the other tests
+# that train its stereo row's program (`fakes.LABEL_SMOKE_GROUP`).
+ON_THE_STUDY = pytest.mark.xdist_group(fakes.LABEL_SMOKE_GROUP)
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,6 @@ from absl import logging
 
 from sbevnet_jax import (
   checkpoints,
-  config_lib,
   eval_lib,
   fileio,
   geometry,
@@ -35,6 +34,7 @@ from sbevnet_jax.metric_writer import MetricWriter
 from sbevnet_jax.training.state import (
   TrainState,
   compile_train_step,
+  compiled_train_step,
   save_state,
 )
 
@@ -122,11 +122,8 @@ def setup_run(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = N
 
 def compile_step(run: Run, state: TrainState, sample: Mapping[str, Any]) -> None:
   """Replaces the jitted train step by its compiled form (once per run)."""
-  opt = int(run.config.train.get("xla_opt_level", -1))
   t0 = time.time()
-  batch = sharding.abstract_batch(sample, int(run.config.optim.batch_size), run.mesh)
-  key = ("train_step", run.model, config_lib.program_key(run.config))
-  run.step_fn = sharding.aot_compile(run.step_fn, state, batch, opt_level=opt, key=key)
+  run.step_fn = compiled_train_step(run.model, run.config, run.mesh, state, sample, run.step_fn)
   logging.info("compiled the train step in %.1f s", time.time() - t0)
 
 
