@@ -72,16 +72,16 @@ def smoke_config(variant):
   return fakes.label_smoke_config(variant, n_classes=11)
 
 
-# The Pseudo-LiDAR seg tests that train run in one pytest-xdist worker: the first one's
-# compiled train step serves the other (conftest.py's compilation cache).
-ON_THE_SEG_STEP = pytest.mark.xdist_group("pseudo_lidar_seg_step")
+def same_step(variant):
+  """The tests that train `smoke_config(variant)` run in one pytest-xdist worker: the first
+  one's compiled train step serves the others (conftest.py's compilation cache)."""
+  return pytest.mark.xdist_group(f"{variant}_step")
 
 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", [pytest.param(v, marks=ON_THE_SEG_STEP)
-                                     if v == "pseudo_lidar_seg" else v
+@pytest.mark.parametrize("variant", [pytest.param(v, marks=same_step(v))
                                      for v in pl.PSEUDO_LIDAR_VARIANTS])
 def test_variant_trains_with_finite_decreasing_loss(variant):
   c = smoke_config(variant)
@@ -107,22 +107,23 @@ def test_variant_trains_with_finite_decreasing_loss(variant):
 
 
 @pytest.mark.slow
+@same_step("pseudo_lidar_unet")
 def test_lifting_takes_no_gradient_to_the_depth_network():
+  """With no pixel of known disparity, the depth network's own loss is 0, and the real train
+  step moves the BEV head but no parameter of the depth network: the lifted points carry no
+  gradient back to it (Adam moves a parameter only where its gradient was ever non-zero)."""
   c = smoke_config("pseudo_lidar_unet")
-  c.loss.pseudo_lidar_disparity_weight = 0.0             # the BEV CE alone
   m = models.build_model(c)
   v = models.init_variables(m, jax.random.key(1), c)
-  batch = jax.tree.map(jnp.asarray, fakes.rendered_batch(c, 1))
-
-  def ce(params):
-    (lp, aux), _ = m.apply({"params": params, "batch_stats": v["batch_stats"]}, batch,
-                           train=True, mutable=["batch_stats"])
-    return losses.sbevnet_loss(lp, aux, batch, c)[0]
-
-  g = jax.jit(jax.grad(ce))(v["params"])["pseudo_lidar_net"]
+  batch = fakes.rendered_batch(c, c.optim.batch_size)
+  batch["disparity"] = np.zeros_like(batch["disparity"])         # 0: unknown everywhere
+  hist, state = fakes.train_steps(m, c, v, batch, 2, with_state=True)
+  assert all(h["finite"] == 1 and h["disp_l1"] == 0 for h in hist) and hist[0]["ce"] > 0
+  moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))),
+                       state.params["pseudo_lidar_net"], v["params"]["pseudo_lidar_net"])
   for name in ("disparity_head", "cost_vol_refine", "feature_extraction"):
-    assert all(float(jnp.abs(x).max()) == 0 for x in jax.tree.leaves(g[name])), name
-  assert any(float(jnp.abs(x).max()) > 0 for x in jax.tree.leaves(g["bev_seg_head"]))
+    assert max(jax.tree.leaves(moved[name])) == 0, name
+  assert max(jax.tree.leaves(moved["bev_seg_head"])) > 0
 
 
 def test_seg_variant_refuses_data_without_rgb_seg():
@@ -152,7 +153,7 @@ def test_bad_height_edges_are_refused():
 
 
 @pytest.mark.slow
-@ON_THE_SEG_STEP
+@same_step("pseudo_lidar_seg")
 def test_seg_variant_end_to_end_and_probe_of_its_volume(tmp_path):
   """configs/synthetic.py:smoke through training (rgb_seg reaches the loss through the
   pipeline), then the disparity probe on the run it wrote."""
