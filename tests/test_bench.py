@@ -63,26 +63,32 @@ WITH_FLAGS = (speed, datagen, bench_pipeline, stage_times, profile_ops, bf16_for
 DATE = re.compile(r"^\d{4}-\d\d-\d\d(T\d\d:\d\d(:\d\d)?Z)?$")
 HASH = re.compile(r"[0-9a-f]{7,40}")
 
+# The tests that compile the default's smoke train step share one pytest-xdist worker, so the
+# first compilation serves the other (conftest.py's compilation cache).
+SMOKE_STEP = "synthetic_smoke_step"
 REQUIRED = ("median_s", "compile_s", "peak_rss_gb", "gflop", "device")
 FAST = ["--runs=1", "--warmup=0", "--nomatmul"]
 
 
-def _speed(tmp_path, *args, timeout=600):
+def _speed(tmp_path, *args, timeout=600, config="configs/carla.py:smoke", env=None):
   out = tmp_path / "speed.json"
-  cmd = [sys.executable, "bench/speed.py", "--config=configs/carla.py:smoke", f"--out={out}",
-         *args]
+  cmd = [sys.executable, "bench/speed.py", f"--config={config}", f"--out={out}", *args]
   r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-                     env=_bench_env())
+                     env=_bench_env() if env is None else env)
   return r, (json.loads(out.read_text()) if out.exists() else None)
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group(SMOKE_STEP)
 def test_speed_forward_train_pipeline_write_the_json_keys(tmp_path):
+  # The default's smoke config at its batch size, compiled as train.py compiles it (XLA's
+  # default optimisation): the program test_train_smoke.py trains, compiled once for both.
   cache = tmp_path / "cache"
-  r, rec = _speed(tmp_path, "--plan=forward:1,train:2,pipeline:2", *FAST,
+  r, rec = _speed(tmp_path, "--plan=forward:1,train:3,pipeline:2", *FAST,
                   f"--cache_dir={cache}", "--pipeline_samples=4", "--pipeline_batches=2",
                   "--workers=0",
-                  f"--config.data.dataset_json={tmp_path / 'absent' / 'dataset.json'}")
+                  f"--config.data.dataset_json={tmp_path / 'absent' / 'dataset.json'}",
+                  config="configs/synthetic.py:smoke", env=helpers.child_env())
   assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
   assert rec["device"].startswith("cpu") and rec["jax"] and rec["jaxlib"]
   assert list(rec)[:len(KEYS)] == KEYS    # where and when, first
@@ -96,8 +102,8 @@ def test_speed_forward_train_pipeline_write_the_json_keys(tmp_path):
   # XLA's cost analysis counts the convolutions; a train step does several forwards' work.
   assert fwd["gflop"] > 0.05 and train["gflop"] > 2 * fwd["gflop"]
   assert fwd["frames_per_s"] == pytest.approx(1 / fwd["median_s"], rel=1e-2)
-  assert train["samples_per_s"] == pytest.approx(2 / train["median_s"], rel=1e-2)
-  assert train["loss_finite"] and train["batch"] == 2 and train["dtype"] == "float32"
+  assert train["samples_per_s"] == pytest.approx(3 / train["median_s"], rel=1e-2)
+  assert train["loss_finite"] and train["batch"] == 3 and train["dtype"] == "float32"
   for x in (fwd, train):         # the allocator's cost per call (sbevnet_jax/host_malloc.py)
     assert x["kernel_cpu_median_s"] >= 0 and isinstance(x["page_faults_median"], int)
   assert rec["malloc"] in ("system", "tcmalloc")
