@@ -236,9 +236,16 @@ def apply_overrides(config: ml_collections.ConfigDict,
 
 
 def program_key(config: ml_collections.ConfigDict) -> str:
-  """Every field of `config` but `seed`, as canonical JSON: configs equal here build the same
-  train step and initialisation programs (the seed enters them as data, not as a constant)."""
+  """Every field of `config` but `seed` and the `NEUTRAL_FIELDS`, as canonical JSON: configs
+  equal here build the same train step and initialisation programs (the seed enters them as
+  data, not as a constant; the neutral fields are not read by either)."""
   fields = {k: v for k, v in config.to_dict().items() if k != "seed"}
+  for path in NEUTRAL_FIELDS:
+    *parents, leaf = path.split(".")
+    d = fields
+    for p in parents:
+      d = d.get(p, {})
+    d.pop(leaf, None)
   return json.dumps(fields, sort_keys=True, default=repr)
 
 

@@ -60,6 +60,8 @@ def test_equal_optimiser_settings_give_one_object_so_states_share_programs():
   c = config_lib.base_config()
   assert training.make_optimizer(c) is training.make_optimizer(config_lib.with_seed(c, 5))
   assert config_lib.program_key(c) == config_lib.program_key(config_lib.with_seed(c, 5))
+  neutral = config_lib.apply_overrides(c, {"data.num_workers": 3, "train.log_every": 7})
+  assert config_lib.program_key(neutral) == config_lib.program_key(c)
   c2 = config_lib.apply_overrides(c, {"optim.lr": 0.5})
   assert training.make_optimizer(c2) is not training.make_optimizer(c)
   assert config_lib.program_key(c2) != config_lib.program_key(c)

@@ -127,9 +127,9 @@ def test_loop_lowers_loss_and_writes_everything(tmp_path):
 @pytest.mark.slow
 def test_resume_after_interruption_ends_bitwise_equal(tmp_path, monkeypatch):
   c = fakes.fake_config()  # 4 steps per epoch, 2 epochs, checkpoints every 2 steps
-  c.data.num_workers = 1   # the grain state restored through a worker process (mp_prefetch)
   monkeypatch.setattr(sharding, "_PROGRAMS", collections.OrderedDict())
-  straight = fakes.train_fake(c, tmp_path / "a")
+  straight = fakes.train_fake(c, tmp_path / "a")     # batches read in this process
+  c.data.num_workers = 1   # the grain state saved and restored through a worker process
   part = fakes.train_fake(c, tmp_path / "b", stop_after_steps=3)
   assert part["step"] == 3
   # Simulate a kill after step 3 but before its save: only the step-2 checkpoint survives.
@@ -142,7 +142,8 @@ def test_resume_after_interruption_ends_bitwise_equal(tmp_path, monkeypatch):
   _assert_trees_equal(resumed["state"].batch_stats, straight["state"].batch_stats)
   steps = [r["step"] for r in fakes.records(resumed["run_dir"]) if "train/loss" in r]
   assert steps == list(range(1, 9))  # records past the resumed step were dropped, none doubled
-  # the three trainings of one config in one process compiled its step and its init once
+  # the three trainings in one process (configs differing in a neutral field) compiled the
+  # step and the init once
   assert sorted(k[0][0] for k in sharding._PROGRAMS) == ["init", "train_step"]
 
 
