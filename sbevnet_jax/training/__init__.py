@@ -11,9 +11,9 @@ State, step and loop; everything else lives in its own module: batches in
 * `train_step(state, batch, *, model, config)`: pure; `compile_train_step` jit-compiles it
   once over the 1-axis ('data',) device mesh: the batch sharded along the batch axis, the
   state replicated and donated; `compiled_train_step` is that program compiled for a state
-  and a batch shape, once per model and config apart from the seed. XLA computes BatchNorm
-  statistics and gradients over the *global* batch (no `axis_name`), so 1 device, N devices
-  and N processes give the same step.
+  and a batch shape, once per model and config (`config_lib.program_key`). XLA computes
+  BatchNorm statistics and gradients over the *global* batch (no `axis_name`), so 1 device,
+  N devices and N processes give the same step.
 * The loop reads this process's rows of each global batch from the grain pipeline; the
   iterator's state is saved in every checkpoint, so a resumed run sees exactly the batches
   the uninterrupted one would have seen (bitwise-equal parameters on the same machine).

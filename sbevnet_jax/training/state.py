@@ -116,7 +116,7 @@ def compiled_train_step(model: Any, config: ml_collections.ConfigDict, mesh, sta
                         sample: Mapping[str, Any], step_fn: Any = None):
   """`step_fn` (default `compile_train_step(model, config, mesh)`) compiled for `state` and a
   global batch of `optim.batch_size` `sample`s: the program a run of `config` trains with,
-  compiled once per model and config apart from the seed (`sharding.aot_compile`'s key)."""
+  compiled once per model and `config_lib.program_key` (`sharding.aot_compile`'s key)."""
   step_fn = compile_train_step(model, config, mesh) if step_fn is None else step_fn
   batch = sharding.abstract_batch(sample, int(config.optim.batch_size), mesh)
   key = ("train_step", model, config_lib.program_key(config))
