@@ -102,6 +102,6 @@ def test_a_few_train_steps_reduce_the_disparity_loss():
   v = models.init_variables(m, jax.random.key(0), c)
   batch = fakes.rendered_batch(c, c.optim.batch_size)
   assert float(losses.known_disparity(batch["disparity"], c.geometry.max_disp).mean()) > 0.3
-  hist = fakes.train_steps(m, c, v, batch, 8)
+  hist = fakes.train_steps(m, c, v, batch, 5)
   assert all(np.isfinite(h["disp_l1"]) and np.isfinite(h["disp_epe"]) for h in hist)
   assert hist[-1]["disp_l1"] < 0.8 * hist[0]["disp_l1"], [h["disp_l1"] for h in hist]

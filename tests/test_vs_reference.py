@@ -270,12 +270,13 @@ def test_summary_ratios_and_table_from_records():
 
 
 @pytest.mark.slow
-def test_paired_mode_alternates_calls_between_two_live_children(tmp_path):
+def test_paired_mode_alternates_calls_between_two_live_children(tmp_path, monkeypatch):
   """--pairs's protocol with our network on both sides (no torch needed): each child is set
   up, says ready, makes exactly the calls asked for, one at a time in alternating order, and
   writes a record with those calls; a child that cannot start ends the round with an error
   record and its log, without hanging."""
   import vs_reference as vr
+  monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")   # the children compile fast
   config = vr.smoke_config(config_lib.load_config(os.path.join(ROOT, "configs", "carla.py")))
   config_json = tmp_path / "config.json"
   config_json.write_text(config.to_json())
