@@ -207,6 +207,14 @@ def get_path(tree: Mapping, path: str, default: Any = None) -> Any:
   return tree
 
 
+def drop_path(tree: dict, path: str) -> None:
+  """Removes the leaf at dotted `path` from nested dicts, in place (nothing if it is absent)."""
+  *parents, leaf = path.split(".")
+  for part in parents:
+    tree = tree.get(part, {})
+  tree.pop(leaf, None)
+
+
 def flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
   """Nested mappings -> {dotted path: leaf value}; an empty mapping is a leaf."""
   out = {}
@@ -241,11 +249,7 @@ def program_key(config: ml_collections.ConfigDict) -> str:
   data, not as a constant; the neutral fields are not read by either)."""
   fields = {k: v for k, v in config.to_dict().items() if k != "seed"}
   for path in NEUTRAL_FIELDS:
-    *parents, leaf = path.split(".")
-    d = fields
-    for p in parents:
-      d = d.get(p, {})
-    d.pop(leaf, None)
+    drop_path(fields, path)
   return json.dumps(fields, sort_keys=True, default=repr)
 
 

@@ -21,24 +21,17 @@ NEUTRAL = ("seed",) + config_lib.NEUTRAL_FIELDS
 OPTIONAL = config_lib.OPTIONAL_FEATURES
 
 
-def _drop(d: dict, path: str) -> None:
-  *parents, leaf = path.split(".")
-  for p in parents:
-    d = d.get(p, {})
-  d.pop(leaf, None)
-
-
 def config_hash(config: ml_collections.ConfigDict) -> str:
   """The run identity: the first 6 bytes of sha1 over the config without seed, the `NEUTRAL`
   fields and the `OPTIONAL` features that are off, as 10 lowercase base32 characters (a-z,
   2-7; not hexadecimal, so that it never reads as a commit)."""
   d = json.loads(config.to_json())
   for path in NEUTRAL:
-    _drop(d, path)
+    config_lib.drop_path(d, path)
   for switch, (off, options) in OPTIONAL.items():
     if config_lib.get_path(d, switch, off) == off:
       for path in (switch,) + options:
-        _drop(d, path)
+        config_lib.drop_path(d, path)
   digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).digest()
   return base64.b32encode(digest[:6]).decode().rstrip("=").lower()
 
