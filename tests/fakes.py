@@ -118,9 +118,16 @@ def tiny_config(variant: str = "full", *, n_hmap: int = 16, image_w: int = 64,
   return c
 
 
-# Tests that train `label_smoke_config("stereo")` run in one pytest-xdist worker, so that the
-# first one's compiled train step serves the others (conftest.py's compilation cache).
-LABEL_SMOKE_GROUP = "label_smoke_stereo"
+def same_program(name: str):
+  """Marks the tests that compile one program, named `name`: pytest-xdist runs them in one
+  worker, one after the other (`--dist loadgroup`), so the first one's compilation serves
+  the others (in-process, or from conftest.py's compilation cache)."""
+  import pytest
+  return pytest.mark.xdist_group(name)
+
+
+LABEL_SMOKE_STEREO = "label_smoke_stereo"    # label_smoke_config("stereo")'s train step
+SYNTHETIC_SMOKE = "synthetic_smoke_step"     # configs/synthetic.py:smoke's train step
 
 
 def label_smoke_config(variant: str = "stereo", n_classes: int | None = None):
@@ -223,9 +230,10 @@ def train_steps(model, config, variables, batch, steps: int, lr: float | None = 
   host = {k: np.asarray(v) for k, v in batch.items()}
   step = training.compiled_train_step(model, config, mesh, state,
                                       {k: v[0] for k, v in host.items()})
+  device_batch = sharding.shard_batch(host, mesh)
   hist = []
   for _ in range(steps):
-    state, metrics = step(state, sharding.shard_batch(host, mesh))
+    state, metrics = step(state, device_batch)
     hist.append({k: float(v) for k, v in jax.device_get(metrics).items()})
   return (hist, state) if with_state else hist
 

@@ -63,9 +63,6 @@ WITH_FLAGS = (speed, datagen, bench_pipeline, stage_times, profile_ops, bf16_for
 DATE = re.compile(r"^\d{4}-\d\d-\d\d(T\d\d:\d\d(:\d\d)?Z)?$")
 HASH = re.compile(r"[0-9a-f]{7,40}")
 
-# The tests that compile the default's smoke train step share one pytest-xdist worker, so the
-# first compilation serves the other (conftest.py's compilation cache).
-SMOKE_STEP = "synthetic_smoke_step"
 REQUIRED = ("median_s", "compile_s", "peak_rss_gb", "gflop", "device")
 FAST = ["--runs=1", "--warmup=0", "--nomatmul"]
 
@@ -79,7 +76,7 @@ def _speed(tmp_path, *args, timeout=600, config="configs/carla.py:smoke", env=No
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group(SMOKE_STEP)
+@fakes.same_program(fakes.SYNTHETIC_SMOKE)
 def test_speed_forward_train_pipeline_write_the_json_keys(tmp_path):
   # The default's smoke config at its batch size, compiled as train.py compiles it (XLA's
   # default optimisation): the program test_train_smoke.py trains, compiled once for both.

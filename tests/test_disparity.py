@@ -94,7 +94,7 @@ def test_batch_without_disparity_is_refused_at_trace_time():
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group(fakes.LABEL_SMOKE_GROUP)   # the study tests' stereo train step
+@fakes.same_program(fakes.LABEL_SMOKE_STEREO)      # the study tests' stereo train step
 def test_a_few_train_steps_reduce_the_disparity_loss():
   c = fakes.label_smoke_config("stereo")
   assert c.loss.disparity_weight > 0

@@ -9,6 +9,7 @@ import shlex
 import subprocess
 import sys
 
+import fakes
 import pytest
 from helpers import ROOT, child_env
 
@@ -50,7 +51,7 @@ def test_the_pages_with_python_examples_are_the_ones_the_suite_runs():
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("shipped_model")   # one worker: the shipped model's compiled predictor
+@fakes.same_program("shipped_model")   # the shipped model's compiled predictor
 @pytest.mark.parametrize("page", WITH_PYTHON)
 def test_the_python_blocks_of_a_page_run_as_written(page, tmp_path, monkeypatch):
   for name in ("checkpoints", "examples", "configs", "results"):

@@ -73,9 +73,8 @@ def smoke_config(variant):
 
 
 def same_step(variant):
-  """The tests that train `smoke_config(variant)` run in one pytest-xdist worker: the first
-  one's compiled train step serves the others (conftest.py's compilation cache)."""
-  return pytest.mark.xdist_group(f"{variant}_step")
+  """The mark of the tests that train `smoke_config(variant)` (`fakes.same_program`)."""
+  return fakes.same_program(f"{variant}_step")
 
 
 

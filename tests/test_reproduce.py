@@ -83,10 +83,9 @@ def test_summaries_and_table_against_hand_values():
   assert "+1.35" in full_line and "| 2 |" in full_line           # the failed seed not counted
 
 
-# The tests of the `study` fixture run in one pytest-xdist worker (`--dist loadgroup`,
-# pyproject), so that its trainings happen once, not once per worker; with the other tests
-# that train its stereo row's program (`fakes.LABEL_SMOKE_GROUP`).
-ON_THE_STUDY = pytest.mark.xdist_group(fakes.LABEL_SMOKE_GROUP)
+# The tests of the `study` fixture run in one pytest-xdist worker, so that its trainings
+# happen once, not once per worker, with the other tests of its stereo row's program.
+ON_THE_STUDY = fakes.same_program(fakes.LABEL_SMOKE_STEREO)
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ model the tool ships into a temporary folder.
 """
 import os
 
+import fakes
 import numpy as np
 import pytest
 from helpers import ROOT
@@ -40,7 +41,7 @@ needs_shipped = pytest.mark.skipif(
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("shipped_model")   # with the docs' examples: one compiled predictor
+@fakes.same_program("shipped_model")   # with the docs' examples: one compiled predictor
 @needs_shipped
 def test_the_shipped_model_still_predicts_its_reference():
   ref = load_reference(EXAMPLES)
@@ -61,7 +62,7 @@ def test_the_reference_notices_a_model_run_without_its_batchnorm_statistics():
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("shipped_model")   # with the docs' examples: one compiled predictor
+@fakes.same_program("shipped_model")   # with the docs' examples: one compiled predictor
 @needs_shipped
 def test_predict_py_writes_the_layout_of_a_shipped_example(tmp_path):
   out = str(tmp_path / "predict")

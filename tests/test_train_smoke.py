@@ -5,6 +5,7 @@ directory alone."""
 import os
 
 import cv2
+import fakes
 import jax
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from sbevnet_jax.data import proxy_disparity
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("synthetic_smoke_step")   # with bench/speed.py's test: one train step
+@fakes.same_program(fakes.SYNTHETIC_SMOKE)         # with bench/speed.py's test: one train step
 def test_synthetic_smoke_trains_on_the_proxy_reading_no_label_and_evaluate_can_load_it(
     tmp_path, monkeypatch):
   c = synthetic.get_config("smoke")

@@ -1,6 +1,7 @@
-"""The training loop of one run: `setup_run` (model, data, mesh, step function, checkpoints,
-logs), the loop over steps with its epoch ends (evaluation, the authors' collapse check),
-non-finite and data errors, and stopping on a signal."""
+"""The training loop of one run: `setup_run` (model, data, mesh, checkpoints, logs),
+`compile_step` (its compiled train step), the loop over steps with its epoch ends
+(evaluation, the authors' collapse check), non-finite and data errors, and stopping on a
+signal."""
 from __future__ import annotations
 
 import contextlib
@@ -33,7 +34,6 @@ from sbevnet_jax.data import authors_format, pipeline
 from sbevnet_jax.metric_writer import MetricWriter
 from sbevnet_jax.training.state import (
   TrainState,
-  compile_train_step,
   compiled_train_step,
   save_state,
 )
@@ -66,9 +66,9 @@ class Run:
   test_source: Any
   steps_per_epoch: int
   total_steps: int
-  step_fn: Any
   writer: MetricWriter
   mngr: Any
+  step_fn: Any = None        # the compiled train step (`compile_step`)
   data_iter: Any = None
   last_saved: int = -1
   stops: preemption.StopSignals | None = None   # installed around the training loop
@@ -114,16 +114,15 @@ def setup_run(config: ml_collections.ConfigDict, run_dir: str, *, model: Any = N
   return Run(config=config, run_dir=run_dir, model=model, mesh=mesh, train_source=train_source,
              subset=pipeline.Subset(train_source, indices), test_source=test_source,
              steps_per_epoch=spe, total_steps=total,
-             step_fn=compile_train_step(model, config, mesh),
              writer=MetricWriter(run_dir, resume_step=mngr.latest_step() or 0,
                                  enabled=sharding.is_main_process(), config=config),
              mngr=mngr)
 
 
 def compile_step(run: Run, state: TrainState, sample: Mapping[str, Any]) -> None:
-  """Replaces the jitted train step by its compiled form (once per run)."""
+  """Sets the run's compiled train step (`compiled_train_step`)."""
   t0 = time.time()
-  run.step_fn = compiled_train_step(run.model, run.config, run.mesh, state, sample, run.step_fn)
+  run.step_fn = compiled_train_step(run.model, run.config, run.mesh, state, sample)
   logging.info("compiled the train step in %.1f s", time.time() - t0)
 
 

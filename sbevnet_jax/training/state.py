@@ -113,14 +113,13 @@ def compile_train_step(model: Any, config: ml_collections.ConfigDict, mesh):
 
 
 def compiled_train_step(model: Any, config: ml_collections.ConfigDict, mesh, state: TrainState,
-                        sample: Mapping[str, Any], step_fn: Any = None):
-  """`step_fn` (default `compile_train_step(model, config, mesh)`) compiled for `state` and a
-  global batch of `optim.batch_size` `sample`s: the program a run of `config` trains with,
-  compiled once per model and `config_lib.program_key` (`sharding.aot_compile`'s key)."""
-  step_fn = compile_train_step(model, config, mesh) if step_fn is None else step_fn
+                        sample: Mapping[str, Any]):
+  """`compile_train_step` compiled for `state` and a global batch of `optim.batch_size`
+  `sample`s: the program a run of `config` trains with, compiled once per model and
+  `config_lib.program_key` (`sharding.aot_compile`'s key)."""
   batch = sharding.abstract_batch(sample, int(config.optim.batch_size), mesh)
   key = ("train_step", model, config_lib.program_key(config))
-  return sharding.aot_compile(step_fn, state, batch,
+  return sharding.aot_compile(compile_train_step(model, config, mesh), state, batch,
                               opt_level=int(config.train.get("xla_opt_level", -1)), key=key)
 
 
